@@ -4,7 +4,9 @@
   the goal (Table 4's P_long includes the 7 of the straight feed: 20 < P_long < 23).
 * max psi: the largest joint deflection over the whole follow-the-leader motion
   (:mod:`mpemda_ros.follow`), not the angle between path segments: the step rule of Eq. 9-14
-  alone does not guarantee the limit for n > 1 (paper_notes.md, point 4).
+  alone does not guarantee the limit for n > 1 (paper_notes.md, point 4). Computed on the
+  chord family of the path (:mod:`mpemda_ros.sweep`), which holds every link pose of the
+  motion; test_sweep checks it against the densely sampled motion.
 * min d_obs: the smallest obstacle distance along every segment of the path, not only at its
   vertices (a guaranteed lower bound within ``spacing``).
 * J of Eq. 8::
@@ -23,7 +25,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from mpemda_ros import follow
+from mpemda_ros import follow, sweep
 from mpemda_ros.planners.base import PathMetrics, PlanningProblem
 
 #: Sampling spacing along the path for min d_obs.
@@ -99,8 +101,9 @@ def evaluate_path(problem: PlanningProblem, path: np.ndarray,
         Scene, limits and arm.
     path : ndarray, shape (K, 3)
         The whole path.
-    motion : follow.Motion, optional
-        A motion already computed for ``path``.
+    motion : follow.Motion or sweep.Sweep, optional
+        A motion (or sweep) already computed for ``path``; default: the chord sweep of
+        :func:`mpemda_ros.sweep.sweep_limits`.
     body : bool
         Also compute the whole-body clearance over the motion (slower).
     with_motion : bool
@@ -124,8 +127,10 @@ def evaluate_path(problem: PlanningProblem, path: np.ndarray,
                            length_ok=length_ok, feasible=False, platform_ok=False)
     if motion is None:
         try:
-            motion = follow.compute_motion(path, arm_model(problem), problem.straight_length,
-                                           scene=problem.scene if body else None)
+            # The chord sweep gives max psi and the body clearance of the whole motion
+            # without sampling it (mpemda_ros.sweep); the sampled motion is for streaming.
+            motion = sweep.sweep_limits(path, arm_model(problem), problem.straight_length,
+                                        scene=problem.scene if body else None)
         except ValueError:
             # The arm cannot follow this path to its end (e.g. the platform would have to
             # leave its rail): no deflection is defined, so the path is infeasible.

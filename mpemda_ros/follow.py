@@ -600,6 +600,41 @@ def _feed_end(ext: _ExtendedPath, lo: float, hi: float, f_lo: float, f_hi: float
     return hi
 
 
+def _reach_goal(ext: _ExtendedPath, feed_step: float) \
+        -> Tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:
+    """Sample the chain on a uniform feed grid up to the goal and find ``feed_end``.
+
+    Returns the grid (G,), its params (G, N+1) and joints (G, N+1, 3), the index j of the
+    first sample whose tip is at or beyond the goal, and ``feed_end`` (Illinois, 1e-13).
+    Raises ValueError when the tip never reaches the goal.
+    """
+    grid = np.linspace(0.0, ext.path_length,
+                       max(int(math.ceil(ext.path_length / feed_step)), 1) + 1)
+    params, joints = ext.chain(grid)
+    # Beyond P_long the tip is past the goal (arc >= chord), unless joint 0 left the path.
+    for _ in range(100):
+        last = params[-1, -1]
+        if not last < ext.total:     # also nan: chain ran off the end of the path
+            break
+        more = grid[-1] + feed_step * np.arange(1, 1 + max(
+            int(math.ceil((ext.total - last) / feed_step)), 1))
+        p_more, j_more = ext.chain(more)
+        grid = np.concatenate([grid, more])
+        params = np.concatenate([params, p_more])
+        joints = np.concatenate([joints, j_more])
+    else:
+        raise ValueError('the tip never reaches the goal (platform far beyond the path)')
+    reached = np.flatnonzero(~(params[:, -1] < ext.total))
+    j = int(reached[0])
+    if j == 0:
+        feed_end = 0.0
+    else:
+        feed_end = _feed_end(ext, float(grid[j - 1]), float(grid[j]),
+                             float(params[j - 1, -1] - ext.total),
+                             float(params[j, -1] - ext.total))
+    return grid, params, joints, j, feed_end
+
+
 def compute_motion(path: Any, arm: ArmModel = ArmModel(), straight_length: float = 7.0,
                    scene: Optional[Any] = None, feed_step: float = 0.05, *,
                    spacing: float = 0.02, refine: bool = True,
@@ -638,30 +673,7 @@ def compute_motion(path: Any, arm: ArmModel = ArmModel(), straight_length: float
         raise ValueError(f'straight_length must be finite and >= 0, got {straight_length!r}')
     ext = _ExtendedPath(path, arm)
     nl = arm.arm_length
-    grid = np.linspace(0.0, ext.path_length,
-                       max(int(math.ceil(ext.path_length / feed_step)), 1) + 1)
-    params, joints = ext.chain(grid)
-    # Beyond P_long the tip is past the goal (arc >= chord), unless joint 0 left the path.
-    for _ in range(100):
-        last = params[-1, -1]
-        if not last < ext.total:     # also nan: chain ran off the end of the path
-            break
-        more = grid[-1] + feed_step * np.arange(1, 1 + max(
-            int(math.ceil((ext.total - last) / feed_step)), 1))
-        p_more, j_more = ext.chain(more)
-        grid = np.concatenate([grid, more])
-        params = np.concatenate([params, p_more])
-        joints = np.concatenate([joints, j_more])
-    else:
-        raise ValueError('the tip never reaches the goal (platform far beyond the path)')
-    reached = np.flatnonzero(~(params[:, -1] < ext.total))
-    j = int(reached[0])
-    if j == 0:
-        feed_end = 0.0
-    else:
-        feed_end = _feed_end(ext, float(grid[j - 1]), float(grid[j]),
-                             float(params[j - 1, -1] - ext.total),
-                             float(params[j, -1] - ext.total))
+    grid, params, joints, j, feed_end = _reach_goal(ext, feed_step)
     parts = [(grid[:j], params[:j], joints[:j])]
     if refine and j > 0:
         # Call 2: the end pose and the interpolated vertex events (bracketed on the grid up

@@ -1,0 +1,297 @@
+"""Max psi and whole-body clearance of a follow-the-leader motion from its chord family.
+
+Why a one-parameter problem
+---------------------------
+While the platform stays on its straight feed (``platform_ok``, see :mod:`mpemda_ros.follow`),
+joint 0 rides the rail, which is the extended path itself (the straight run prepended
+behind the start continues the path's own straight feed), and joint i+1 is ``n(s_i)``:
+the parameter at which the sphere of radius L about ``p(s_i)`` first meets the path beyond
+``s_i``. Every link at every instant is therefore a *chord* of the extended path::
+
+    C(s) = [p(s), p(n(s))]
+
+and link i+1 (joint i to joint i+1) sweeps the chords with ``s`` in
+``[s_i(0), s_i(feed_end)] = [i L, s_i(feed_end)]`` (``s_i`` grows with the feed). So:
+
+* the link poses of the whole motion are the chords over the union of these N intervals;
+* the deflection at joint i >= 1 (between links i and i+1, Eq. 1: ``cos psi = cos alpha cos
+  theta`` is the angle between the two link axes) is the angle ``g(s)`` between ``C(s)``
+  and ``C(n(s))`` at ``s = s_{i-1}``, over the union of ``[j L, s_j(feed_end)]``,
+  j = 0..N-2; the deflection of link 1 against the platform axis +X is the angle ``h(s)``
+  between +X and ``C(s)`` over ``[0, s_0(feed_end)]``.
+
+Max psi and the whole-body clearance are then one-dimensional problems in ``s``: N times
+fewer samples than the (feed x joint) motion of :func:`mpemda_ros.follow.compute_motion`
+and no sequential chain over the links (two vectorized next-joint steps for all samples).
+
+Sampling. A uniform grid of step ``param_step``, plus the *events* where ``g`` and ``h``
+have their kinks (``s``, ``n(s)`` or ``n(n(s))`` on a path vertex; the preimages under
+``n`` are solved exactly on every segment and verified), plus a dense fill around every
+local maximum within :data:`PEAK_WINDOW_DEG` of the largest. The clearance is the branch
+and bound of :func:`mpemda_ros.follow.body_clearance` on the one-link "motion" ``s ->
+C(s)`` (the path parameters bound the travel of both chord ends), refined with the exact
+chord between samples.
+
+Where the follow-the-leader motion jumps (a hairpin brings the path back within L of a
+joint, so that ``s_i`` leaps forward), the interval contains chords that no link occupies:
+the sweep then over-estimates max psi and under-estimates the clearance, both on the safe
+side. When the platform would leave its straight feed the chord family does not hold, and
+:func:`sweep_limits` falls back to the sampled motion.
+"""
+
+import dataclasses
+import math
+from typing import Any, List, Optional, Tuple
+
+import numpy as np
+
+from mpemda_ros.follow import (_clearance, _ExtendedPath, _feed_end, _reach_goal,
+                               _refine_peaks, ArmModel, compute_motion)
+
+#: Local maxima of psi within this many degrees of the largest sample are refined.
+PEAK_WINDOW_DEG = 0.5
+#: Samples filled between the neighbours of every refined maximum.
+PEAK_POINTS = 24
+#: Cap of the refined maxima.
+PEAK_COUNT = 12
+_COARSE_FEED = 0.5     # feed grid that brackets feed_end (Illinois does the rest)
+_EVENT_TOL = 1e-9      # a preimage must map to its target within this (relative)
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    """Max psi and whole-body clearance over a follow-the-leader motion.
+
+    Attributes
+    ----------
+    max_psi_deg : float
+        Largest joint deflection over the motion, degrees.
+    max_psi_joint : ndarray, shape (3,)
+        Where that deflection occurs (the joint between the two links).
+    min_body_clearance : float
+        Guaranteed lower bound of the link-to-obstacle distance over the motion (nan
+        without a scene, inf in an empty scene, negative on contact).
+    platform_ok : bool
+        The platform stays on its straight feed (else the values come from the sampled
+        motion, ``exact`` False).
+    feed_end : float
+        Feed at which the tip reaches the goal.
+    platform_travel : float
+        ``feed_end - N L``.
+    exact : bool
+        True when the chord family holds (``platform_ok``); False: fallback to
+        :func:`mpemda_ros.follow.compute_motion`.
+    samples : int
+        Chords evaluated for max psi (grid, events and peak fill).
+    """
+
+    max_psi_deg: float
+    max_psi_joint: np.ndarray
+    min_body_clearance: float
+    platform_ok: bool
+    feed_end: float
+    platform_travel: float
+    exact: bool
+    samples: int
+
+
+class _Chords:
+    """Points, next joints and chord axes of an extended path, vectorized over ``s``."""
+
+    def __init__(self, ext: _ExtendedPath) -> None:
+        self.ext = ext
+        self.marks = ext.cum[1:-1]
+        self.nseg = len(ext.seg_len)
+
+    def point(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Return the segment (M,) and the point (M, 3) at path parameters s (M,)."""
+        k = np.searchsorted(self.marks, s, side='right')
+        data = self.ext._segdata[k]
+        return k, data[:, 0:3] + (s - data[:, 7])[:, None] * data[:, 3:6]
+
+    def heads(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Return ``p(s)`` (M, 3), ``n(s)`` (M,), ``p(n(s))`` (M, 3) and its segment (M,)."""
+        k, p = self.point(s)
+        k1, s1, p1 = self.ext.next_joint(k, p)
+        return p, s1, p1, k1
+
+    def one_link(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Return the chord "motion" at s: params (M, 2) and joints (M, 2, 3)."""
+        p, s1, p1, _ = self.heads(s)
+        return np.stack([s, s1], axis=1), np.stack([p, p1], axis=1)
+
+    def preimages(self, targets: np.ndarray) -> np.ndarray:
+        """Return every s < target with ``n(s) = target`` (E,), for targets (T,).
+
+        On each segment ``|a + t u - p(target)|^2 = L^2`` is a quadratic in t; its roots in
+        the segment are candidates, kept when the next joint of the candidate is the target
+        (the *first* meeting of the sphere).
+        """
+        if targets.size == 0:
+            return np.empty(0)
+        ext = self.ext
+        l2 = ext.arm.link_length ** 2
+        _, q = self.point(targets)
+        seg = ext._segdata[:self.nseg]                              # the real segments
+        w = seg[None, :, 0:3] - q[:, None, :]                       # (T, K, 3)
+        b = np.einsum('tkj,kj->tk', w, seg[:, 3:6])
+        c = np.einsum('tkj,tkj->tk', w, w) - l2
+        disc = b * b - c
+        root = np.sqrt(np.maximum(disc, 0.0))
+        t = np.stack([-b - root, -b + root])                        # (2, T, K)
+        s = seg[:, 7] + t
+        ok = (disc >= 0.0) & (t >= 0.0) & (t <= seg[:, 6]) & (s < targets[:, None] - 1e-12)
+        cand, goal = s[ok], np.broadcast_to(targets[:, None], s.shape)[ok]
+        if cand.size == 0:
+            return cand
+        _, s1, _, _ = self.heads(cand)
+        return cand[np.abs(s1 - goal) <= _EVENT_TOL * np.maximum(1.0, np.abs(goal))]
+
+
+def _angle(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Return the angles (M,) between the rows of u and v (M, 3), by atan2 (accurate)."""
+    cross = np.cross(u, v)
+    return np.arctan2(np.sqrt(np.einsum('ij,ij->i', cross, cross)),
+                      np.einsum('ij,ij->i', u, v))
+
+
+def _union(intervals: List[Tuple[float, float]]) -> List[Tuple[float, float]]:
+    """Return the union of closed intervals as sorted disjoint intervals."""
+    out: List[Tuple[float, float]] = []
+    for lo, hi in sorted(intervals):
+        if out and lo <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], hi))
+        else:
+            out.append((lo, hi))
+    return out
+
+
+def _inside(s: np.ndarray, parts: List[Tuple[float, float]]) -> np.ndarray:
+    """Return the mask (M,) of the samples s (M,) that lie in one of the intervals."""
+    mask = np.zeros(s.shape, dtype=bool)
+    for lo, hi in parts:       # one or a few intervals
+        mask |= (s >= lo) & (s <= hi)
+    return mask
+
+
+def _deflections(chords: _Chords, s: np.ndarray, psi_parts: List[Tuple[float, float]],
+                 first_end: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Return the largest deflection (M,) at every sample and its joint (M, 3).
+
+    ``g(s)`` (angle of C(s) and C(n(s)), joint n(s)) inside ``psi_parts``, ``h(s)``
+    (angle of +X and C(s), joint p(s)) for s <= ``first_end``; -inf elsewhere.
+    """
+    p, s1, p1, k1 = chords.heads(s)
+    _, s2, p2 = chords.ext.next_joint(k1, p1)
+    c1, c2 = p1 - p, p2 - p1
+    g = np.where(_inside(s, psi_parts), _angle(c1, c2), -np.inf)
+    h = np.where(s <= first_end, _angle(np.broadcast_to([1.0, 0.0, 0.0], c1.shape), c1),
+                 -np.inf)
+    at_h = h > g
+    return np.where(at_h, h, g), np.where(at_h[:, None], p, p1)
+
+
+def _goal_feed(ext: _ExtendedPath) -> float:
+    """Return the feed at which the tip reaches the goal (nan when it never does).
+
+    The tip parameter is continuous and increasing in the feed, below the goal at feed 0
+    (the arm lies behind the start) and at or beyond it at feed P_long while joint 0 stays
+    on the path (arc >= chord), so [0, P_long] brackets the root (Illinois, 1e-13).
+    """
+    hi = ext.path_length
+    f_hi = ext.tip_param(hi) - ext.total
+    if not f_hi >= 0.0:
+        try:
+            return _reach_goal(ext, _COARSE_FEED)[4]
+        except ValueError:
+            return math.nan
+    return _feed_end(ext, 0.0, hi, -ext.path_length, f_hi)
+
+
+def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float = 7.0,
+                 scene: Optional[Any] = None, *, param_step: float = 0.02,
+                 spacing: float = 0.02,
+                 clearance_threshold: Optional[float] = None) -> Sweep:
+    """Return max psi and the whole-body clearance of a path's follow-the-leader motion.
+
+    Parameters
+    ----------
+    path : array_like, shape (K, 3)
+        From the start point (through the straight feed) to the goal.
+    arm : ArmModel
+    straight_length : float
+        Length of the platform's straight feed beyond the start (7 in the paper).
+    scene : object with ``distance(points (M, 3)) -> (M,)``, optional
+        When given, the whole-body clearance is computed (else nan).
+    param_step : float
+        Spacing of the uniform grid in the path parameter (events and the peak fill are
+        added, module docstring).
+    spacing : float
+        Resolution of the clearance bound along the links (see
+        :func:`mpemda_ros.follow.body_clearance`).
+    clearance_threshold : float, optional
+        Stop refining the clearance once it is certain to be above this.
+
+    Returns
+    -------
+    Sweep
+
+    Raises
+    ------
+    ValueError
+        Invalid path or parameters, or the tip never reaches the goal.
+    """
+    if not (math.isfinite(param_step) and param_step > 0):
+        raise ValueError(f'param_step must be finite and > 0, got {param_step!r}')
+    if not (math.isfinite(straight_length) and straight_length >= 0):
+        raise ValueError(f'straight_length must be finite and >= 0, got {straight_length!r}')
+    ext = _ExtendedPath(path, arm)
+    nl, length, n = arm.arm_length, arm.link_length, arm.num_links
+    feed_end = _goal_feed(ext)
+    travel = feed_end - nl
+    if not travel <= min(straight_length, ext.straight_run) + 1e-9:
+        motion = compute_motion(path, arm, straight_length, scene=scene, spacing=spacing,
+                                clearance_threshold=clearance_threshold)
+        return Sweep(max_psi_deg=motion.max_psi_deg, max_psi_joint=motion.max_psi_joint,
+                     min_body_clearance=motion.min_body_clearance,
+                     platform_ok=motion.platform_ok, feed_end=motion.feed_end,
+                     platform_travel=motion.platform_travel, exact=False,
+                     samples=int(motion.psi.size))
+    end = ext.chain(np.array([feed_end]))[0][0]                      # s_i(feed_end), (N+1,)
+    link_parts = _union([(i * length, max(i * length, float(end[i]))) for i in range(n)])
+    psi_parts = _union([(j * length, max(j * length, float(end[j])))
+                        for j in range(n - 1)])
+    first_end = float(end[0])
+    chords = _Chords(ext)
+    # Kinks of g and h: s, n(s) or n(n(s)) on a vertex (the preimages of the vertices).
+    vertex = ext.cum[1:-1]
+    once = chords.preimages(vertex)
+    events = np.concatenate([vertex, once, chords.preimages(once),
+                             [first_end], [hi for _, hi in psi_parts]])
+    grids = [np.linspace(lo, hi, max(int(math.ceil((hi - lo) / param_step)), 1) + 1)
+             for lo, hi in link_parts]
+    s = np.concatenate(grids + [events[_inside(events, link_parts)]])
+    s = np.unique(s)
+    key, where = _deflections(chords, s, psi_parts, first_end)
+    # Dense fill around every local maximum close to the largest (kinks and smooth peaks).
+    top = float(key.max())
+    near = int(np.count_nonzero(key >= top - math.radians(PEAK_WINDOW_DEG)))
+    extra = _refine_peaks(s, key, min(max(near, 1), PEAK_COUNT), PEAK_POINTS)
+    extra = extra[_inside(extra, link_parts)]
+    if extra.size:
+        k2, w2 = _deflections(chords, extra, psi_parts, first_end)
+        s = np.concatenate([s, extra])
+        key, where = np.concatenate([key, k2]), np.concatenate([where, w2])
+    best = int(np.argmax(key))
+    clearance = math.nan
+    if scene is not None:
+        clearance = math.inf
+        for lo, hi in link_parts:      # one interval unless the arm is longer than its path
+            grid = np.unique(np.append(s[(s >= lo) & (s <= hi)], [lo, hi]))
+            params, joints = chords.one_link(grid)
+            clearance = min(clearance, _clearance(
+                scene, joints, params, spacing, clearance_threshold,
+                sampler=(grid, params, chords.one_link)))
+    return Sweep(max_psi_deg=float(np.degrees(key[best])), max_psi_joint=where[best].copy(),
+                 min_body_clearance=clearance, platform_ok=True, feed_end=float(feed_end),
+                 platform_travel=float(travel), exact=True, samples=int(len(s)))

@@ -1,0 +1,155 @@
+"""The chord sweep (mpemda_ros.sweep) against the densely sampled follow-the-leader motion."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mpemda_ros import follow, sweep
+from mpemda_ros.planners import plan
+from mpemda_ros.planners.base import PlannerConfig, PlanningProblem
+from mpemda_ros.scene import load_scene, Scene, Sphere
+
+ARM = follow.ArmModel()
+
+
+@pytest.fixture(scope='module')
+def paper_scene():
+    from mpemda_ros.resources import default_scene_path
+    return load_scene(default_scene_path())
+
+
+def _random_path(rng: np.random.Generator, segments: int = 12, turn_deg: float = 30.0):
+    """Return a path: the straight feed of 7 along +X, then a random walk of bounded turns.
+
+    At most ``segments`` segments and at most 15 long beyond the feed, so that the platform
+    stays on its straight feed (P_long < 7 + N L).
+    """
+    pts = [np.zeros(3), np.array([7.0, 0.0, 0.0])]
+    heading = np.array([1.0, 0.0, 0.0])
+    planned = 0.0
+    while len(pts) < segments + 2 and planned < 13.0:
+        axis = rng.normal(size=3)
+        axis -= axis.dot(heading) * heading
+        axis /= np.linalg.norm(axis)
+        angle = math.radians(rng.uniform(0.0, turn_deg))
+        heading = math.cos(angle) * heading + math.sin(angle) * axis
+        step = rng.uniform(0.7, 2.5)
+        planned += step
+        pts.append(pts[-1] + step * heading)
+    return np.array(pts)
+
+
+def _planner_paths(scene):
+    paths = []
+    for variant, n in (('ES2', 1.5), ('ES3', 1.5), ('ES3', 1.0), ('VS1', 1.5), ('VS3', 2.5),
+                       ('APF4', 1.5)):
+        result = plan(PlanningProblem.from_scene(scene, PlannerConfig(variant=variant, n=n)))
+        paths.append(result.path)
+    return paths
+
+
+def _brute_clearance(scene, path, feed_step=0.01, per_link=101):
+    """Return the smallest distance of densely sampled link points over a dense motion."""
+    motion = follow.compute_motion(path, ARM, 7.0, feed_step=feed_step)
+    lam = np.linspace(0.0, 1.0, per_link)[None, None, :, None]
+    a, b = motion.joints[:, :-1, None, :], motion.joints[:, 1:, None, :]
+    return float(scene.distance((a + lam * (b - a)).reshape(-1, 3)).min())
+
+
+def test_max_psi_matches_the_dense_motion_on_planner_paths(paper_scene):
+    for path in _planner_paths(paper_scene):
+        dense = follow.compute_motion(path, ARM, 7.0, feed_step=0.002)
+        chords = sweep.sweep_limits(path, ARM, 7.0)
+        assert chords.exact and chords.platform_ok
+        assert chords.max_psi_deg == pytest.approx(dense.max_psi_deg, abs=0.01)
+        assert chords.feed_end == pytest.approx(dense.feed_end, abs=1e-9)
+        # Where the peak is: the joint of the dense motion's maximum (a few mm apart).
+        assert np.linalg.norm(chords.max_psi_joint - dense.max_psi_joint) < 0.05
+
+
+def test_max_psi_matches_the_dense_motion_on_random_paths():
+    rng = np.random.default_rng(7)
+    worst = 0.0
+    for _ in range(25):
+        path = _random_path(rng)
+        dense = follow.compute_motion(path, ARM, 7.0, feed_step=0.002)
+        chords = sweep.sweep_limits(path, ARM, 7.0)
+        assert chords.exact
+        worst = max(worst, abs(chords.max_psi_deg - dense.max_psi_deg))
+    assert worst < 0.01
+
+
+def test_body_clearance_is_a_tight_lower_bound(paper_scene):
+    for path in _planner_paths(paper_scene)[:4]:
+        truth = _brute_clearance(paper_scene, path)
+        bound = sweep.sweep_limits(path, ARM, 7.0, scene=paper_scene).min_body_clearance
+        assert bound <= truth + 1e-9
+        assert bound >= truth - 0.02
+        # The sampled motion's bound agrees (two independent constructions).
+        motion = follow.compute_motion(path, ARM, 7.0, scene=paper_scene)
+        assert bound == pytest.approx(motion.min_body_clearance, abs=0.02)
+
+
+def test_body_clearance_on_random_paths_and_spheres():
+    rng = np.random.default_rng(11)
+    for _ in range(6):
+        path = _random_path(rng, segments=8)
+        centres = path[2:] + rng.normal(scale=1.5, size=(len(path) - 2, 3))
+        scene = Scene(obstacles=tuple(Sphere(radius=0.5, pose=_at(c)) for c in centres),
+                      walls=(), start=path[0], straight_length=7.0, goal=path[-1])
+        truth = _brute_clearance(scene, path)
+        bound = sweep.sweep_limits(path, ARM, 7.0, scene=scene).min_body_clearance
+        assert truth - 0.02 <= bound <= truth + 1e-9
+
+
+def _at(xyz):
+    from mpemda_ros.scene import Pose
+    return Pose.from_xyz_rpy(xyz, (0.0, 0.0, 0.0))
+
+
+def test_preimages_are_every_crossing_of_a_vertex():
+    rng = np.random.default_rng(3)
+    path = _random_path(rng)
+    ext = follow._ExtendedPath(path, ARM)
+    chords = sweep._Chords(ext)
+    vertex = ext.cum[1:-1]
+    found = chords.preimages(vertex)
+    # Brute force: where n(s) - vertex changes sign on a fine grid of s.
+    s = np.linspace(0.0, ext.total - ARM.link_length, 200001)
+    _, s1, _, _ = chords.heads(s)
+    for target in vertex:
+        f = s1 - target
+        cross = np.flatnonzero((f[:-1] < 0.0) & (f[1:] >= 0.0))
+        for i in cross:
+            if abs(s1[i + 1] - s1[i]) > 0.01:
+                continue          # a jump of n (hairpin), not a crossing
+            assert np.min(np.abs(found - s[i])) < 1e-3
+    _, s1_found, _, _ = chords.heads(found)
+    assert np.all(np.min(np.abs(s1_found[:, None] - vertex[None, :]), axis=1) < 1e-8)
+
+
+def test_fallback_when_the_platform_leaves_its_feed():
+    # Longer than the feed allows, or bent before x = 7: joint 0 leaves the path, the chord
+    # family does not hold, and the sweep reports the sampled motion's values.
+    for path in (np.array([[0.0, 0, 0], [7.0, 0, 0], [12.0, 5.0, 0], [22.0, 5.0, 0]]),
+                 np.array([[0.0, 0, 0], [3.0, 0, 0], [12.0, 5.0, 0], [18.5, 5.0, 0]])):
+        chords = sweep.sweep_limits(path, ARM, 7.0)
+        motion = follow.compute_motion(path, ARM, 7.0)
+        assert not chords.exact and not chords.platform_ok and not motion.platform_ok
+        assert chords.max_psi_deg == motion.max_psi_deg
+        assert chords.platform_travel == motion.platform_travel
+
+
+def test_scene_none_empty_and_invalid_input():
+    path = _random_path(np.random.default_rng(1), segments=5)
+    assert math.isnan(sweep.sweep_limits(path, ARM, 7.0).min_body_clearance)
+    empty = Scene(obstacles=(), walls=(), start=path[0], straight_length=7.0, goal=path[-1])
+    assert sweep.sweep_limits(path, ARM, 7.0, scene=empty).min_body_clearance == math.inf
+    straight = np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0]])
+    assert sweep.sweep_limits(straight, ARM, 7.0).max_psi_deg == pytest.approx(0.0, abs=1e-9)
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(ValueError, match='param_step'):
+            sweep.sweep_limits(path, ARM, 7.0, param_step=bad)
+    with pytest.raises(ValueError):
+        sweep.sweep_limits(np.zeros((1, 3)), ARM, 7.0)
