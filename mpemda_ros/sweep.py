@@ -104,7 +104,7 @@ class _Chords:
         self.nseg = len(ext.seg_len)
 
     def point(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """Return the segment (M,) and the point (M, 3) at path parameters s (M,)."""
+        """Return the segment (M,) and the position (M, 3) at the path parameters s (M,)."""
         k = np.searchsorted(self.marks, s, side='right')
         data = self.ext._segdata[k]
         return k, data[:, 0:3] + (s - data[:, 7])[:, None] * data[:, 3:6]
