@@ -194,6 +194,13 @@ class _ExtendedPath:
 
         Same construction as :meth:`chain`, for the root finder of ``feed_end``.
         """
+        return self.params_at(feed)[-1]
+
+    def params_at(self, feed: float) -> List[float]:
+        """Return the path parameters of joints 0..N at one feed (pure Python).
+
+        Same construction as :meth:`chain` (one feed, no numpy overhead).
+        """
         nl = self.arm.arm_length
         l2 = self.arm.link_length ** 2
         v, dirs, lens, cum = self._v, self._d, self._len, self._cum
@@ -201,6 +208,7 @@ class _ExtendedPath:
         s = min(feed, nl + self.straight_run)
         k = min(bisect.bisect_right(cum, s, 0, len(cum) - 2) - 1, len(cum) - 3)
         k = max(k, 0)
+        out = [s]
         for _ in range(self.arm.num_links):
             m = k + 1
             while True:   # the sentinel ends the walk
@@ -215,8 +223,9 @@ class _ExtendedPath:
             c = wx * wx + wy * wy + wz * wz - l2
             t = min(max(math.sqrt(max(b * b - c, 0.0)) - b, 0.0), lens[k])
             s = cum[k] + t
+            out.append(s)
             jx, jy, jz = a[0] + t * u[0], a[1] + t * u[1], a[2] + t * u[2]
-        return s
+        return out
 
 
 def _as_feeds(feeds: Any) -> np.ndarray:

@@ -149,10 +149,14 @@ class _Chords:
 
 
 def _angle(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Return the angles (M,) between the rows of u and v (M, 3), by atan2 (accurate)."""
-    cross = np.cross(u, v)
-    return np.arctan2(np.sqrt(np.einsum('ij,ij->i', cross, cross)),
-                      np.einsum('ij,ij->i', u, v))
+    """Return the angles (M,) between the rows of u and v (M, 3).
+
+    By atan2 of ``sqrt(|u|^2 |v|^2 - (u.v)^2)`` and ``u.v`` (Lagrange's identity for the
+    cross product): well conditioned at large angles, where the maximum is sought.
+    """
+    dot = np.einsum('ij,ij->i', u, v)
+    sin2 = np.einsum('ij,ij->i', u, u) * np.einsum('ij,ij->i', v, v) - dot * dot
+    return np.arctan2(np.sqrt(np.maximum(sin2, 0.0)), dot)
 
 
 def _union(intervals: List[Tuple[float, float]]) -> List[Tuple[float, float]]:
@@ -257,7 +261,7 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
                      platform_ok=motion.platform_ok, feed_end=motion.feed_end,
                      platform_travel=motion.platform_travel, exact=False,
                      samples=int(motion.psi.size))
-    end = ext.chain(np.array([feed_end]))[0][0]                      # s_i(feed_end), (N+1,)
+    end = ext.params_at(feed_end)                                    # s_i(feed_end), N+1
     link_parts = _union([(i * length, max(i * length, float(end[i]))) for i in range(n)])
     psi_parts = _union([(j * length, max(j * length, float(end[j])))
                         for j in range(n - 1)])

@@ -147,7 +147,7 @@ def test_scene_none_empty_and_invalid_input():
     empty = Scene(obstacles=(), walls=(), start=path[0], straight_length=7.0, goal=path[-1])
     assert sweep.sweep_limits(path, ARM, 7.0, scene=empty).min_body_clearance == math.inf
     straight = np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0]])
-    assert sweep.sweep_limits(straight, ARM, 7.0).max_psi_deg == pytest.approx(0.0, abs=1e-9)
+    assert sweep.sweep_limits(straight, ARM, 7.0).max_psi_deg == pytest.approx(0.0, abs=1e-5)
     for bad in (0.0, -1.0, math.nan):
         with pytest.raises(ValueError, match='param_step'):
             sweep.sweep_limits(path, ARM, 7.0, param_step=bad)

@@ -81,6 +81,9 @@ LOOKAHEAD_HORIZON = 3.0
 #: Best candidates whose segment from the current point is checked at once.
 SEGMENT_CHECKS = 8
 SEGMENT_SAMPLES = 8
+#: Up to this many patch points in one search, the segment checks ride along with the
+#: patch evaluation (one distance call fewer per step; :func:`_search_caps_steps`).
+SPECULATE_PATCHES = 160
 
 
 def _length_budget(problem: PlanningProblem, offset: np.ndarray) -> float:
@@ -527,6 +530,9 @@ class _VariableStepWalk(_Walk):
         self.first_n = first_n
         self.n = first_n
         self._lengths = {}
+        # Segment checks with the patches (_search_caps_steps): for a walk run alone; a
+        # batch of walks shares its distance calls anyway (_VariableStepBatch).
+        self.speculate = True
 
     def length_of(self, n: float) -> float:
         """Return l_n (Eq. 14), cached."""
@@ -674,7 +680,8 @@ class _VariableStepWalk(_Walk):
             np.array([cap.axis for cap in caps], float), np.array([cap.length for cap in caps]),
             np.array([selection.cap_local(cap.half_angle, count) for cap in caps]),
             np.array([_patch_local(cap.half_angle, count) for cap in caps]),
-            np.array([math.cos(min(cap.half_angle, math.pi)) for cap in caps]), prefer)
+            np.array([math.cos(min(cap.half_angle, math.pi)) for cap in caps]), prefer,
+            self.speculate)
         hits = np.zeros(size, bool)
         if prefer is not None:
             rows = with_pref[found[4][with_pref]]
@@ -939,7 +946,8 @@ class _EqualStepBatch:
             lambda points, rows: self._evaluate(points, walks[rows]), self.scene,
             self.cfg.clearance, point, self.axis[walks], length,
             self.local[walks + self.size * started], self.patches[walks + self.size * started],
-            np.where(started, self.cos_limit1[walks], self.cos_limit0[walks]), prefer)
+            np.where(started, self.cos_limit1[walks], self.cos_limit0[walks]), prefer,
+            speculate=len(walks) * self.patches.shape[1] <= SPECULATE_PATCHES)
         self._advance(walks, point, choice[0], choice[1], choice[3])
 
     def _advance(self, walks, point, new_point, new_dir, new_dobs) -> None:
@@ -1022,6 +1030,7 @@ class _VariableStepBatch:
                 problem, variant, n)
             walk = _VariableStepWalk(problem, origin, target, walk_cancel, n)
             walk.junction_angle = junction
+            walk.speculate = len(specs) == 1
             self.walks.append(walk)
             self.forward.append(forward)
             self._setups.append((first_axis, exact))
@@ -1093,21 +1102,28 @@ def _closing_masks(point, candidates, target, reach, cos_half, has_junction, cos
     return ok & junction
 
 
+def _segment_samples(origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Return the SEGMENT_SAMPLES points (J, S, K, 3) of segments origins[j] -> ends[j, s].
+
+    The samples are at t = 1/K, ..., 1 (the end point included, the origin not).
+    """
+    t = (np.arange(1, SEGMENT_SAMPLES + 1) / SEGMENT_SAMPLES)[None, None, :, None]
+    start = origins[:, None, None, :]
+    return start + t * (ends[:, :, None, :] - start)
+
+
 def _segments_clear_steps(origins: np.ndarray, ends: np.ndarray, clearance: float):
     """Return (J, S) masks of segments origins[j] -> ends[j, s] keeping the clearance.
 
     A search generator (:func:`_serve`).
     """
-    t = (np.arange(1, SEGMENT_SAMPLES + 1) / SEGMENT_SAMPLES)[None, None, :, None]
-    start = origins[:, None, None, :]
-    samples = start + t * (ends[:, :, None, :] - start)
-    d = yield 'dist', samples, None
+    d = yield 'dist', _segment_samples(origins, ends), None
     return np.all(d > clearance, axis=2)
 
 
 def _search_caps(evaluate, scene, clearance: float, origin: np.ndarray, axis: np.ndarray,
                  length: np.ndarray, local: np.ndarray, patch: np.ndarray,
-                 cos_limit: np.ndarray, prefer=None):
+                 cos_limit: np.ndarray, prefer=None, speculate: bool = False):
     """Return :func:`best_on_caps` with one cap (refined, segments checked) for J caps.
 
     The candidates of all caps are evaluated in one call, then the refinement patches in
@@ -1133,6 +1149,8 @@ def _search_caps(evaluate, scene, clearance: float, origin: np.ndarray, axis: np
         Cosine of each cap's half-angle (min pi).
     prefer : (ndarray, callable), optional
         Caps with an end-game preference and ``mask(rows, candidates (R, M, 3)) -> (R, M)``.
+    speculate : bool
+        Evaluate the segment checks with the patches (:func:`_search_caps_steps`).
 
     Returns
     -------
@@ -1140,15 +1158,19 @@ def _search_caps(evaluate, scene, clearance: float, origin: np.ndarray, axis: np
         point (J, 3), direction (J, 3), E (J,), d_obs (J,), free (J,) of each choice.
     """
     return _serve(_search_caps_steps(clearance, origin, axis, length, local, patch, cos_limit,
-                                     prefer), evaluate, scene.distance)
+                                     prefer, speculate), evaluate, scene.distance)
 
 
 def _search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
                        length: np.ndarray, local: np.ndarray, patch: np.ndarray,
-                       cos_limit: np.ndarray, prefer=None):
+                       cos_limit: np.ndarray, prefer=None, speculate: bool = False):
     """Return :func:`_search_caps`; a search generator (:func:`_serve`).
 
-    Its ``'eval'`` requests carry the rows (caps) of their points, shape (R, M, 3).
+    Its ``'eval'`` requests carry the rows (caps) of their points, shape (R, M, 3). With
+    ``speculate`` the segment samples towards every patch point and the grid choice ride
+    along with the patch evaluation, so that the segment checks need no request of their
+    own: the same samples, hence the same choice, one ``scene.distance`` call fewer per
+    step (worth it for a few caps, where the calls' fixed cost dominates).
     """
     rows = np.arange(len(origin))
     # 1. The grid candidates of every cap.
@@ -1174,7 +1196,16 @@ def _search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
     unit_axis = axis / _norms(axis)[:, None]
     ok = np.einsum('jmk,jk->jm', pdirs, unit_axis) >= cos_limit[:, None] - 1e-12
     ppoints = origin[:, None, :] + length[:, None, None] * pdirs
-    penergy, pd_obs = yield 'eval', ppoints, rows
+    if speculate:
+        npatch = ppoints.shape[1]
+        ends_all = np.concatenate([ppoints, grid_point[:, None, :]], axis=1)   # (J, P+1, 3)
+        samples = _segment_samples(origin, ends_all)                           # (J, P+1, S, 3)
+        penergy, pd_obs = yield 'eval', np.concatenate(
+            [ppoints, samples.reshape(len(rows), -1, 3)], axis=1), rows
+        seg_clear = np.all(pd_obs[:, npatch:].reshape(samples.shape[:3]) > clearance, axis=2)
+        penergy, pd_obs = penergy[:, :npatch], pd_obs[:, :npatch]
+    else:
+        penergy, pd_obs = yield 'eval', ppoints, rows
     ok &= (pd_obs > clearance) | ~grid_free[:, None]
     ok &= penergy < grid_energy[:, None]
     pref = np.flatnonzero(preferring & grid_free)
@@ -1190,8 +1221,12 @@ def _search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
     # 3. Segment checks: the refined, then the grid choice, then the next best grid ones.
     check = np.flatnonzero(any_free)
     if len(check):
-        ends = np.concatenate([choice[0][check, None], grid_point[check, None]], axis=1)
-        clear = yield from _segments_clear_steps(origin[check], ends, clearance)
+        if speculate:
+            pick = np.where(refined[check], best2[check], npatch)
+            clear = np.stack([seg_clear[check, pick], seg_clear[check, npatch]], axis=1)
+        else:
+            ends = np.concatenate([choice[0][check, None], grid_point[check, None]], axis=1)
+            clear = yield from _segments_clear_steps(origin[check], ends, clearance)
         grid_only = check[~clear[:, 0] & clear[:, 1]]
         if len(grid_only):
             _take(choice, grid_only, points, dirs, energy, d_obs, best[grid_only])
