@@ -21,7 +21,7 @@
   past its straight feed before the tip reaches the goal).
 """
 
-from typing import Optional, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -84,6 +84,37 @@ def objective_J(P_long: float, max_psi_deg: float, min_d_obs: float,
     return float(J), psi_ok, clearance_ok, length_ok
 
 
+def paths_min_distance(scene, paths: Sequence[np.ndarray],
+                       spacing: float = PATH_SPACING) -> np.ndarray:
+    """Return :func:`path_min_distance` of several polylines, shape (P,).
+
+    All their segments go through one ``segment_distance`` call (a sweep evaluates dozens of
+    candidate paths: one call instead of one per path, same values).
+
+    Parameters
+    ----------
+    scene : Scene
+        Provides ``distance`` and ``segment_distance``.
+    paths : sequence of ndarray, shape (K_p, 3)
+        The polylines (an empty one gives nan, a single point its distance).
+    spacing : float
+        Sampling spacing along the segments.
+    """
+    arrays = [np.asarray(p, float).reshape(-1, 3) for p in paths]
+    out = np.full(len(arrays), np.nan)
+    multi = [k for k, a in enumerate(arrays) if len(a) >= 2]
+    single = [k for k, a in enumerate(arrays) if len(a) == 1]
+    if single:
+        out[single] = scene.distance(np.concatenate([arrays[k] for k in single]))
+    if multi:
+        starts = np.concatenate([arrays[k][:-1] for k in multi])
+        ends = np.concatenate([arrays[k][1:] for k in multi])
+        per_segment = scene.segment_distance(starts, ends, spacing)
+        offsets = np.cumsum([0] + [len(arrays[k]) - 1 for k in multi[:-1]])
+        out[multi] = np.minimum.reduceat(per_segment, offsets)
+    return out
+
+
 def arm_model(problem: PlanningProblem) -> 'follow.ArmModel':
     """Return the follow-the-leader arm of a problem."""
     return follow.ArmModel(num_links=problem.config.num_links,
@@ -92,7 +123,8 @@ def arm_model(problem: PlanningProblem) -> 'follow.ArmModel':
 
 def evaluate_path(problem: PlanningProblem, path: np.ndarray,
                   motion: Optional['follow.Motion'] = None,
-                  body: bool = False, with_motion: bool = True) -> PathMetrics:
+                  body: bool = False, with_motion: bool = True,
+                  min_d_obs: Optional[float] = None) -> PathMetrics:
     """Evaluate a whole path (start point -> straight feed -> goal) honestly.
 
     Parameters
@@ -109,6 +141,8 @@ def evaluate_path(problem: PlanningProblem, path: np.ndarray,
     with_motion : bool
         False skips the motion (for paths already known to fail): max psi is then nan and
         the path counts as infeasible.
+    min_d_obs : float, optional
+        :func:`path_min_distance` of ``path`` if already known (:func:`paths_min_distance`).
 
     Returns
     -------
@@ -118,7 +152,7 @@ def evaluate_path(problem: PlanningProblem, path: np.ndarray,
     cfg = problem.config
     path = np.asarray(path, float)
     P_long = path_length(path)
-    min_d = path_min_distance(problem.scene, path)
+    min_d = path_min_distance(problem.scene, path) if min_d_obs is None else float(min_d_obs)
     if not with_motion:
         J, _, clearance_ok, length_ok = objective_J(
             P_long, 0.0, min_d, problem.length_bounds, cfg.psi_limit_deg, cfg.clearance)
@@ -148,7 +182,7 @@ def evaluate_path(problem: PlanningProblem, path: np.ndarray,
 
 
 def J_upper_bound(problem: PlanningProblem, path: np.ndarray,
-                  max_psi_lower: float = 0.0) -> float:
+                  max_psi_lower: float = 0.0, min_d_obs: Optional[float] = None) -> float:
     """Return an upper bound of J for a path without computing its whole motion.
 
     Used to skip the motion of sweep candidates that cannot beat the best one found.
@@ -162,10 +196,12 @@ def J_upper_bound(problem: PlanningProblem, path: np.ndarray,
     max_psi_lower : float
         A lower bound of the path's max psi in degrees (0, or
         :func:`max_psi_lower_bound`).
+    min_d_obs : float, optional
+        :func:`path_min_distance` of ``path`` if already known.
     """
     cfg = problem.config
     P_long = path_length(path)
-    min_d = path_min_distance(problem.scene, path)
+    min_d = path_min_distance(problem.scene, path) if min_d_obs is None else float(min_d_obs)
     J, _, _, _ = objective_J(P_long, max_psi_lower, min_d, problem.length_bounds,
                              cfg.psi_limit_deg, cfg.clearance)
     return J

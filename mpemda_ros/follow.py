@@ -729,7 +729,7 @@ def _travel_coord(feeds: np.ndarray, params: np.ndarray) -> np.ndarray:
     return coord
 
 
-_BLOCK = 8           # samples per initial time block of the clearance search
+_BLOCK = 8           # samples per initial time block of the clearance search (motion)
 _MAX_LEVELS = 200    # cap of the refinement levels (never reached in practice)
 _MIN_FEED_GAP = 1e-4  # no sampler refinement below this feed gap (jumps of the motion)
 
@@ -749,19 +749,25 @@ def _piece_bound(da: np.ndarray, db: np.ndarray, length: np.ndarray,
         return lip
     a2, b2, l2 = da * da, db * db, length * length
     with np.errstate(divide='ignore', invalid='ignore'):
-        t = np.clip((a2 + l2 - b2) / (2.0 * l2), 0.0, 1.0)
-    t = np.where(l2 > 0.0, t, 0.0)
-    # An empty scene gives inf distances: inf - inf is nan there, and fmax keeps lip (inf).
-    with np.errstate(invalid='ignore'):
-        q = a2 + t * (b2 - a2 - l2) + l2 * t * t
-    semi = np.sqrt(np.maximum(q, 0.0))
-    return np.where((da >= 0.0) & (db >= 0.0), np.fmax(lip, semi), lip)
+        t = (a2 + l2 - b2) / (2.0 * l2)
+        np.maximum(t, 0.0, out=t)
+        np.minimum(t, 1.0, out=t)
+        np.copyto(t, 0.0, where=~(l2 > 0.0))
+        # An empty scene gives inf distances: inf - inf is nan there, and fmax keeps lip.
+        q = b2 - a2 - l2
+        q += l2 * t
+        q *= t
+        q += a2
+    np.maximum(q, 0.0, out=q)
+    semi = np.sqrt(q, out=q)
+    np.fmax(lip, semi, out=semi)
+    return np.where((da >= 0.0) & (db >= 0.0), semi, lip)
 
 
 def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float,
                threshold: Optional[float] = None,
                sampler: Optional[Tuple[np.ndarray, np.ndarray, Any]] = None,
-               set_distance: bool = True) -> float:
+               set_distance: bool = True, block: int = _BLOCK) -> float:
     """Branch and bound of the link-to-obstacle distance over the sampled motion.
 
     A *cell* is a time block ``[a, b]`` of samples times a piece ``[l0, l1]`` of one link
@@ -806,10 +812,13 @@ def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float
             raise ValueError(f'scene.distance returned shape {out.shape}')
         return out
 
-    # Initial cells: whole links over blocks of _BLOCK samples.
-    bnd = np.unique(np.append(np.arange(0, nf, _BLOCK), nf - 1))
-    dj = dist(pts[bnd].reshape(-1, 3)).reshape(len(bnd), nj)
-    upper = float(dj.min())
+    # Initial cells: whole links over blocks of `block` samples. The link midpoints there
+    # only tighten the first upper bound (a link's minimum is often inside it).
+    bnd = np.unique(np.append(np.arange(0, nf, block), nf - 1))
+    first = dist(np.concatenate([pts[bnd].reshape(-1, 3),
+                                 (base[bnd] + 0.5 * vec[bnd]).reshape(-1, 3)]))
+    dj = first[:len(bnd) * nj].reshape(len(bnd), nj)
+    upper = float(first.min())
     if upper == math.inf:
         return math.inf    # nothing to hit (a scene without obstacles or walls)
     if len(bnd) == 1:
@@ -826,8 +835,11 @@ def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float
     result = math.inf
     for _ in range(_MAX_LEVELS):   # loop over refinement levels, all cells at once
         frac = l1 - l0
-        ma = _piece_bound(d00, d10, frac * length[ia, lk], set_distance)
-        mb = _piece_bound(d01, d11, frac * length[ib, lk], set_distance)
+        ncell = len(frac)
+        both = _piece_bound(np.concatenate([d00, d01]), np.concatenate([d10, d11]),
+                            np.concatenate([frac * length[ia, lk], frac * length[ib, lk]]),
+                            set_distance)           # the piece at samples a and b at once
+        ma, mb = both[:ncell], both[ncell:]
         grown = span >= 1
         delta = np.maximum(
             np.where(grown, cum[ib, lk] - cum[ia, lk], np.abs(raw[ib, lk] - raw[ia, lk])),

@@ -54,6 +54,8 @@ def distance_potential(distance: np.ndarray, join: str = 'paper') -> np.ndarray:
     # Evaluate each section only where it applies: exp(-9 d) underflows harmlessly, but the
     # cubic must not leak outside (0.1, 0.8].
     out = d.copy()
+    if not d.size or d.min() > D_EXP:
+        return out        # all in the linear section (d_aim far from the target, say)
     mid = (d > D_CUBIC) & (d <= D_EXP)
     out[mid] = -18811.0 * np.exp(-9.0 * d[mid]) + d[mid]
     low = (d > D_MIN) & (d <= D_CUBIC)

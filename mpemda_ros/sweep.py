@@ -54,6 +54,9 @@ PEAK_WINDOW_DEG = 0.5
 PEAK_POINTS = 24
 #: Cap of the refined maxima.
 PEAK_COUNT = 12
+#: Grid samples per initial block of the clearance's branch and bound (fewer levels than
+#: the motion's 8: one link instead of N per sample).
+CLEARANCE_BLOCK = 4
 _COARSE_FEED = 0.5     # feed grid that brackets feed_end (Illinois does the rest)
 _EVENT_TOL = 1e-9      # a preimage must map to its target within this (relative)
 
@@ -209,7 +212,18 @@ def _goal_feed(ext: _ExtendedPath) -> float:
             return _reach_goal(ext, _COARSE_FEED)[4]
         except ValueError:
             return math.nan
-    return _feed_end(ext, 0.0, hi, -ext.path_length, f_hi)
+    lo, f_lo = 0.0, -ext.path_length
+    # The root is usually within one link of P_long: a narrower bracket saves iterations.
+    near = hi - ext.arm.link_length
+    if near > 0.0:
+        f_near = ext.tip_param(near) - ext.total
+        if f_near < 0.0:
+            lo, f_lo = near, f_near
+        else:
+            hi, f_hi = near, f_near
+    if f_hi == 0.0:
+        return hi
+    return _feed_end(ext, lo, hi, f_lo, f_hi)
 
 
 def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float = 7.0,
@@ -295,7 +309,7 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
             params, joints = chords.one_link(grid)
             clearance = min(clearance, _clearance(
                 scene, joints, params, spacing, clearance_threshold,
-                sampler=(grid, params, chords.one_link)))
+                sampler=(grid, params, chords.one_link), block=CLEARANCE_BLOCK))
     return Sweep(max_psi_deg=float(np.degrees(key[best])), max_psi_joint=where[best].copy(),
                  min_body_clearance=clearance, platform_ok=True, feed_end=float(feed_end),
                  platform_travel=float(travel), exact=True, samples=int(len(s)))

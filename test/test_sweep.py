@@ -153,3 +153,14 @@ def test_scene_none_empty_and_invalid_input():
             sweep.sweep_limits(path, ARM, 7.0, param_step=bad)
     with pytest.raises(ValueError):
         sweep.sweep_limits(np.zeros((1, 3)), ARM, 7.0)
+
+
+def test_paths_min_distance_equals_the_per_path_values(paper_scene):
+    from mpemda_ros.evaluation import path_min_distance, paths_min_distance
+    rng = np.random.default_rng(5)
+    paths = [_random_path(rng, segments=k) for k in (1, 3, 8)] + _planner_paths(paper_scene)
+    paths += [np.array([[9.0, 1.0, 0.5]]), np.empty((0, 3))]
+    batched = paths_min_distance(paper_scene, paths)
+    for path, value in zip(paths[:-1], batched[:-1]):
+        assert value == path_min_distance(paper_scene, path)
+    assert math.isnan(batched[-1])

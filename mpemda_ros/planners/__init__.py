@@ -20,7 +20,8 @@ from mpemda_ros.planners.mpemda import plan_mpemda
 
 
 def _finish(problem: PlanningProblem, result: PlanResult, started: float,
-            body: bool = True, failed_motion: bool = False) -> PlanResult:
+            body: bool = True, failed_motion: bool = False,
+            min_d_obs: Optional[float] = None) -> PlanResult:
     """Evaluate a raw planner result and set its final status and timing.
 
     A search that failed (ORBITING, COLLISION, ...) keeps its status; its partial path gets
@@ -37,7 +38,7 @@ def _finish(problem: PlanningProblem, result: PlanResult, started: float,
         motion = reached or (failed_motion and
                              path_length(result.path) <= problem.length_bounds[1])
         metrics = evaluate_path(problem, result.path, body=body and reached,
-                                with_motion=motion)
+                                with_motion=motion, min_d_obs=min_d_obs)
         if not reached:
             # A partial path meets nothing: it does not reach the goal.
             metrics = dataclasses.replace(metrics, J=0.0, J100=0.0, feasible=False)
@@ -182,7 +183,8 @@ def _run_grid(problem: PlanningProblem, variants, n_values, cancel,
     winner is the same as without pruning. Skipped candidates keep their search status,
     carry the cheap metrics and ``info['pruned'] = True``.
     """
-    from mpemda_ros.evaluation import evaluate_path, J_upper_bound, max_psi_lower_bound
+    from mpemda_ros.evaluation import (evaluate_path, J_upper_bound, max_psi_lower_bound,
+                                       paths_min_distance)
     from mpemda_ros.planners.mpemda import plan_mpemda_batch
     grid = problem.config.n_grid() if n_values is None else np.asarray(n_values, float)
     specs = [(variant, None if n is None else float(n)) for variant in variants
@@ -195,12 +197,15 @@ def _run_grid(problem: PlanningProblem, variants, n_values, cancel,
     raws = plan_mpemda_batch(problem, specs, cancel)
     for raw in raws:
         raw.info['search_ms'] = raw.planning_ms
+    # The path clearance of every candidate in one call (the same values path by path).
+    min_d = paths_min_distance(problem.scene, [raw.path for raw in raws])
     if not prune:
-        return [_finish(problem, raw, _search_start(raw), body=False) for raw in raws]
+        return [_finish(problem, raw, _search_start(raw), body=False, min_d_obs=d)
+                for raw, d in zip(raws, min_d)]
     bounds = []
-    for raw in raws:
+    for raw, d in zip(raws, min_d):
         reached = raw.status is PlanStatus.SUCCEEDED and len(raw.path) >= 2
-        bounds.append(J_upper_bound(problem, raw.path) if reached else -1.0)
+        bounds.append(J_upper_bound(problem, raw.path, min_d_obs=d) if reached else -1.0)
     best_J = 0.0
     for index in np.argsort(bounds)[::-1]:
         raw = raws[index]
@@ -208,17 +213,19 @@ def _run_grid(problem: PlanningProblem, variants, n_values, cancel,
         if 0.0 <= bound and best_J > 0.0 and bound > best_J:
             # Second, tighter bound: max psi of a coarse sample of the motion (exact poses,
             # so a lower bound of the true max psi), at a quarter of the full motion's cost.
-            bound = J_upper_bound(problem, raw.path, max_psi_lower_bound(problem, raw.path))
+            bound = J_upper_bound(problem, raw.path, max_psi_lower_bound(problem, raw.path),
+                                  min_d_obs=min_d[index])
         if bound < 0.0 or (bound <= best_J and best_J > 0.0):
             if bound >= 0.0:
                 raw.info['pruned'] = True
-                raw.metrics = evaluate_path(problem, raw.path, with_motion=False)
+                raw.metrics = evaluate_path(problem, raw.path, with_motion=False,
+                                            min_d_obs=min_d[index])
                 raw.reason = 'not evaluated: J upper bound %.4f <= best J %.4f' % (
                     bound, best_J)
             else:
-                _finish(problem, raw, _search_start(raw), body=False)
+                _finish(problem, raw, _search_start(raw), body=False, min_d_obs=min_d[index])
             continue
-        _finish(problem, raw, _search_start(raw), body=False)
+        _finish(problem, raw, _search_start(raw), body=False, min_d_obs=min_d[index])
         if raw.status is PlanStatus.SUCCEEDED:
             best_J = max(best_J, raw.metrics.J)
     return raws
