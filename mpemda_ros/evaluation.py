@@ -84,8 +84,8 @@ def objective_J(P_long: float, max_psi_deg: float, min_d_obs: float,
     return float(J), psi_ok, clearance_ok, length_ok
 
 
-def paths_min_distance(scene, paths: Sequence[np.ndarray],
-                       spacing: float = PATH_SPACING) -> np.ndarray:
+def paths_min_distance(scene, paths: Sequence[np.ndarray], spacing: float = PATH_SPACING,
+                       with_upper: bool = False):
     """Return :func:`path_min_distance` of several polylines, shape (P,).
 
     All their segments go through one ``segment_distance`` call (a sweep evaluates dozens of
@@ -99,20 +99,26 @@ def paths_min_distance(scene, paths: Sequence[np.ndarray],
         The polylines (an empty one gives nan, a single point its distance).
     spacing : float
         Sampling spacing along the segments.
+    with_upper : bool
+        Also return the smallest sampled distance of each path (P,), an upper bound of its
+        true minimum, hence of :func:`path_min_distance` at any spacing: ``(lower, upper)``.
     """
     arrays = [np.asarray(p, float).reshape(-1, 3) for p in paths]
     out = np.full(len(arrays), np.nan)
+    upper = np.full(len(arrays), np.nan)
     multi = [k for k, a in enumerate(arrays) if len(a) >= 2]
     single = [k for k, a in enumerate(arrays) if len(a) == 1]
     if single:
-        out[single] = scene.distance(np.concatenate([arrays[k] for k in single]))
+        out[single] = upper[single] = scene.distance(
+            np.concatenate([arrays[k] for k in single]))
     if multi:
         starts = np.concatenate([arrays[k][:-1] for k in multi])
         ends = np.concatenate([arrays[k][1:] for k in multi])
-        per_segment = scene.segment_distance(starts, ends, spacing)
+        low, high = scene.segment_distance(starts, ends, spacing, with_upper=True)
         offsets = np.cumsum([0] + [len(arrays[k]) - 1 for k in multi[:-1]])
-        out[multi] = np.minimum.reduceat(per_segment, offsets)
-    return out
+        out[multi] = np.minimum.reduceat(low, offsets)
+        upper[multi] = np.minimum.reduceat(high, offsets)
+    return (out, upper) if with_upper else out
 
 
 def arm_model(problem: PlanningProblem) -> 'follow.ArmModel':
@@ -208,15 +214,16 @@ def J_upper_bound(problem: PlanningProblem, path: np.ndarray,
 
 
 def max_psi_lower_bound(problem: PlanningProblem, path: np.ndarray,
-                        feed_step: float = 0.25) -> float:
-    """Return a lower bound of max psi (degrees) from a coarse sample of the motion.
+                        subsample: int = 12) -> float:
+    """Return a lower bound of the evaluated max psi (degrees) from a coarse sample.
 
-    The samples are exact follow-the-leader poses, so their largest deflection cannot
-    exceed the motion's; 0 when the motion cannot be computed.
+    Every ``subsample``-th chord of the sweep's grid (:func:`mpemda_ros.sweep.sweep_limits`):
+    a subset of the samples of the full evaluation, so its largest deflection cannot exceed
+    the evaluated one (up to rounding); 0 when the motion cannot be computed.
     """
     try:
-        motion = follow.compute_motion(path, arm_model(problem), problem.straight_length,
-                                       feed_step=feed_step, refine=False)
+        coarse = sweep.sweep_limits(path, arm_model(problem), problem.straight_length,
+                                    subsample=subsample)
     except ValueError:
         return 0.0
-    return float(motion.max_psi_deg)
+    return float(coarse.max_psi_deg)

@@ -1177,7 +1177,7 @@ class Scene:
         return np.stack(cols, axis=1)
 
     def segment_distance(self, p0: np.ndarray, p1: np.ndarray,
-                         spacing: float = 0.02) -> np.ndarray:
+                         spacing: float = 0.02, with_upper: bool = False) -> Any:
         """Return a guaranteed lower bound of min d_obs over each segment: (S,).
 
         Each segment is sampled at ``k >= ceil(|p1 - p0| / spacing) + 1`` equally spaced
@@ -1192,6 +1192,9 @@ class Scene:
             Segment end points.
         spacing : float
             Largest gap between samples (> 0).
+        with_upper : bool
+            Also return the smallest sampled distance of each segment (S,), an upper bound
+            of its minimum: ``(lower, upper)``.
         """
         a = _as_points(p0)
         b = _as_points(p1)
@@ -1200,7 +1203,7 @@ class Scene:
         spacing = _finite_positive(spacing, 'spacing')
         s = a.shape[0]
         if s == 0:
-            return np.zeros(0)
+            return (np.zeros(0), np.zeros(0)) if with_upper else np.zeros(0)
         length = np.linalg.norm(b - a, axis=1)
         k = np.ceil(length / spacing).astype(np.int64) + 1
         offs = np.zeros(s + 1, dtype=np.int64)
@@ -1218,6 +1221,8 @@ class Scene:
         lb = np.minimum.reduceat(pair, offs[:-1])
         lb[single] = d[offs[:-1][single]]
         np.maximum(lb, 0.0, out=lb)
+        if with_upper:
+            return lb, np.minimum.reduceat(d, offs[:-1])
         return lb
 
     def replace(self, **fields: Any) -> 'Scene':

@@ -229,7 +229,7 @@ def _goal_feed(ext: _ExtendedPath) -> float:
 def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float = 7.0,
                  scene: Optional[Any] = None, *, param_step: float = 0.02,
                  spacing: float = 0.02,
-                 clearance_threshold: Optional[float] = None) -> Sweep:
+                 clearance_threshold: Optional[float] = None, subsample: int = 1) -> Sweep:
     """Return max psi and the whole-body clearance of a path's follow-the-leader motion.
 
     Parameters
@@ -249,6 +249,11 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
         :func:`mpemda_ros.follow.body_clearance`).
     clearance_threshold : float, optional
         Stop refining the clearance once it is certain to be above this.
+    subsample : int
+        > 1: only every ``subsample``-th sample of the uniform grid, no events, no peak
+        fill and no clearance: a quick lower bound of the full sweep's max psi (its samples
+        are a subset of the full sweep's), for pruning. Falls back to a coarse sampled
+        motion (exact poses) where the chord family does not hold.
 
     Returns
     -------
@@ -267,9 +272,16 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
     nl, length, n = arm.arm_length, arm.link_length, arm.num_links
     feed_end = _goal_feed(ext)
     travel = feed_end - nl
+    subsample = int(subsample)
+    if subsample < 1:
+        raise ValueError(f'subsample must be >= 1, got {subsample!r}')
     if not travel <= min(straight_length, ext.straight_run) + 1e-9:
-        motion = compute_motion(path, arm, straight_length, scene=scene, spacing=spacing,
-                                clearance_threshold=clearance_threshold)
+        if subsample > 1:
+            motion = compute_motion(path, arm, straight_length,
+                                    feed_step=param_step * subsample, refine=False)
+        else:
+            motion = compute_motion(path, arm, straight_length, scene=scene, spacing=spacing,
+                                    clearance_threshold=clearance_threshold)
         return Sweep(max_psi_deg=motion.max_psi_deg, max_psi_joint=motion.max_psi_joint,
                      min_body_clearance=motion.min_body_clearance,
                      platform_ok=motion.platform_ok, feed_end=motion.feed_end,
@@ -281,13 +293,21 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
                         for j in range(n - 1)])
     first_end = float(end[0])
     chords = _Chords(ext)
+    grids = [np.linspace(lo, hi, max(int(math.ceil((hi - lo) / param_step)), 1) + 1)
+             for lo, hi in link_parts]
+    if subsample > 1:
+        s = np.unique(np.concatenate([grid[::subsample] for grid in grids]))
+        key, where = _deflections(chords, s, psi_parts, first_end)
+        best = int(np.argmax(key))
+        return Sweep(max_psi_deg=float(np.degrees(key[best])),
+                     max_psi_joint=where[best].copy(), min_body_clearance=math.nan,
+                     platform_ok=True, feed_end=float(feed_end), platform_travel=float(travel),
+                     exact=True, samples=int(len(s)))
     # Kinks of g and h: s, n(s) or n(n(s)) on a vertex (the preimages of the vertices).
     vertex = ext.cum[1:-1]
     once = chords.preimages(vertex)
     events = np.concatenate([vertex, once, chords.preimages(once),
                              [first_end], [hi for _, hi in psi_parts]])
-    grids = [np.linspace(lo, hi, max(int(math.ceil((hi - lo) / param_step)), 1) + 1)
-             for lo, hi in link_parts]
     s = np.concatenate(grids + [events[_inside(events, link_parts)]])
     s = np.unique(s)
     key, where = _deflections(chords, s, psi_parts, first_end)

@@ -19,6 +19,10 @@ from mpemda_ros.planners.base import (  # noqa: F401  (re-exported)
 from mpemda_ros.planners.mpemda import plan_mpemda
 
 
+#: Sampling spacing of the candidates' path clearance bounds in the pruning of AUTO.
+PRUNE_SPACING = 0.1
+
+
 def _finish(problem: PlanningProblem, result: PlanResult, started: float,
             body: bool = True, failed_motion: bool = False,
             min_d_obs: Optional[float] = None) -> PlanResult:
@@ -197,13 +201,20 @@ def _run_grid(problem: PlanningProblem, variants, n_values, cancel,
     raws = plan_mpemda_batch(problem, specs, cancel)
     for raw in raws:
         raw.info['search_ms'] = raw.planning_ms
-    # The path clearance of every candidate in one call (the same values path by path).
-    min_d = paths_min_distance(problem.scene, [raw.path for raw in raws])
+    paths = [raw.path for raw in raws]
     if not prune:
+        # The path clearance of every candidate in one call (the same values path by path).
+        min_d = paths_min_distance(problem.scene, paths)
         return [_finish(problem, raw, _search_start(raw), body=False, min_d_obs=d)
                 for raw, d in zip(raws, min_d)]
+    # Coarse samples of every candidate in one call: their smallest distance is an upper
+    # bound of the fine path clearance (hence of J), their Lipschitz bound a lower bound
+    # (the clearance reported for a pruned candidate). The fine clearance is computed for
+    # the candidates that are evaluated.
+    coarse_low, coarse_high = paths_min_distance(problem.scene, paths, PRUNE_SPACING,
+                                                 with_upper=True)
     bounds = []
-    for raw, d in zip(raws, min_d):
+    for raw, d in zip(raws, coarse_high):
         reached = raw.status is PlanStatus.SUCCEEDED and len(raw.path) >= 2
         bounds.append(J_upper_bound(problem, raw.path, min_d_obs=d) if reached else -1.0)
     best_J = 0.0
@@ -214,18 +225,19 @@ def _run_grid(problem: PlanningProblem, variants, n_values, cancel,
             # Second, tighter bound: max psi of a coarse sample of the motion (exact poses,
             # so a lower bound of the true max psi), at a quarter of the full motion's cost.
             bound = J_upper_bound(problem, raw.path, max_psi_lower_bound(problem, raw.path),
-                                  min_d_obs=min_d[index])
+                                  min_d_obs=coarse_high[index])
         if bound < 0.0 or (bound <= best_J and best_J > 0.0):
             if bound >= 0.0:
                 raw.info['pruned'] = True
                 raw.metrics = evaluate_path(problem, raw.path, with_motion=False,
-                                            min_d_obs=min_d[index])
+                                            min_d_obs=coarse_low[index])
                 raw.reason = 'not evaluated: J upper bound %.4f <= best J %.4f' % (
                     bound, best_J)
             else:
-                _finish(problem, raw, _search_start(raw), body=False, min_d_obs=min_d[index])
+                _finish(problem, raw, _search_start(raw), body=False,
+                        min_d_obs=coarse_low[index])
             continue
-        _finish(problem, raw, _search_start(raw), body=False, min_d_obs=min_d[index])
+        _finish(problem, raw, _search_start(raw), body=False)
         if raw.status is PlanStatus.SUCCEEDED:
             best_J = max(best_J, raw.metrics.J)
     return raws
