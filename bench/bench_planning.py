@@ -4,10 +4,12 @@ Run: ``python bench/bench_planning.py [--quick] [--repeats R]`` (one core for BL
 ES1..VS3 plan with n = 1.5 (VS: n_1 = 1.5), APF1..APF4 with their defaults, AUTO runs the
 six MPE-MDA variants over the n grid (1.0..3.0 step 0.1) and keeps the feasible path of
 highest J; AUTO+refine adds the J-optimal refinement when mpemda_ros.refine exists.
-``planning_ms`` is what ``plan()`` reports (request to evaluated result); ``eval ms`` is the
-time of ``evaluate_path(problem, path, body=True)`` on the returned path alone (the honest
-evaluation: motion, max psi, whole-body clearance), so search ~= planning - eval for the
-single variants. Writes ``bench/results/planning.json``.
+``planning_ms`` is what ``plan()`` reports (request to evaluated result). For the single
+variants ``search ms`` is the part before the evaluation (``info['search_ms']``); ``eval ms``
+is ``evaluate_path(problem, path, body=False)`` on the returned path alone (the Eq. 8
+metrics: P_long, max psi over the motion, min d_obs along the path, J) and ``body ms`` what
+the whole-body clearance adds to it (``body=True`` minus ``body=False``), both timed
+separately. Writes ``bench/results/planning.json``.
 """
 
 import os
@@ -37,20 +39,31 @@ def run_case(scene, config: dict, repeats: int) -> dict:
     from mpemda_ros.planners import plan
     problem = common.problem_for(scene, **config)
     result = plan(problem)  # warm-up (imports, caches)
-    planning, wall = [], []
+    planning, wall, search = [], [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
         result = plan(problem)
         wall.append((time.perf_counter() - t0) * 1e3)
         planning.append(result.planning_ms)
-    evals = []
-    if len(result.path) >= 2:
-        evals = common.time_ms(lambda: evaluate_path(problem, result.path, body=True),
+        search.append(result.info.get('search_ms'))
+    evals, bodies = [], []
+    reached = result.status.value in ('SUCCEEDED', 'LIMIT_VIOLATED', 'COLLISION')
+    if len(result.path) >= 2 and reached:
+        evals = common.time_ms(lambda: evaluate_path(problem, result.path, body=False),
                                max(5, repeats // 2))
+        bodies = common.time_ms(lambda: evaluate_path(problem, result.path, body=True),
+                                max(5, repeats // 2))
     m = result.metrics
+    # AUTO's winner carries its share of the batch, not a search time of the request.
+    search = [v for v in search if v is not None] if config['variant'] != 'AUTO' else []
+    body = common.stats(bodies)
+    if evals and bodies:
+        body = {k: body[k] - common.stats(evals)[k] for k in ('median', 'p95')}
     return {'status': result.status.value, 'variant': result.variant, 'n': result.n,
             'planning_ms': common.stats(planning), 'wall_ms': common.stats(wall),
-            'eval_ms': common.stats(evals), 'metrics': None if m is None else m.as_dict(),
+            'search_ms': common.stats(search) if search else None,
+            'eval_ms': common.stats(evals), 'body_ms': body,
+            'metrics': None if m is None else m.as_dict(),
             'steps': result.steps, 'reason': result.reason,
             'candidates': len(result.sweep), 'samples_ms': planning}
 
@@ -72,20 +85,24 @@ def run(repeats: int) -> dict:
 def markdown(rows: dict, repeats: int) -> str:
     """Return the markdown table of the rows."""
     from mpemda_ros.planners.base import PathMetrics
-    headers = ['planner', 'n', 'median ms', 'p95 ms', 'eval ms', 'status', 'P_long',
-               'max psi (deg)', 'min d_obs', 'J x 100', 'feasible', 'body clearance']
+    headers = ['planner', 'n', 'median ms', 'p95 ms', 'search ms', 'eval ms', 'body ms',
+               'status', 'P_long', 'max psi (deg)', 'min d_obs', 'J x 100', 'feasible',
+               'body clearance']
     out = []
     for label, r in rows.items():
         m = PathMetrics(**r['metrics']) if r['metrics'] else None
         n = '-' if r['n'] is None else '%.1f' % r['n']
         if label.startswith('AUTO') and r['variant']:
             n = '%s n=%s' % (r['variant'], n)
+        search = r.get('search_ms')
         out.append([label, n, common.fmt(r['planning_ms']['median'], 1),
                     common.fmt(r['planning_ms']['p95'], 1),
-                    common.fmt(r['eval_ms']['median'], 1), r['status']] +
+                    common.fmt(search['median'] if search else None, 1),
+                    common.fmt(r['eval_ms']['median'], 1),
+                    common.fmt(r['body_ms']['median'], 1), r['status']] +
                    common.metrics_cells(m) +
                    [common.fmt(m.min_body_clearance if m else None, 3)])
-    return common.table(headers, out, align='llrrrlrrrrlr')
+    return common.table(headers, out, align='llrrrrrlrrrrlr')
 
 
 def goals(rows: dict, refine: bool) -> str:
@@ -97,11 +114,15 @@ def goals(rows: dict, refine: bool) -> str:
     best = min(singles, key=lambda k: singles[k]['planning_ms']['median'])
     t_best = singles[best]['planning_ms']
     t_auto = rows['AUTO']['planning_ms']
+    split = singles[best]
     lines = [
         '- Goal "one MPE-MDA variant <= %.0f ms": fastest feasible is %s, median %.1f ms, '
-        'p95 %.1f ms: **%s**.' % (
+        'p95 %.1f ms: **%s** (search %.1f ms, Eq. 8 evaluation %.1f ms, whole-body '
+        'clearance %.1f ms).' % (
             GOAL_SINGLE_MS, best, t_best['median'], t_best['p95'],
-            'met' if t_best['median'] <= GOAL_SINGLE_MS else 'not met'),
+            'met' if t_best['median'] <= GOAL_SINGLE_MS else 'not met',
+            split['search_ms']['median'] if split.get('search_ms') else float('nan'),
+            split['eval_ms']['median'], split['body_ms']['median']),
         '- Goal "AUTO <= %.0f ms": median %.0f ms, p95 %.0f ms (%d candidates): **%s** '
         '(%.1fx the goal).' % (
             GOAL_AUTO_MS, t_auto['median'], t_auto['p95'], rows['AUTO']['candidates'],

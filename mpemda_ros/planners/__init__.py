@@ -107,6 +107,8 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
         return _invalid(problem, 'no planner registered as %r' % variant, started)
     result = planners[variant](problem, cancel)
     if variant != 'AUTO':
+        # The search alone (validation included), before the honest evaluation.
+        result.info = dict(result.info, search_ms=(time.perf_counter() - started) * 1e3)
         result = _finish(problem, result, started, failed_motion=True)
     _apply_refinement(problem, result, cancel)
     result.planning_ms = (time.perf_counter() - started) * 1e3
