@@ -207,6 +207,7 @@ def problem_for(scene, **config):
 TERMS = (
     (os.path.join('mpemda_ros', 'scene.py'), 'distance'),
     (os.path.join('mpemda_ros', 'follow.py'), 'motion'),
+    (os.path.join('mpemda_ros', 'sweep.py'), 'motion'),
     (os.path.join('mpemda_ros', 'evaluation.py'), 'evaluation'),
     (os.path.join('mpemda_ros', 'planners'), 'planner'),
     (os.path.join('mpemda_ros', 'selection.py'), 'planner'),
@@ -239,8 +240,9 @@ def term_split(st: pstats.Stats) -> dict:
 
     * distance: time inside mpemda_ros/scene.py entered from any other module (with the numpy
       calls it makes), whoever calls it (planner candidates, evaluation, body clearance).
-    * motion: time inside mpemda_ros/follow.py entered from outside, minus the distance
-      calls follow.py makes (the whole-body clearance).
+    * motion: time inside mpemda_ros/follow.py and sweep.py (the follow-the-leader
+      evaluation) entered from outside, minus the distance calls they make (the
+      whole-body clearance).
     * planner: everything else (planner Python, selection ranges, potential, the J
       bookkeeping of evaluation.py, and the numpy calls they make).
 
