@@ -11,9 +11,10 @@ Run: ``python bench/bench_scaling.py [--quick] [--repeats R]``.
 
 Each case is planned with ES3, n = 1.5 (R timed runs after one warm-up) and once more under
 cProfile, whose aggregates split the time into distance (mpemda_ros/scene.py, with the numpy
-it calls), motion (mpemda_ros/follow.py and sweep.py without their distance calls) and planner (the rest:
-planner, selection, potential, evaluation bookkeeping). cProfile inflates Python-heavy code,
-so the split is a proportion, not a time. Writes ``bench/results/scaling.json``.
+it calls), motion (mpemda_ros/follow.py and sweep.py without their distance calls) and
+planner (the rest: planner, selection, potential, evaluation bookkeeping). cProfile
+inflates Python-heavy code, so the split is a proportion, not a time. Writes
+``bench/results/scaling.json``.
 """
 
 import os
