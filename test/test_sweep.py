@@ -164,3 +164,17 @@ def test_paths_min_distance_equals_the_per_path_values(paper_scene):
     for path, value in zip(paths[:-1], batched[:-1]):
         assert value == path_min_distance(paper_scene, path)
     assert math.isnan(batched[-1])
+
+
+def test_hairpin_jump_stays_on_the_safe_side():
+    # The path comes back within L of itself: the motion jumps (continuous False), and the
+    # chord family over the whole interval contains chords no link occupies, so the sweep
+    # may only over-estimate max psi and under-estimate the clearance.
+    path = np.array([[0, 0, 0], [7, 0, 0], [12, 0, 0], [12, 1.0, 0], [9, 1.0, 0]], float)
+    scene = Scene(obstacles=(Sphere(radius=0.3, pose=_at((10.5, 2.5, 0.0))),), walls=(),
+                  start=path[0], straight_length=7.0, goal=path[-1])
+    motion = follow.compute_motion(path, ARM, 7.0, scene=scene)
+    assert not motion.continuous
+    chords = sweep.sweep_limits(path, ARM, 7.0, scene=scene)
+    assert chords.max_psi_deg >= motion.max_psi_deg - 1e-6
+    assert chords.min_body_clearance <= _brute_clearance(scene, path) + 1e-9
