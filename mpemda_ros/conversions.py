@@ -338,9 +338,10 @@ def pointcloud2_to_xyz(msg: PointCloud2, frame_id: str) -> Tuple[np.ndarray, int
     """Return the finite x, y, z points of a PointCloud2 and the number of dropped ones.
 
     The fields x, y, z may be FLOAT32 or FLOAT64 at any offsets, with any ``point_step`` and
-    ``row_step`` padding and either byte order; the data are read through one numpy
-    structured dtype (no per-point Python loop). Points with a NaN or infinite coordinate
-    (sensors mark missing returns so) are dropped.
+    ``row_step`` padding and either byte order; the data are read through strided numpy
+    views of the buffer (no per-point Python loop; the usual x, y, z-adjacent layout is
+    converted by one copy). Points with a NaN or infinite coordinate (sensors mark missing
+    returns so) are dropped.
 
     Parameters
     ----------
@@ -393,18 +394,52 @@ def pointcloud2_to_xyz(msg: PointCloud2, frame_id: str) -> Tuple[np.ndarray, int
     if len(data) < needed:
         raise ConversionError('obstacle_cloud data has %d bytes, %d points need %d'
                               % (len(data), count, needed))
-    dtype = np.dtype({'names': ['x', 'y', 'z'], 'formats': formats, 'offsets': offsets,
-                      'itemsize': point_step})
     raw = np.frombuffer(data, dtype=np.uint8, count=needed)
     if row_step != width * point_step:
         # Padded rows: cut each row to its points, then read them as one block.
         rows = np.lib.stride_tricks.as_strided(raw, shape=(height, width * point_step),
                                                strides=(row_step, 1))
         raw = np.ascontiguousarray(rows).reshape(-1)
-    records = raw[:count * point_step].view(dtype)
-    points = np.column_stack([records['x'], records['y'], records['z']]).astype(float)
-    finite = np.all(np.isfinite(points), axis=1)
+    points = _xyz_block(raw[:count * point_step], count, point_step, formats, offsets)
+    # One pass over the flat array; the row mask and the copy only when a value is bad.
+    if np.isfinite(points).all():
+        return points, 0
+    finite = np.isfinite(points).all(axis=1)
     return points[finite], int(count - finite.sum())
+
+
+def _xyz_block(raw: np.ndarray, count: int, point_step: int, formats: List[str],
+               offsets: List[int]) -> np.ndarray:
+    """Return the x, y, z fields of ``count`` packed records as a new (count, 3) float64 array.
+
+    Parameters
+    ----------
+    raw : ndarray, shape (count * point_step,) uint8
+        The records, ``point_step`` bytes each.
+    count, point_step : int
+    formats : list of 3 str
+        numpy formats (byte order and type) of x, y, z.
+    offsets : list of 3 int
+        Byte offsets of x, y, z in a record.
+
+    Returns
+    -------
+    ndarray, shape (count, 3) float64, C-contiguous
+        Exactly the stored values (float32 widened without rounding).
+    """
+    size = np.dtype(formats[0]).itemsize
+    if (formats[0] == formats[1] == formats[2] and offsets[1] == offsets[0] + size
+            and offsets[2] == offsets[0] + 2 * size):
+        # x, y, z adjacent and of one type (the usual layout): a strided (count, 3) view of
+        # the buffer, converted by one copy.
+        view = np.ndarray((count, 3), dtype=formats[0], buffer=raw, offset=offsets[0],
+                          strides=(point_step, size))
+        return view.astype(np.float64)
+    out = np.empty((count, 3))
+    for k in range(3):
+        out[:, k] = np.ndarray((count,), dtype=formats[k], buffer=raw, offset=offsets[k],
+                               strides=(point_step,))
+    return out
 
 
 def xyz_to_pointcloud2(points: np.ndarray, frame_id: str, stamp: Optional[Time] = None,
