@@ -63,6 +63,18 @@ MESH_PAIR_CHUNK = 1 << 18
 #: Meshes with more triangles than this use the KD-tree prefilter for the distance.
 MESH_TREE_MIN = 64
 
+#: cKDTree build options of :class:`PointCloud`.  Sliding-midpoint splits of the cell
+#: without shrinking the boxes to the data (``balanced_tree=False, compact_nodes=False``)
+#: give fat cells; on sensed surfaces queried from free space they answer the planner's
+#: queries 2.5x (1e5 points) to 9x (1e6) faster than scipy's default median splits, and
+#: build 2x faster (bench/bench_cloud.py).  Any tree gives the exact nearest distance.
+CLOUD_TREE_OPTIONS = {'leafsize': 32, 'balanced_tree': False, 'compact_nodes': False}
+
+#: A cloud tree whose nodes hold more than this many points on average has large leaves of
+#: repeated points (a sensor that reports missing returns as one fixed point): the tree is
+#: then built on the distinct points (same distances; a query no longer scans the leaf).
+CLOUD_DUPLICATE_RATIO = 64
+
 
 class SceneError(ValueError):
     """A scene is invalid; the message names the file, the obstacle and the field."""
@@ -920,18 +932,39 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return sums / counts[:, None]
 
 
+_IDENTITY4 = np.eye(4)
+
+
+def _cloud_tree(points: np.ndarray) -> Optional[cKDTree]:
+    """Return the KD-tree of a cloud (None when empty), see :data:`CLOUD_TREE_OPTIONS`.
+
+    Parameters
+    ----------
+    points : ndarray, shape (Q, 3)
+        C-contiguous float64 (the tree keeps a reference, no copy).
+    """
+    if points.shape[0] == 0:
+        return None
+    tree = cKDTree(points, **CLOUD_TREE_OPTIONS)
+    if tree.n > CLOUD_DUPLICATE_RATIO * tree.size:
+        tree = cKDTree(np.unique(points, axis=0), **CLOUD_TREE_OPTIONS)
+    return tree
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class PointCloud:
     """Sensed obstacle points, each inflated to a ball of radius ``inflation``.
 
-    Distance: ``max(nearest-point distance - inflation, 0)`` (scipy cKDTree, one worker).
-    ``voxel_size > 0`` first replaces the points of each voxel by their centroid.  An empty
-    cloud is far from everything (distance +inf).
+    Distance: ``max(nearest-point distance - inflation, 0)``, exact (scipy cKDTree built
+    with :data:`CLOUD_TREE_OPTIONS`, one worker).  ``voxel_size > 0`` first replaces the
+    points of each voxel by their centroid.  An empty cloud is far from everything
+    (distance +inf).
 
     Attributes
     ----------
     points : ndarray, shape (P, 3)
-        Points in the cloud's frame (as given; ``pose`` takes them to the world).
+        Points in the cloud's frame (as given, a read-only copy; ``pose`` takes them to
+        the world).
     """
 
     points: np.ndarray
@@ -946,7 +979,7 @@ class PointCloud:
             p = p.reshape(0, 3)
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f'points must be a (P, 3) array, got shape {p.shape}')
-        if not np.all(np.isfinite(p)):
+        if not np.isfinite(p).all():
             raise ValueError('points must be finite')
         infl = float(self.inflation)
         vox = float(self.voxel_size)
@@ -956,15 +989,22 @@ class PointCloud:
             raise ValueError(f'voxel_size must be finite and >= 0, got {self.voxel_size!r}')
         if not isinstance(self.pose, Pose):
             raise ValueError('pose must be a Pose')
-        object.__setattr__(self, 'points', _readonly(p))
+        p = _readonly(p)
+        object.__setattr__(self, 'points', p)
         object.__setattr__(self, 'inflation', infl)
         object.__setattr__(self, 'voxel_size', vox)
         object.__setattr__(self, 'name', str(self.name))
-        w = self.pose.to_world(p)
+        # New arrays only where something changes (an identity pose shares the points).
+        w = p
+        if not np.array_equal(self.pose.matrix, _IDENTITY4):
+            w = self.pose.to_world(p)
         if vox > 0.0:
             w = voxel_downsample(w, vox)
-        object.__setattr__(self, '_world', _readonly(w))
-        object.__setattr__(self, '_tree', cKDTree(w) if w.shape[0] else None)
+        if w is not p:
+            w = np.ascontiguousarray(w)
+            w.setflags(write=False)
+        object.__setattr__(self, '_world', w)
+        object.__setattr__(self, '_tree', _cloud_tree(w))
 
     @property
     def world_points(self) -> np.ndarray:
