@@ -899,6 +899,50 @@ class TriangleMesh:
 # Point clouds
 # ---------------------------------------------------------------------------------------
 
+#: :func:`voxel_downsample` labels voxels through a dense occupancy map instead of a sort
+#: when the keys' range is at most this many times the number of points.
+VOXEL_DENSE_RATIO = 8
+
+
+def _group_labels(keys: np.ndarray, cells: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Label equal keys by their rank among the distinct keys (as ``np.unique`` does).
+
+    Parameters
+    ----------
+    keys : ndarray, shape (P,) int64
+        Values in ``[0, cells)``.
+    cells : int
+        Bound of the keys.
+
+    Returns
+    -------
+    labels : ndarray, shape (P,) intp
+        ``labels[i]`` = the rank of ``keys[i]`` among the sorted distinct keys.
+    counts : ndarray, shape (Q,) intp
+        How many keys have each label.
+    """
+    if cells <= VOXEL_DENSE_RATIO * keys.shape[0]:
+        # O(P + cells), no sort: mark the occupied cells, rank them in key order.
+        occupied = np.zeros(cells, dtype=bool)
+        occupied[keys] = True
+        distinct = np.flatnonzero(occupied)
+        rank = np.empty(cells, dtype=np.intp)
+        rank[distinct] = np.arange(distinct.shape[0])
+        labels = rank[keys]
+        return labels, np.bincount(labels, minlength=distinct.shape[0])
+    # np.unique(return_inverse=True) sorts stably (mergesort); the labels do not depend on
+    # the order among equal keys, so the faster unstable argsort gives the same result.
+    order = np.argsort(keys)
+    ranked = keys[order]
+    first = np.empty(ranked.shape[0], dtype=bool)
+    first[0] = True
+    np.not_equal(ranked[1:], ranked[:-1], out=first[1:])
+    labels = np.empty(ranked.shape[0], dtype=np.intp)
+    labels[order] = np.cumsum(first) - 1
+    starts = np.flatnonzero(first)
+    return labels, np.diff(np.append(starts, ranked.shape[0]))
+
+
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Replace the points of each voxel of edge ``voxel_size`` by their centroid.
 
@@ -911,25 +955,37 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     Returns
     -------
     ndarray, shape (Q, 3), Q <= P
-        One point per occupied voxel (each within half a voxel diagonal of its points).
+        One point per occupied voxel (each within half a voxel diagonal of its points),
+        in the order of the voxels' (x, y, z) indices.
     """
     p = _as_points(points)
     if p.shape[0] == 0:
         return p.copy()
-    keys = np.floor(p / voxel_size).astype(np.int64)
-    # One int64 key per voxel (offsets from the minimum, mixed radix): np.unique on a 1-D
-    # array is several times faster than on rows, and bincount faster than add.at.
-    keys -= keys.min(axis=0)
-    extent = keys.max(axis=0) + 1
+    cell = p / voxel_size
+    np.floor(cell, out=cell)
+    # Column by column: numpy reduces and broadcasts an (P, 3) array over axis 0 with an
+    # inner loop of length 3, ~10x slower (25 ms per reduction at 1e6 points).
+    cols = [cell[:, k].astype(np.int64) for k in range(3)]
+    for c in cols:
+        c -= c.min()
+    extent = [int(c.max()) + 1 for c in cols]
     if float(extent[0]) * float(extent[1]) * float(extent[2]) < 2.0 ** 62:
-        flat = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
-        _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+        # One int64 key per voxel (mixed radix): sorting a 1-D array is several times
+        # faster than np.unique on rows, and bincount faster than add.at.
+        flat = cols[0] * extent[1]
+        flat += cols[1]
+        flat *= extent[2]
+        flat += cols[2]
+        inv, counts = _group_labels(flat, extent[0] * extent[1] * extent[2])
     else:   # a huge, sparse extent: fall back to rows
+        keys = np.column_stack(cols)
         _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    sums = np.column_stack([np.bincount(inv, weights=p[:, k], minlength=len(counts))
-                            for k in range(3)])
-    return sums / counts[:, None]
+        inv = inv.reshape(-1)
+    out = np.empty((counts.shape[0], 3))
+    for k in range(3):
+        out[:, k] = np.bincount(inv, weights=p[:, k], minlength=counts.shape[0])
+    out /= counts[:, None]
+    return out
 
 
 _IDENTITY4 = np.eye(4)
