@@ -63,18 +63,6 @@ MESH_PAIR_CHUNK = 1 << 18
 #: Meshes with more triangles than this use the KD-tree prefilter for the distance.
 MESH_TREE_MIN = 64
 
-#: cKDTree build options of :class:`PointCloud`.  Sliding-midpoint splits of the cell
-#: without shrinking the boxes to the data (``balanced_tree=False, compact_nodes=False``)
-#: give fat cells; on sensed surfaces queried from free space they answer the planner's
-#: queries 2.5x (1e5 points) to 9x (1e6) faster than scipy's default median splits, and
-#: build 2x faster (bench/bench_cloud.py).  Any tree gives the exact nearest distance.
-CLOUD_TREE_OPTIONS = {'leafsize': 32, 'balanced_tree': False, 'compact_nodes': False}
-
-#: A cloud tree whose nodes hold more than this many points on average has large leaves of
-#: repeated points (a sensor that reports missing returns as one fixed point): the tree is
-#: then built on the distinct points (same distances; a query no longer scans the leaf).
-CLOUD_DUPLICATE_RATIO = 64
-
 
 class SceneError(ValueError):
     """A scene is invalid; the message names the file, the obstacle and the field."""
@@ -898,6 +886,18 @@ class TriangleMesh:
 # ---------------------------------------------------------------------------------------
 # Point clouds
 # ---------------------------------------------------------------------------------------
+
+#: cKDTree build options of :class:`PointCloud`.  Sliding-midpoint splits of the cell
+#: without shrinking the boxes to the data (``balanced_tree=False, compact_nodes=False``)
+#: give fat cells; on sensed surfaces queried from free space they answer the planner's
+#: queries 2.5x (1e5 points) to 9x (1e6) faster than scipy's default median splits, and
+#: build 2x faster (bench/bench_cloud.py).  Any tree gives the exact nearest distance.
+CLOUD_TREE_OPTIONS = {'leafsize': 32, 'balanced_tree': False, 'compact_nodes': False}
+
+#: A cloud tree whose nodes hold more than this many points on average has large leaves of
+#: repeated points (a sensor that reports missing returns as one fixed point): the tree is
+#: then built on the distinct points (same distances; a query no longer scans the leaf).
+CLOUD_DUPLICATE_RATIO = 64
 
 #: :func:`voxel_downsample` labels voxels through a dense occupancy map instead of a sort
 #: when the keys' range is at most this many times the number of points.
