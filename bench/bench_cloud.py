@@ -155,7 +155,11 @@ SHM_PROFILE = '''<?xml version="1.0" encoding="UTF-8" ?>
 
 
 def over_dds_large_shm(clouds: dict, repeats: int) -> dict:
-    """Run :func:`over_dds` in a child process whose publisher has a larger SHM segment."""
+    """Run :func:`over_dds` in a child process whose publisher has a larger SHM segment.
+
+    The segment is 4x the largest message (>= 1 MB). Returns the rows of
+    :func:`over_dds` with ``shm_segment_bytes``, or None when the child failed.
+    """
     biggest = max(len(p) for p in clouds.values()) * 12
     segment = max(4 * biggest, 1 << 20)
     fd, profile = tempfile.mkstemp(suffix='.xml', prefix='bench_cloud_shm_')
@@ -172,6 +176,9 @@ def over_dds_large_shm(clouds: dict, repeats: int) -> dict:
                         '--repeats', str(repeats)], check=True, timeout=1800)
         with open(out_file) as fh:
             out = {int(k): v for k, v in json.load(fh).items()}
+    except (subprocess.SubprocessError, OSError, ValueError) as error:
+        print('DDS with the publisher SHM profile failed: %s' % error, flush=True)
+        return None
     finally:
         for path in (profile, cloud_file, out_file):
             os.unlink(path)
