@@ -887,6 +887,62 @@ class TriangleMesh:
 # Point clouds
 # ---------------------------------------------------------------------------------------
 
+#: cKDTree build options of :class:`PointCloud`.  Sliding-midpoint splits of the cell
+#: without shrinking the boxes to the data (``balanced_tree=False, compact_nodes=False``)
+#: give fat cells; on sensed surfaces queried from free space they answer the planner's
+#: queries 2.5x (1e5 points) to 9x (1e6) faster than scipy's default median splits, and
+#: build 2x faster (bench/bench_cloud.py).  Any tree gives the exact nearest distance.
+CLOUD_TREE_OPTIONS = {'leafsize': 32, 'balanced_tree': False, 'compact_nodes': False}
+
+#: A cloud tree whose nodes hold more than this many points on average has large leaves of
+#: repeated points (a sensor that reports missing returns as one fixed point): the tree is
+#: then built on the distinct points (same distances; a query no longer scans the leaf).
+CLOUD_DUPLICATE_RATIO = 64
+
+#: :func:`voxel_downsample` labels voxels through a dense occupancy map instead of a sort
+#: when the keys' range is at most this many times the number of points.
+VOXEL_DENSE_RATIO = 8
+
+
+def _group_labels(keys: np.ndarray, cells: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Label equal keys by their rank among the distinct keys (as ``np.unique`` does).
+
+    Parameters
+    ----------
+    keys : ndarray, shape (P,) int64
+        Values in ``[0, cells)``.
+    cells : int
+        Bound of the keys.
+
+    Returns
+    -------
+    labels : ndarray, shape (P,) intp
+        ``labels[i]`` = the rank of ``keys[i]`` among the sorted distinct keys.
+    counts : ndarray, shape (Q,) intp
+        How many keys have each label.
+    """
+    if cells <= VOXEL_DENSE_RATIO * keys.shape[0]:
+        # O(P + cells), no sort: mark the occupied cells, rank them in key order.
+        occupied = np.zeros(cells, dtype=bool)
+        occupied[keys] = True
+        distinct = np.flatnonzero(occupied)
+        rank = np.empty(cells, dtype=np.intp)
+        rank[distinct] = np.arange(distinct.shape[0])
+        labels = rank[keys]
+        return labels, np.bincount(labels, minlength=distinct.shape[0])
+    # np.unique(return_inverse=True) sorts stably (mergesort); the labels do not depend on
+    # the order among equal keys, so the faster unstable argsort gives the same result.
+    order = np.argsort(keys)
+    ranked = keys[order]
+    first = np.empty(ranked.shape[0], dtype=bool)
+    first[0] = True
+    np.not_equal(ranked[1:], ranked[:-1], out=first[1:])
+    labels = np.empty(ranked.shape[0], dtype=np.intp)
+    labels[order] = np.cumsum(first) - 1
+    starts = np.flatnonzero(first)
+    return labels, np.diff(np.append(starts, ranked.shape[0]))
+
+
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Replace the points of each voxel of edge ``voxel_size`` by their centroid.
 
@@ -899,39 +955,72 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     Returns
     -------
     ndarray, shape (Q, 3), Q <= P
-        One point per occupied voxel (each within half a voxel diagonal of its points).
+        One point per occupied voxel (each within half a voxel diagonal of its points),
+        in the order of the voxels' (x, y, z) indices.
     """
     p = _as_points(points)
     if p.shape[0] == 0:
         return p.copy()
-    keys = np.floor(p / voxel_size).astype(np.int64)
-    # One int64 key per voxel (offsets from the minimum, mixed radix): np.unique on a 1-D
-    # array is several times faster than on rows, and bincount faster than add.at.
-    keys -= keys.min(axis=0)
-    extent = keys.max(axis=0) + 1
+    cell = p / voxel_size
+    np.floor(cell, out=cell)
+    # Column by column: numpy reduces and broadcasts an (P, 3) array over axis 0 with an
+    # inner loop of length 3, ~10x slower (25 ms per reduction at 1e6 points).
+    cols = [cell[:, k].astype(np.int64) for k in range(3)]
+    for c in cols:
+        c -= c.min()
+    extent = [int(c.max()) + 1 for c in cols]
     if float(extent[0]) * float(extent[1]) * float(extent[2]) < 2.0 ** 62:
-        flat = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
-        _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+        # One int64 key per voxel (mixed radix): sorting a 1-D array is several times
+        # faster than np.unique on rows, and bincount faster than add.at.
+        flat = cols[0] * extent[1]
+        flat += cols[1]
+        flat *= extent[2]
+        flat += cols[2]
+        inv, counts = _group_labels(flat, extent[0] * extent[1] * extent[2])
     else:   # a huge, sparse extent: fall back to rows
+        keys = np.column_stack(cols)
         _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    sums = np.column_stack([np.bincount(inv, weights=p[:, k], minlength=len(counts))
-                            for k in range(3)])
-    return sums / counts[:, None]
+        inv = inv.reshape(-1)
+    out = np.empty((counts.shape[0], 3))
+    for k in range(3):
+        out[:, k] = np.bincount(inv, weights=p[:, k], minlength=counts.shape[0])
+    out /= counts[:, None]
+    return out
+
+
+_IDENTITY4 = np.eye(4)
+
+
+def _cloud_tree(points: np.ndarray) -> Optional[cKDTree]:
+    """Return the KD-tree of a cloud (None when empty), see :data:`CLOUD_TREE_OPTIONS`.
+
+    Parameters
+    ----------
+    points : ndarray, shape (Q, 3)
+        C-contiguous float64 (the tree keeps a reference, no copy).
+    """
+    if points.shape[0] == 0:
+        return None
+    tree = cKDTree(points, **CLOUD_TREE_OPTIONS)
+    if tree.n > CLOUD_DUPLICATE_RATIO * tree.size:
+        tree = cKDTree(np.unique(points, axis=0), **CLOUD_TREE_OPTIONS)
+    return tree
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class PointCloud:
     """Sensed obstacle points, each inflated to a ball of radius ``inflation``.
 
-    Distance: ``max(nearest-point distance - inflation, 0)`` (scipy cKDTree, one worker).
-    ``voxel_size > 0`` first replaces the points of each voxel by their centroid.  An empty
-    cloud is far from everything (distance +inf).
+    Distance: ``max(nearest-point distance - inflation, 0)``, exact (scipy cKDTree built
+    with :data:`CLOUD_TREE_OPTIONS`, one worker).  ``voxel_size > 0`` first replaces the
+    points of each voxel by their centroid.  An empty cloud is far from everything
+    (distance +inf).
 
     Attributes
     ----------
     points : ndarray, shape (P, 3)
-        Points in the cloud's frame (as given; ``pose`` takes them to the world).
+        Points in the cloud's frame (as given, a read-only copy; ``pose`` takes them to
+        the world).
     """
 
     points: np.ndarray
@@ -946,7 +1035,7 @@ class PointCloud:
             p = p.reshape(0, 3)
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f'points must be a (P, 3) array, got shape {p.shape}')
-        if not np.all(np.isfinite(p)):
+        if not np.isfinite(p).all():
             raise ValueError('points must be finite')
         infl = float(self.inflation)
         vox = float(self.voxel_size)
@@ -956,15 +1045,22 @@ class PointCloud:
             raise ValueError(f'voxel_size must be finite and >= 0, got {self.voxel_size!r}')
         if not isinstance(self.pose, Pose):
             raise ValueError('pose must be a Pose')
-        object.__setattr__(self, 'points', _readonly(p))
+        p = _readonly(p)
+        object.__setattr__(self, 'points', p)
         object.__setattr__(self, 'inflation', infl)
         object.__setattr__(self, 'voxel_size', vox)
         object.__setattr__(self, 'name', str(self.name))
-        w = self.pose.to_world(p)
+        # New arrays only where something changes (an identity pose shares the points).
+        w = p
+        if not np.array_equal(self.pose.matrix, _IDENTITY4):
+            w = self.pose.to_world(p)
         if vox > 0.0:
             w = voxel_downsample(w, vox)
-        object.__setattr__(self, '_world', _readonly(w))
-        object.__setattr__(self, '_tree', cKDTree(w) if w.shape[0] else None)
+        if w is not p:
+            w = np.ascontiguousarray(w)
+            w.setflags(write=False)
+        object.__setattr__(self, '_world', w)
+        object.__setattr__(self, '_tree', _cloud_tree(w))
 
     @property
     def world_points(self) -> np.ndarray:
