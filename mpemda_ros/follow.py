@@ -767,7 +767,8 @@ def _piece_bound(da: np.ndarray, db: np.ndarray, length: np.ndarray,
 def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float,
                threshold: Optional[float] = None,
                sampler: Optional[Tuple[np.ndarray, np.ndarray, Any]] = None,
-               set_distance: bool = True, block: int = _BLOCK) -> float:
+               set_distance: bool = True, block: int = _BLOCK,
+               pieces: int = 1) -> float:
     """Branch and bound of the link-to-obstacle distance over the sampled motion.
 
     A *cell* is a time block ``[a, b]`` of samples times a piece ``[l0, l1]`` of one link
@@ -812,13 +813,13 @@ def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float
             raise ValueError(f'scene.distance returned shape {out.shape}')
         return out
 
-    # Initial cells: whole links over blocks of `block` samples. The link midpoints there
-    # only tighten the first upper bound (a link's minimum is often inside it).
+    # Initial cells: `pieces` equal pieces of every link over blocks of `block` samples
+    # (more initial cells, fewer refinement levels, each level costing about the same).
     bnd = np.unique(np.append(np.arange(0, nf, block), nf - 1))
-    first = dist(np.concatenate([pts[bnd].reshape(-1, 3),
-                                 (base[bnd] + 0.5 * vec[bnd]).reshape(-1, 3)]))
-    dj = first[:len(bnd) * nj].reshape(len(bnd), nj)
-    upper = float(first.min())
+    lam = np.linspace(0.0, 1.0, pieces + 1)
+    grid = base[bnd][:, :, None, :] + lam[None, None, :, None] * vec[bnd][:, :, None, :]
+    dg = dist(grid.reshape(-1, 3)).reshape(len(bnd), nj - 1, pieces + 1)   # (B, N, P+1)
+    upper = float(dg.min())
     if upper == math.inf:
         return math.inf    # nothing to hit (a scene without obstacles or walls)
     if len(bnd) == 1:
@@ -826,12 +827,14 @@ def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float
     else:
         pa, pb = np.arange(len(bnd) - 1), np.arange(1, len(bnd))
     nl = nj - 1
-    lk = np.tile(np.arange(nl), len(pa))
-    pa, pb = np.repeat(pa, nl), np.repeat(pb, nl)
+    per = nl * pieces                   # cells per block: (link, piece) pairs
+    lk = np.tile(np.repeat(np.arange(nl), pieces), len(pa))
+    pc = np.tile(np.arange(pieces), nl * len(pa))
+    pa, pb = np.repeat(pa, per), np.repeat(pb, per)
     ia, ib = bnd[pa], bnd[pb]
     span = ib - ia                     # samples spanned (>= 1), -1: between samples
-    l0, l1 = np.zeros(len(lk)), np.ones(len(lk))
-    d00, d10, d01, d11 = dj[pa, lk], dj[pa, lk + 1], dj[pb, lk], dj[pb, lk + 1]
+    l0, l1 = lam[pc], lam[pc + 1]
+    d00, d10, d01, d11 = dg[pa, lk, pc], dg[pa, lk, pc + 1], dg[pb, lk, pc], dg[pb, lk, pc + 1]
     result = math.inf
     for _ in range(_MAX_LEVELS):   # loop over refinement levels, all cells at once
         frac = l1 - l0

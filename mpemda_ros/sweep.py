@@ -54,9 +54,10 @@ PEAK_WINDOW_DEG = 0.5
 PEAK_POINTS = 24
 #: Cap of the refined maxima.
 PEAK_COUNT = 12
-#: Grid samples per initial block of the clearance's branch and bound (fewer levels than
-#: the motion's 8: one link instead of N per sample).
-CLEARANCE_BLOCK = 4
+#: Grid samples per initial block of the clearance's branch and bound, and pieces of each
+#: chord there: finer initial cells than the motion's (whole links), hence fewer levels.
+CLEARANCE_BLOCK = 8
+CLEARANCE_PIECES = 4
 _COARSE_FEED = 0.5     # feed grid that brackets feed_end (Illinois does the rest)
 _EVENT_TOL = 1e-9      # a preimage must map to its target within this (relative)
 
@@ -329,7 +330,8 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
             params, joints = chords.one_link(grid)
             clearance = min(clearance, _clearance(
                 scene, joints, params, spacing, clearance_threshold,
-                sampler=(grid, params, chords.one_link), block=CLEARANCE_BLOCK))
+                sampler=(grid, params, chords.one_link), block=CLEARANCE_BLOCK,
+                pieces=CLEARANCE_PIECES))
     return Sweep(max_psi_deg=float(np.degrees(key[best])), max_psi_joint=where[best].copy(),
                  min_body_clearance=clearance, platform_ok=True, feed_end=float(feed_end),
                  platform_travel=float(travel), exact=True, samples=int(len(s)))
