@@ -134,10 +134,45 @@ def slider_displacements(alpha: Any, theta: Any, model: CableModel = CableModel(
     n = a.shape[1]
     c = model.per_link
     phi = model.angles(n).ravel()                                 # (N*C,) link-major
-    contrib = joint_contributions(a, t, phi, model)               # (F, N_joint, N*C)
-    crosses = np.arange(n)[:, None] <= np.repeat(np.arange(n), c)[None, :]   # joint j <= i
-    disp = np.einsum('fjm,jm->fm', contrib, crosses.astype(float)).reshape(-1, n, c)
+    dot = _hole_products(a, t, phi, model)                        # (F, N_joint, N*C)
+    # |bent segment| of the cables of link i at the joints 1..i they cross, summed.
+    r, d = model.radius, model.disc_offset
+    square = 2.0 * (d * d + r * r)
+    disp = np.empty((a.shape[0], n, c))
+    for i in range(n):
+        lengths = np.sqrt(np.maximum(square - 2.0 * dot[:, :i + 1, i * c:(i + 1) * c], 0.0))
+        disp[:, i, :] = 2.0 * d * (i + 1) - lengths.sum(axis=1)
     return disp[0] if single else disp
+
+
+def _hole_products(alpha: np.ndarray, theta: np.ndarray, phi: np.ndarray,
+                   model: CableModel) -> np.ndarray:
+    """Return ``b . Q a`` of (F, N) joints and M holes (for the bent segment lengths).
+
+    With the hole after the joint ``a = (d, r cos phi, r sin phi)``, the hole before it
+    ``b = (-d, r cos phi, r sin phi)`` and ``Q = Rz(alpha) Ry(theta)``:
+    ``|Q a - b|^2 = 2 (d^2 + r^2) - 2 b . Q a``, and ``b . Q a`` is a quadratic form in
+    ``(1, cos phi, sin phi)`` whose six coefficients depend on the joint only: one
+    (F N, 6) x (6, M) product instead of F N rotations of 3 x M holes.
+
+    Parameters
+    ----------
+    alpha, theta : ndarray, shape (F, N)
+    phi : ndarray, shape (M,)
+    model : CableModel
+
+    Returns
+    -------
+    ndarray, shape (F, N, M)
+    """
+    r, d = model.radius, model.disc_offset
+    ca, sa, ct, st = np.cos(alpha), np.sin(alpha), np.cos(theta), np.sin(theta)
+    coefficients = np.stack([-d * d * ca * ct, d * r * sa * (1.0 + ct),
+                             -d * r * st * (1.0 + ca), r * r * ca, r * r * sa * st,
+                             r * r * ct], -1)                                # (F, N, 6)
+    cp, sp = np.cos(phi), np.sin(phi)
+    basis = np.stack([np.ones_like(cp), cp, sp, cp * cp, sp * cp, sp * sp])    # (6, M)
+    return coefficients @ basis
 
 
 def cable_lengths(alpha: Any, theta: Any, model: CableModel = CableModel(),

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mpemda_ros.cables import (CableModel, cable_lengths, joint_angles_from_displacements,
-                               motion_to_dict, slider_displacements)
+                               joint_contributions, motion_to_dict, slider_displacements)
 from mpemda_ros.follow import compute_motion
 
 MODEL = CableModel()
@@ -180,3 +180,19 @@ def test_motion_to_dict_keys_shapes_and_json():
     np.testing.assert_allclose(data['time_from_start'], motion.feeds / 0.5)
     assert data['min_body_clearance'] is None and data['max_psi_deg'] == motion.max_psi_deg
     json.dumps(data, allow_nan=False)
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_closed_form_contributions_match_rotated_holes(seed):
+    # slider_displacements uses a closed form; the truth here rotates every hole with
+    # Rz(alpha) Ry(theta) (joint_contributions) and sums the crossed joints one by one.
+    rng = np.random.default_rng(seed)
+    model = CableModel(per_link=4, radius=0.12, disc_offset=0.08)
+    alpha, theta = rng.uniform(-1.2, 1.2, (2, 5, 6))
+    phi = model.angles(6)
+    disp = slider_displacements(alpha, theta, model)
+    for f in range(5):
+        for link in range(6):
+            expect = sum(joint_contributions(alpha[f, j], theta[f, j], phi[link], model)
+                         for j in range(link + 1))
+            np.testing.assert_allclose(disp[f, link], expect, atol=1e-14)
