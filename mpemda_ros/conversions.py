@@ -13,6 +13,7 @@ Conventions
   while our :class:`~mpemda_ros.scene.Cylinder` has its origin at the bottom face centre.
 """
 
+import array
 import math
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
@@ -522,12 +523,44 @@ def joint_trajectory_msg(joint_names: Sequence[str], positions: np.ndarray,
     nanoseconds = np.rint(clipped * 1e9).astype(np.int64)
     seconds = (nanoseconds // 1_000_000_000).tolist()
     remainders = (nanoseconds % 1_000_000_000).tolist()
-    msg.points = [JointTrajectoryPoint(
-        positions=position_bytes[i * width:(i + 1) * width],
-        velocities=velocity_bytes[i * width:(i + 1) * width],
-        time_from_start=Duration(sec=sec, nanosec=nanosec))
-        for i, (sec, nanosec) in enumerate(zip(seconds, remainders))]
+    if _FAST_POINTS:
+        msg.points = [_trajectory_point(position_bytes[i * width:(i + 1) * width],
+                                        velocity_bytes[i * width:(i + 1) * width], sec, nanosec)
+                      for i, (sec, nanosec) in enumerate(zip(seconds, remainders))]
+    else:
+        msg.points = [JointTrajectoryPoint(
+            positions=position_bytes[i * width:(i + 1) * width],
+            velocities=velocity_bytes[i * width:(i + 1) * width],
+            time_from_start=Duration(sec=sec, nanosec=nanosec))
+            for i, (sec, nanosec) in enumerate(zip(seconds, remainders))]
     return msg
+
+
+#: The generated message classes keep every field ``f`` in the slot ``_f`` (rosidl's Python
+#: generator); then trajectory points are filled slot by slot (6 us -> 1 us a point: the
+#: constructor's keyword handling, field checks and per-call import are skipped; the values
+#: are float64 bytes and ints made here). test_conversions checks that the messages equal
+#: the constructor's, field by field and serialized.
+_FAST_POINTS = all(
+    {'_check_fields'} | {'_' + name for name in cls.get_fields_and_field_types()}
+    <= set(cls.__slots__) for cls in (JointTrajectoryPoint, Duration))
+
+
+def _trajectory_point(positions: bytes, velocities: bytes, sec: int,
+                      nanosec: int) -> JointTrajectoryPoint:
+    """Return a JointTrajectoryPoint of float64 bytes and a checked (sec, nanosec)."""
+    duration = Duration.__new__(Duration)
+    duration._check_fields = False
+    duration._sec = sec
+    duration._nanosec = nanosec
+    point = JointTrajectoryPoint.__new__(JointTrajectoryPoint)
+    point._check_fields = False
+    point._positions = array.array('d', positions)
+    point._velocities = array.array('d', velocities)
+    point._accelerations = array.array('d')
+    point._effort = array.array('d')
+    point._time_from_start = duration
+    return point
 
 
 def joint_state_msg(joint_names: Sequence[str], positions: Sequence[float],

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mpemda_ros import conversions as conv
@@ -253,6 +254,43 @@ def test_trajectory_message_times_and_velocities():
     t = [p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in msg.points]
     assert np.allclose(t, times)
     assert np.allclose(msg.points[1].velocities, [0.5, 0.1, 0.0])
+
+
+def _trajectory_by_constructors(names, positions, times):
+    """The truth: every point made by the message constructors from Python floats."""
+    dt = np.gradient(times)
+    velocities = np.gradient(positions, axis=0) / np.where(dt > 0, dt, np.inf)[:, None]
+    msg = JointTrajectory(joint_names=list(names))
+    msg.header.frame_id = 'world'
+    msg.points = [JointTrajectoryPoint(positions=[float(v) for v in p],
+                                       velocities=[float(v) for v in v_],
+                                       time_from_start=conv.duration_from_seconds(t))
+                  for p, v_, t in zip(positions.tolist(), velocities.tolist(), times.tolist())]
+    return msg
+
+
+@pytest.mark.parametrize('fast', [True, False])
+def test_joint_trajectory_equals_constructor_built_message(monkeypatch, fast):
+    # The points are filled slot by slot when the generated classes allow it; the message
+    # must equal (and serialize as) the one the constructors build, and stay a valid message.
+    from rclpy.serialization import deserialize_message, serialize_message
+    monkeypatch.setattr(conv, '_FAST_POINTS', fast and conv._FAST_POINTS)
+    rng = np.random.default_rng(3)
+    names = ['base_feed'] + ['j%d' % i for i in range(6)]
+    positions = rng.normal(size=(40, 7))
+    times = np.concatenate([[0.0], np.cumsum(rng.uniform(0.0, 0.2, 39))])
+    times[5] = times[4]  # two points at one time: velocity 0 there
+    times[-1] = 1.9999999995  # rounds up to a whole second
+    msg = conv.joint_trajectory_msg(names, positions, times, 'world')
+    truth = _trajectory_by_constructors(names, positions, times)
+    assert msg == truth
+    data = serialize_message(msg)
+    assert data == serialize_message(truth)
+    back = deserialize_message(data, JointTrajectory)
+    assert back == truth and back.points[-1].time_from_start.sec == 2
+    assert list(back.points[7].accelerations) == [] and list(back.points[7].effort) == []
+    back.points[0].positions[0] = 1.5  # the arrays are ordinary float64 arrays
+    msg.points[0].positions = [1.0] * 7
 
 
 def test_duration_conversion():
