@@ -70,6 +70,24 @@ def psi_from_joints(joints: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(cosines))
 
 
+def _links_and_max_psi(joints: np.ndarray) -> tuple:
+    """Return the link lengths (F, N) and the largest psi_i (deg) of joints (F, N+1, 3).
+
+    The same angles as :func:`psi_from_joints`, with one arccos of the smallest cosine
+    (arccos decreases) and the link lengths computed once for both checks.
+    """
+    links = np.diff(joints, axis=1)
+    lengths = np.sqrt(np.einsum('fnk,fnk->fn', links, links))
+    safe = np.where(lengths > 0.0, lengths, np.nan)
+    first = links[:, 0, 0] / safe[:, 0]                                  # against +X
+    between = np.einsum('fnk,fnk->fn', links[:, 1:], links[:, :-1]) / (safe[:, 1:] *
+                                                                       safe[:, :-1])
+    cosines = np.concatenate([first[:, None], between], axis=1)
+    if np.isnan(cosines).any():
+        return lengths, float('nan')
+    return lengths, float(np.degrees(np.arccos(np.clip(cosines.min(), -1.0, 1.0))))
+
+
 def psi_from_angles(positions: np.ndarray) -> np.ndarray:
     """Return psi_i (F, N) in degrees from published setpoints (F, 1 + 2N) (Eq. 1)."""
     positions = np.asarray(positions, float)
@@ -133,7 +151,7 @@ def check_plan(problem, result, motion: Optional[object]) -> List[str]:
     if not (np.all(np.isfinite(joints)) and np.all(np.isfinite(positions))):
         problems.append('the motion holds non-finite values')
         return problems
-    links = np.linalg.norm(np.diff(joints, axis=1), axis=2)
+    links, psi_joints = _links_and_max_psi(joints)
     worst = float(np.max(np.abs(links - float(config.link_length))))
     if worst > GEOMETRY_TOLERANCE:
         problems.append('a link of the motion is %.6f m off its length %.4f m'
@@ -141,8 +159,10 @@ def check_plan(problem, result, motion: Optional[object]) -> List[str]:
     tip = float(np.linalg.norm(joints[-1, -1] - np.asarray(problem.goal, float)))
     if tip > GEOMETRY_TOLERANCE:
         problems.append('the motion ends with the tip %.6f m from the goal' % tip)
-    psi = max(float(np.max(psi_from_joints(joints))),
-              float(np.max(psi_from_angles(positions))))
+    alpha, theta = positions[:, 1::2], positions[:, 2::2]
+    psi_angles = float(np.degrees(np.arccos(np.clip(
+        np.min(np.cos(alpha) * np.cos(theta)), -1.0, 1.0))))
+    psi = max(psi_joints, psi_angles) if math.isfinite(psi_joints) else float('nan')
     if not psi < float(config.psi_limit_deg):
         problems.append('motion max psi %.3f deg >= limit %.3f deg'
                         % (psi, config.psi_limit_deg))

@@ -1,0 +1,65 @@
+"""The invariant's motion checks: max psi and link lengths as the per-angle formulas give."""
+
+import dataclasses
+import re
+
+import numpy as np
+import pytest
+
+from mpemda_ros import follow, invariants, planners
+from mpemda_ros.node import FEED_STEP
+from mpemda_ros.planners.base import PlannerConfig, PlanningProblem, PlanStatus
+from mpemda_ros.resources import default_scene_path
+from mpemda_ros.scene import load_scene
+
+
+@pytest.fixture(scope='module')
+def plan_and_motion():
+    """Return (problem, result, motion) of an ES3 plan of the paper scene."""
+    problem = PlanningProblem(scene=load_scene(default_scene_path()), start=np.zeros(3),
+                              goal=np.array([20.0, 0, 0]), straight_length=7.0,
+                              config=PlannerConfig())
+    result = planners.plan(problem)
+    assert result.status is PlanStatus.SUCCEEDED
+    motion = follow.compute_motion(result.path, follow.ArmModel(), 7.0, feed_step=FEED_STEP)
+    return problem, result, motion
+
+
+def _claimed_violation(problem, result, motion):
+    """Return the motion max psi that check_plan reports against a claim of 0 deg."""
+    lie = dataclasses.replace(result, metrics=dataclasses.replace(result.metrics,
+                                                                  max_psi_deg=0.0))
+    found = [v for v in invariants.check_plan(problem, lie, motion) if 'claimed 0.000' in v]
+    assert len(found) == 1
+    return float(re.search(r'motion max psi ([0-9.]+) deg', found[0]).group(1))
+
+
+def test_max_psi_is_the_largest_per_angle_deflection(plan_and_motion):
+    problem, result, motion = plan_and_motion
+    truth = max(invariants.psi_from_joints(motion.joints).max(),
+                invariants.psi_from_angles(motion.positions).max())
+    assert _claimed_violation(problem, result, motion) == pytest.approx(truth, abs=1e-3)
+
+
+def test_a_bent_published_joint_is_caught(plan_and_motion):
+    # Move one joint of one frame sideways: a sharper bend there, and two links off length.
+    problem, result, motion = plan_and_motion
+    joints = motion.joints.copy()
+    frame = len(joints) // 2
+    joints[frame, 4] += np.array([0.0, 1.2, 0.0])
+    bent = dataclasses.replace(motion, joints=joints)
+    truth = invariants.psi_from_joints(joints).max()
+    assert truth > invariants.psi_from_joints(motion.joints).max() + 5.0
+    assert _claimed_violation(problem, result, bent) == pytest.approx(truth, abs=1e-3)
+    found = invariants.check_plan(problem, result, bent)
+    assert any('off its length' in v for v in found)
+    assert any('motion max psi' in v and 'limit' in v for v in found) == (truth >= 42.5)
+
+
+def test_a_zero_length_link_is_a_violation(plan_and_motion):
+    problem, result, motion = plan_and_motion
+    joints = motion.joints.copy()
+    joints[3, 2] = joints[3, 1]
+    found = invariants.check_plan(problem, result, dataclasses.replace(motion, joints=joints))
+    assert any('off its length' in v for v in found)
+    assert any('motion max psi nan' in v for v in found)
