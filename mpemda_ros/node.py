@@ -17,6 +17,7 @@ worker prepared.
 """
 
 import dataclasses
+import gc
 import math
 import os
 import signal
@@ -239,6 +240,9 @@ class PlannerNode(Node):
         self._version = 0              # bumped by every input change (input sequence number)
         self._preempt_version = 0      # bumped by the changes that cancel a running plan
         self._input_stamp_ns = self.get_clock().now().nanoseconds  # of the newest input
+        self._input_received = time.perf_counter()  # when the newest input was accepted
+        self._timing: Dict[str, float] = {}  # worker only: stage times of the last plan (ms)
+        self._last_mark = 0.0              # worker only: perf_counter of the last stage mark
         self._goal_stamp_ns = self._input_stamp_ns  # of the goal (goal_pose or parameter)
         self._accepted_goal_stamp_ns = self._goal_stamp_ns
         self._cloud_received: Optional[float] = None  # monotonic time of the last cloud
@@ -340,6 +344,7 @@ class PlannerNode(Node):
         if kind != 'obstacles' or (self._planning and 'obstacles' not in self._running_kinds):
             self._preempt_version += 1
         self._input_stamp_ns = stamp_ns or self.get_clock().now().nanoseconds
+        self._input_received = time.perf_counter()
         self._kinds.add(kind)
         self._wake.notify_all()
 
@@ -472,6 +477,7 @@ class PlannerNode(Node):
             'version': self._version, 'preempt': self._preempt_version,
             'input_stamp_ns': self._input_stamp_ns, 'goal_stamp_ns': self._goal_stamp_ns,
             'planning_started_ns': self.get_clock().now().nanoseconds,
+            'received': self._input_received, 'woken': time.perf_counter(),
             'settings': dict(self._settings),
             'base_scene': self._base_scene, 'goal': self._goal.copy(),
             'goal_direction': None if self._goal_direction is None
@@ -556,8 +562,16 @@ class PlannerNode(Node):
         where = 'outside the walls' if inside[0] in walls else 'inside an obstacle'
         return 'goal %s is %s (%s)' % (np.round(goal, 4).tolist(), where, ', '.join(inside))
 
+    def _mark(self, stage: str) -> None:
+        """Record the time since the previous mark as ``stage`` (ms, worker thread only)."""
+        now = time.perf_counter()
+        self._timing[stage] = self._timing.get(stage, 0.0) + (now - self._last_mark) * 1e3
+        self._last_mark = now
+
     def _handle(self, kinds: Set[str], snap: dict) -> None:
         preempt, settings = snap['preempt'], snap['settings']
+        self._timing = {'wake': (snap['woken'] - snap['received']) * 1e3}
+        self._last_mark = snap['woken']
         if 'replan' in kinds:
             self._reload_scene_file(snap)
         scene = self._build_scene(snap)
@@ -568,6 +582,7 @@ class PlannerNode(Node):
         if kinds == {'obstacles'} and settings['replan_policy'] == 'on_invalid' and \
                 self._plan is not None and self._last_attempt_ok:
             reason = self._violation(scene, settings)
+            self._mark('check')
             if reason is None:
                 self._publish_diagnostics('OK', 'SUCCEEDED: plan still valid for the new '
                                           'obstacles', result=self._plan.result)
@@ -581,7 +596,9 @@ class PlannerNode(Node):
                                   goal=goal, straight_length=float(settings['straight_length']),
                                   config=planner_config(settings),
                                   goal_direction=snap['goal_direction'])
+        self._mark('prepare')
         result = planners.plan(problem, cancel=lambda: self._stale(preempt))
+        self._mark('plan')
         if self._stop:
             return
         if self._preempt_version != preempt:
@@ -653,9 +670,11 @@ class PlannerNode(Node):
         except ValueError as error:
             self.get_logger().error('no motion for the planned path: %s' % error)
             motion = None
+        self._mark('motion')
         # The invariant: what will be published keeps the limits the result claims,
         # recomputed independently of the planner (mpemda_ros.invariants).
         violations = invariants.check_plan(problem, result, motion)
+        self._mark('invariants')
         if violations:
             self._invariant_violated(problem, result, snap, kinds, violations)
             return
@@ -679,6 +698,8 @@ class PlannerNode(Node):
         # that joint_trajectory and planner_markers always match planned_path.
         frame_id = str(settings['frame_id'])
         self._publish_path(result, frame_id, int(snap['input_stamp_ns']))
+        self._mark('path')
+        self._timing['input_to_path'] = (self._last_mark - snap['received']) * 1e3
         model = cables.CableModel(per_link=int(settings['cables.per_link']),
                                   radius=float(settings['cables.radius']),
                                   disc_offset=float(settings['cables.disc_offset']))
@@ -706,7 +727,8 @@ class PlannerNode(Node):
                                        'n/a' if result.n is None else '%g' % result.n,
                                        m.P_long, m.max_psi_deg, m.min_d_obs, m.J100,
                                        result.planning_ms))
-        self._publish_diagnostics('OK', 'SUCCEEDED', result=result)
+        self._mark('after_path')
+        self._publish_diagnostics('OK', 'SUCCEEDED', result=result, timing=self._timing)
 
     def _obstacle_snapshot(self, goal: np.ndarray) -> dict:
         with self._lock:
@@ -767,7 +789,8 @@ class PlannerNode(Node):
 
     def _publish_diagnostics(self, level: str, message: str,
                              result: Optional[PlanResult] = None,
-                             input_warning: str = '') -> None:
+                             input_warning: str = '',
+                             timing: Optional[Dict[str, float]] = None) -> None:
         if result is None and self._plan is not None:
             result = self._plan.result
         values: Dict[str, object] = {'status': '', 'reason': '', 'variant': '', 'n': '',
@@ -800,6 +823,12 @@ class PlannerNode(Node):
             values['scene_warning'] = self._scene_warning
         if input_warning:
             values['input_warning'] = input_warning
+        if timing:
+            # Where the node's time went for this plan (ms, worker clock): from accepting
+            # the input to the published path, and each stage (docs/interface.md).
+            values['input_to_path_ms'] = timing.get('input_to_path', '')
+            values['stages_ms'] = ', '.join('%s %.2f' % (k, v) for k, v in timing.items()
+                                            if k != 'input_to_path')
         msg = conversions.diagnostics_msg(level, message, values,
                                           stamp=self.get_clock().now().to_msg())
         self._last_diagnostics = msg
@@ -848,6 +877,12 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
     try:
         node = PlannerNode()
         executor.add_node(node)
+        # Everything made so far (modules, message classes, the node) lives as long as the
+        # process: keep it out of the cyclic garbage collector. Else a full collection
+        # scans those ~65 000 objects every few updates, a 25-75 ms pause of the worker
+        # (measured: p95 of the GC time per update 26-32 ms, after freezing 0.7 ms).
+        gc.collect()
+        gc.freeze()
         while not _STOP_SIGNALS and rclpy.ok():
             executor.spin_once(timeout_sec=SPIN_PERIOD)
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -321,6 +321,29 @@ def test_goal_pose_gives_path_to_goal(fresh):
     assert msg.header.frame_id == 'world'
 
 
+def test_diagnostics_split_the_time_to_the_path(fresh):
+    # The node reports where its time went from accepting an input to publishing the path:
+    # the stages add up to it, plan() is within its stage, and it is within the latency
+    # the client measures from publishing the goal to receiving the path.
+    _, client = fresh
+    after, diag = client.count('path'), client.count('diagnostics')
+    goal = [19.5, 0.5, 0.5]
+    started = time.perf_counter()
+    client.publish_goal(goal)
+    assert client.wait('path', after, lambda m: np.allclose(path_of(m)[-1], goal))
+    latency_ms = (time.perf_counter() - started) * 1e3
+    status = client.wait_diagnostic(diag, 'SUCCEEDED')
+    values = {kv.key: kv.value for kv in status.values}
+    to_path = float(values['input_to_path_ms'])
+    stages = dict((name, float(ms)) for name, _, ms in
+                  (item.rpartition(' ') for item in values['stages_ms'].split(', ')))
+    before_path = ['wake', 'prepare', 'plan', 'motion', 'invariants', 'path']
+    assert list(stages) == before_path + ['after_path']
+    assert sum(stages[k] for k in before_path) == pytest.approx(to_path, abs=0.05)
+    assert float(values['planning_ms']) <= stages['plan'] + 0.05
+    assert 0.0 < to_path < latency_ms and min(stages.values()) >= 0.0
+
+
 def test_trajectory_names_and_timing(fresh):
     _, client = fresh
     traj = client.latest('trajectory')
