@@ -465,9 +465,17 @@ def path_to_msg(path: np.ndarray, frame_id: str, stamp: Optional[Time] = None) -
     tangents = np.diff(path, axis=0)
     tangents = np.vstack([tangents, tangents[-1:]]) if len(tangents) else np.array([[1.0, 0, 0]])
     quats = [_quaternion_of(m) for m in _rotations_x_to(tangents).tolist()]
-    msg.poses = [PoseStamped(header=header, pose=PoseMsg(
-        position=Point(x=x, y=y, z=z), orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])))
-        for (x, y, z), q in zip(path.tolist(), quats)]
+    if _FAST_POSES:
+        # Slot by slot (see _FAST_POINTS): Python floats from tolist() and _quaternion_of.
+        msg.poses = [_filled(PoseStamped, header=header, pose=_filled(
+            PoseMsg, position=_filled(Point, x=x, y=y, z=z),
+            orientation=_filled(Quaternion, x=q[0], y=q[1], z=q[2], w=q[3])))
+            for (x, y, z), q in zip(path.tolist(), quats)]
+    else:
+        msg.poses = [PoseStamped(header=header, pose=PoseMsg(
+            position=Point(x=x, y=y, z=z),
+            orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])))
+            for (x, y, z), q in zip(path.tolist(), quats)]
     return msg
 
 
@@ -536,14 +544,29 @@ def joint_trajectory_msg(joint_names: Sequence[str], positions: np.ndarray,
     return msg
 
 
+def _slotted(*classes: type) -> bool:
+    """Return whether every generated message class keeps each field ``f`` in slot ``_f``."""
+    return all({'_check_fields'} | {'_' + name for name in cls.get_fields_and_field_types()}
+               <= set(getattr(cls, '__slots__', ())) for cls in classes)
+
+
 #: The generated message classes keep every field ``f`` in the slot ``_f`` (rosidl's Python
-#: generator); then trajectory points are filled slot by slot (6 us -> 1 us a point: the
-#: constructor's keyword handling, field checks and per-call import are skipped; the values
-#: are float64 bytes and ints made here). test_conversions checks that the messages equal
-#: the constructor's, field by field and serialized.
-_FAST_POINTS = all(
-    {'_check_fields'} | {'_' + name for name in cls.get_fields_and_field_types()}
-    <= set(cls.__slots__) for cls in (JointTrajectoryPoint, Duration))
+#: generator); then trajectory points and path poses are filled slot by slot (6 us -> 1 us
+#: a point: the constructor's keyword handling, field checks, per-call imports and default
+#: sub-messages are skipped; the values are float64 bytes, Python floats and ints made
+#: here). test_conversions checks that the messages equal the constructor's, field by field
+#: and serialized.
+_FAST_POINTS = _slotted(JointTrajectoryPoint, Duration)
+_FAST_POSES = _slotted(PoseStamped, PoseMsg, Point, Quaternion)
+
+
+def _filled(cls: type, **fields: object) -> object:
+    """Return a message of ``cls`` with every field given (already of the field's type)."""
+    msg = cls.__new__(cls)
+    msg._check_fields = False
+    for name, value in fields.items():
+        setattr(msg, '_' + name, value)
+    return msg
 
 
 def _trajectory_point(positions: bytes, velocities: bytes, sec: int,

@@ -245,6 +245,39 @@ def test_path_message_round_trip_and_orientation():
     assert np.allclose(x_axis, np.array([1, 1, 0]) / math.sqrt(2))
 
 
+@pytest.mark.parametrize('fast', [True, False])
+def test_path_message_equals_constructor_built_message(monkeypatch, fast):
+    from geometry_msgs.msg import Pose, Quaternion
+    from nav_msgs.msg import Path
+    from rclpy.serialization import deserialize_message, serialize_message
+    monkeypatch.setattr(conv, '_FAST_POSES', fast and conv._FAST_POSES)
+    rng = np.random.default_rng(5)
+    path = np.concatenate([[[0.0, 0, 0], [7, 0, 0], [7, 0, 0]], rng.normal(size=(20, 3))])
+    stamp = conv.Time(sec=12, nanosec=345)
+    msg = conv.path_to_msg(path, 'world', stamp)
+    # The truth: constructors, and each orientation from rotation_x_to of the tangent.
+    tangents = np.vstack([np.diff(path, axis=0), path[-1:] - path[-2:-1]])
+    truth = Path()
+    truth.header.frame_id, truth.header.stamp = 'world', stamp
+    for p, t in zip(path, tangents):
+        q = conv.matrix_to_quaternion(conv.rotation_x_to(t))
+        truth.poses.append(PoseStamped(header=truth.header, pose=Pose(
+            position=Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+            orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))))
+    assert len(msg.poses) == len(truth.poses)
+    for got, want in zip(msg.poses, truth.poses):
+        assert got.header == want.header and got.pose.position == want.pose.position
+        a = [got.pose.orientation.x, got.pose.orientation.y, got.pose.orientation.z,
+             got.pose.orientation.w]
+        b = [want.pose.orientation.x, want.pose.orientation.y, want.pose.orientation.z,
+             want.pose.orientation.w]
+        assert all(type(v) is float for v in a)
+        assert np.allclose(a, b, atol=1e-12) or np.allclose(a, -np.array(b), atol=1e-12)
+    back = deserialize_message(serialize_message(msg), Path)
+    assert back == msg and np.array_equal(conv.path_from_msg(back), path)
+    msg.poses[0].pose.position.x = 1.0  # still an ordinary, checked message
+
+
 def test_trajectory_message_times_and_velocities():
     names = ['base_feed', 'link1_yaw', 'link1_pitch']
     positions = np.array([[0.0, 0, 0], [0.5, 0.1, 0], [1.0, 0.2, 0]])
