@@ -19,8 +19,11 @@ default replan policy ``on_invalid``). A client node in this process
 Every input is stamped with the client's clock at publish; the node stamps the new path
 with the stamp of the input it answers, so the path is matched by its stamp (by content
 when a node does not echo stamps). ``plan()`` is the node's own planning_ms from
-``/diagnostics``; the rest is DDS, callbacks, the worker, the validity check and the
-post-processing, which an in-process table splits with the same calls. Writes
+``/diagnostics``; the rest is DDS, callbacks, the worker, the validity check, the motion
+and the invariant check. The node's /diagnostics also split its part (``input_to_path_ms``
+from accepting the input to the published path, and ``stages_ms``); an in-process table
+repeats the same calls. The next update is sent only after the /diagnostics of this plan
+(matched by ``plan_input_stamp_ns``), i.e. once the node is idle again. Writes
 ``bench/results/latency.json``.
 """
 
@@ -121,6 +124,7 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
     ``accept(index, path)`` says whether a received path answers update ``index``.
     """
     total, rest_ms, plan_ms, missed, by_stamp = [], [], [], 0, 0
+    node_ms, outside_ms, stages = [], [], {}
     for k in range(warmup + count):
         msg = messages[k % len(messages)]
         with client.cond:
@@ -142,12 +146,19 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
         with client.cond:
             hit = next(p for p in client.paths[seen:] if matches(p))
         t_recv = hit[0]
-        # The diagnostics of this plan follow the path from the same worker thread.
-        client.wait_for(lambda: any(d[2].startswith('SUCCEEDED') and d[1].get('planning_ms')
-                                    for d in client.diagnostics[seen_diag:]), 1.0)
+        # The diagnostics of this plan follow the path from the same worker thread: the
+        # status whose published plan answers this input (plan_input_stamp_ns); the 1 Hz
+        # repeat of the previous status must not count, else the next update would be
+        # sent while the node still post-processes this plan.
+        header = msg.markers[0].header if hasattr(msg, 'markers') else msg.header
+        stamp_ns = str(header.stamp.sec * 1000000000 + header.stamp.nanosec)
+
+        def ours(d):
+            return d[2].startswith('SUCCEEDED') and d[1].get('planning_ms') and \
+                d[1].get('plan_input_stamp_ns') == stamp_ns
+        client.wait_for(lambda: any(ours(d) for d in client.diagnostics[seen_diag:]), 1.0)
         with client.cond:
-            diag = [d for d in client.diagnostics[seen_diag:]
-                    if d[2].startswith('SUCCEEDED') and d[1].get('planning_ms')]
+            diag = [d for d in client.diagnostics[seen_diag:] if ours(d)]
         if k < warmup:
             continue
         by_stamp += abs(hit[3] - stamp0) < 1e-6
@@ -155,8 +166,20 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
         if diag:
             plan_ms.append(float(diag[0][1]['planning_ms']))
             rest_ms.append(total[-1] - plan_ms[-1])
+            if diag[0][1].get('input_to_path_ms'):
+                # The node's own time from accepting the input (its callback) to the
+                # published path; the rest is DDS both ways, the executors and this client.
+                node_ms.append(float(diag[0][1]['input_to_path_ms']))
+                outside_ms.append(total[-1] - node_ms[-1])
+                for item in diag[0][1].get('stages_ms', '').split(', '):
+                    name, _, value = item.rpartition(' ')
+                    if name:
+                        stages.setdefault(name, []).append(float(value))
     return {'count': count, 'missed': missed, 'latency_ms': common.stats(total),
             'rest_ms': common.stats(rest_ms), 'plan_ms': common.stats(plan_ms),
+            'node_input_to_path_ms': common.stats(node_ms),
+            'outside_node_ms': common.stats(outside_ms),
+            'node_stages_ms': {k: common.stats(v) for k, v in stages.items()},
             'matched_by_stamp': by_stamp, 'samples_ms': total}
 
 
@@ -240,12 +263,16 @@ def run(updates: int) -> dict:
 def node_stages(scene, ca, cb, repeats: int) -> dict:
     """Time, in this process, the steps the node takes for one obstacle update (A -> B).
 
-    The same calls as PlannerNode._handle/_accept: the validity check of the current plan
-    (path clearance, whole-body clearance on <= 120 frames), plan(), the published motion
-    (feed step 0.02), cable displacements, the body clearance of the new motion, and the
-    three latched messages (path, trajectory, markers).
+    The same calls as PlannerNode._handle/_accept, in its order. Before the path is
+    published: the validity check of the current plan (path clearance; the whole-body
+    clearance on <= 120 frames only when the path itself is clear, as in the node),
+    plan(), the published motion (feed step 0.02), the invariant check and the path
+    message. After it: the cable displacements, the body clearance of the new motion and
+    the trajectory and marker messages. The garbage collector is frozen as in the node's
+    process (``node.main``).
     """
-    from mpemda_ros import cables, conversions, evaluation, follow, node
+    import gc
+    from mpemda_ros import cables, conversions, evaluation, follow, invariants, node
     from mpemda_ros.planners import plan
     sa, sb = _with_sphere(scene, ca), _with_sphere(scene, cb)
     pa = common.problem_for(sa, variant=VARIANT, n=1.5)
@@ -256,8 +283,8 @@ def node_stages(scene, ca, cb, repeats: int) -> dict:
     holder = {}
 
     def check():
-        evaluation.path_min_distance(sb, ra.path)
-        node.PlannerNode._body_clearance(sb, motion_a)
+        if evaluation.path_min_distance(sb, ra.path) >= CLEARANCE:
+            node.PlannerNode._body_clearance(sb, motion_a)
 
     def planning():
         holder['r'] = plan(pb)
@@ -265,6 +292,12 @@ def node_stages(scene, ca, cb, repeats: int) -> dict:
     def motion():
         holder['m'] = follow.compute_motion(holder['r'].path, arm, pb.straight_length,
                                             feed_step=node.FEED_STEP)
+
+    def invariant():
+        assert not invariants.check_plan(pb, holder['r'], holder['m'])
+
+    def path_message():
+        conversions.path_to_msg(holder['r'].path, 'world')
 
     def cable():
         m = holder['m']
@@ -275,25 +308,59 @@ def node_stages(scene, ca, cb, repeats: int) -> dict:
 
     def messages():
         m, r = holder['m'], holder['r']
-        conversions.path_to_msg(r.path, 'world')
         conversions.joint_trajectory_msg(m.joint_names, m.positions, m.time_from_start(0.5),
                                          'world')
         conversions.planner_markers_msg(sb.obstacles, r.path, m.joints[-1], 'world')
     out = {}
-    for name, fn in (('validity check', check), ('plan()', planning), ('motion', motion),
-                     ('cables', cable), ('body clearance', body), ('messages', messages)):
-        out[name] = common.stats(common.time_ms(fn, repeats))
+    gc.collect()
+    gc.freeze()
+    try:
+        for name, fn in (('validity check', check), ('plan()', planning), ('motion', motion),
+                         ('invariant check', invariant), ('path message', path_message),
+                         ('after the path: cables', cable),
+                         ('after the path: body clearance', body),
+                         ('after the path: trajectory + markers', messages)):
+            out[name] = common.stats(common.time_ms(fn, repeats))
+    finally:
+        gc.unfreeze()
     return out
 
 
 def stages_markdown(stages: dict) -> str:
     """Return the in-process table of the node's steps for one obstacle update."""
     total = sum(v['median'] for v in stages.values())
+    before = sum(v['median'] for k, v in stages.items() if not k.startswith('after'))
     rows = [[k, common.fmt(v['median'], 1), common.fmt(v['p95'], 1),
              '%.0f%%' % (100.0 * v['median'] / total)] for k, v in stages.items()]
+    rows.append(['sum before the path is published', common.fmt(before, 1), '-',
+                 '%.0f%%' % (100.0 * before / total)])
     rows.append(['sum', common.fmt(total, 1), '-', '100%'])
     return common.table(['node step (in-process, same calls)', 'median ms', 'p95 ms', 'share'],
                         rows)
+
+
+def node_split_markdown(data: dict) -> str:
+    """Return the node's own split of each update (from its /diagnostics), p50 / p95 ms."""
+    names = []
+    for key in ('obstacles', 'goal'):
+        for name in data[key].get('node_stages_ms', {}):
+            if name not in names:
+                names.append(name)
+    rows = []
+    for name in names + ['input_to_path', 'outside']:
+        row = [{'input_to_path': 'node: input accepted -> path published',
+                'outside': 'outside the node (DDS both ways, executors, client)'}.get(
+                    name, name)]
+        for key in ('obstacles', 'goal'):
+            r = data[key]
+            v = {'input_to_path': r.get('node_input_to_path_ms'),
+                 'outside': r.get('outside_node_ms')}.get(name) or \
+                r.get('node_stages_ms', {}).get(name)
+            row.append('-' if not v or not v['n'] else '%s / %s' % (
+                common.fmt(v['median'], 1), common.fmt(v['p95'], 1)))
+        rows.append(row)
+    return common.table(['node stage (its /diagnostics, over DDS)', 'obstacles p50 / p95 ms',
+                         'goal p50 / p95 ms'], rows)
 
 
 def _same(path, last) -> bool:
@@ -328,7 +395,8 @@ def main() -> None:
     scene = common.paper_scene()
     data['node_stages'] = node_stages(scene, np.asarray(data['sphere_A']),
                                       np.asarray(data['sphere_B']), 20 if not args.quick else 5)
-    text = markdown(data) + '\n\n' + stages_markdown(data['node_stages'])
+    text = markdown(data) + '\n\n' + node_split_markdown(data) + '\n\n' + \
+        stages_markdown(data['node_stages'])
     p95 = data['obstacles']['latency_ms']['p95']
     notes = (
         'Node: `.venv/bin/planner --ros-args -p variant:=%s -p n:=1.5 -p '
@@ -337,7 +405,10 @@ def main() -> None:
         'obstacle sets (or two goals) so that every update invalidates the current path. '
         'plan() = the planning_ms the node reports on /diagnostics for that plan; rest = '
         'latency - plan() (DDS both ways, callbacks, worker wake-up, validity check, motion, '
-        'cables, messages; the in-process table below splits the node part). A path is '
+        'cables, messages). The node reports on /diagnostics its own time from accepting '
+        'the input (its callback) to the published path and the stages of it (second '
+        'table; "after_path" is the trajectory, cables and markers that follow the path); '
+        'the in-process table repeats the same calls in this process. A path is '
         'matched by its header stamp when the node echoes the input stamp, else by content '
         '(it differs from the previous path and keeps the clearance of the current set).\n\n'
         '- Goal "obstacle update -> new planned_path p95 <= %.0f ms": p95 %.1f ms: **%s**.'
