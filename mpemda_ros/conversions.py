@@ -462,9 +462,18 @@ def path_to_msg(path: np.ndarray, frame_id: str, stamp: Optional[Time] = None) -
     msg = Path(header=header)
     if len(path) == 0:
         return msg
-    tangents = np.diff(path, axis=0)
-    tangents = np.vstack([tangents, tangents[-1:]]) if len(tangents) else np.array([[1.0, 0, 0]])
-    quats = [_quaternion_of(m) for m in _rotations_x_to(tangents).tolist()]
+    rows = path.tolist()
+    if len(rows) <= _PYTHON_POSES:
+        # A short path (the usual planned path has 10-30 points): plain Python floats are
+        # faster than numpy's per-call overhead, which a cold cache makes 5x larger.
+        tangents = [[b[0] - a[0], b[1] - a[1], b[2] - a[2]] for a, b in zip(rows, rows[1:])]
+        tangents = tangents + tangents[-1:] if tangents else [[1.0, 0.0, 0.0]]
+        quats = [_quaternion_of(_rotation_x_to_rows(t)) for t in tangents]
+    else:
+        tangents = np.diff(path, axis=0)
+        tangents = np.vstack([tangents, tangents[-1:]]) if len(tangents) else \
+            np.array([[1.0, 0, 0]])
+        quats = [_quaternion_of(m) for m in _rotations_x_to(tangents).tolist()]
     if _FAST_POSES:
         # Slot by slot (see _FAST_POINTS): Python floats from tolist() and _quaternion_of.
         msg.poses = [_filled(PoseStamped, header=header, pose=_filled(
@@ -477,6 +486,25 @@ def path_to_msg(path: np.ndarray, frame_id: str, stamp: Optional[Time] = None) -
             orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])))
             for (x, y, z), q in zip(path.tolist(), quats)]
     return msg
+
+
+#: Paths of at most this many points get their orientations in plain Python floats.
+_PYTHON_POSES = 64
+
+
+def _rotation_x_to_rows(direction: List[float]) -> List[List[float]]:
+    """Return :func:`rotation_x_to` of one direction as nested lists, in plain Python."""
+    dx, dy, dz = direction
+    norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if not (math.isfinite(norm) and norm >= 1e-12):
+        return [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    x = (dx / norm, dy / norm, dz / norm)
+    # helper x x, helper = world z unless x is (nearly) vertical, then world y.
+    y = (-x[1], x[0], 0.0) if abs(x[2]) < 0.9 else (x[2], 0.0, -x[0])
+    scale = math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+    y = (y[0] / scale, y[1] / scale, y[2] / scale)
+    z = (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
+    return [[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]]
 
 
 def path_from_msg(msg: Path) -> np.ndarray:

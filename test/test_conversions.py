@@ -278,6 +278,28 @@ def test_path_message_equals_constructor_built_message(monkeypatch, fast):
     msg.poses[0].pose.position.x = 1.0  # still an ordinary, checked message
 
 
+def test_short_and_long_paths_get_the_same_orientations(monkeypatch):
+    # Short paths are oriented in plain Python, long ones with numpy: the same poses.
+    rng = np.random.default_rng(8)
+    path = np.concatenate([[[0.0, 0, 0], [7, 0, 0], [7, 0, 0], [7, 0, 1], [7, 0.05, 2]],
+                           np.cumsum(rng.normal(size=(30, 3)), axis=0)])
+    short = conv.path_to_msg(path, 'world')
+    monkeypatch.setattr(conv, '_PYTHON_POSES', 0)
+    long = conv.path_to_msg(path, 'world')
+    for a, b in zip(short.poses, long.poses):
+        qa, qb = a.pose.orientation, b.pose.orientation
+        assert np.allclose([qa.x, qa.y, qa.z, qa.w], [qb.x, qb.y, qb.z, qb.w], atol=1e-14)
+        assert a.pose.position == b.pose.position
+    for direction in list(rng.normal(size=(50, 3))) + [[0, 0, 1], [0, 0, -2], [0, 0.1, 0.95],
+                                                       [0, 0, 0], [1e-13, 0, 0],
+                                                       [np.nan, 0, 0]]:
+        rows = conv._rotation_x_to_rows([float(v) for v in direction])
+        np.testing.assert_allclose(rows, conv.rotation_x_to(np.asarray(direction, float)),
+                                   atol=1e-15)
+    single = conv.path_to_msg(np.array([[1.0, 2.0, 3.0]]), 'world')
+    assert len(single.poses) == 1 and single.poses[0].pose.orientation.w == 1.0
+
+
 def test_trajectory_message_times_and_velocities():
     names = ['base_feed', 'link1_yaw', 'link1_pitch']
     positions = np.array([[0.0, 0, 0], [0.5, 0.1, 0], [1.0, 0.2, 0]])
