@@ -63,3 +63,28 @@ def test_a_zero_length_link_is_a_violation(plan_and_motion):
     found = invariants.check_plan(problem, result, dataclasses.replace(motion, joints=joints))
     assert any('off its length' in v for v in found)
     assert any('motion max psi nan' in v for v in found)
+
+
+class _Recording:
+    """A scene whose distance is the distance to the origin; it keeps the points asked."""
+
+    def distance(self, points):
+        self.points = np.array(points)
+        return np.linalg.norm(points, axis=1)
+
+
+@pytest.mark.parametrize('path', [
+    [[0.0, 0, 0], [7, 0, 0], [7, 0, 0], [8.3, 1.2, -0.4], [8.3, 1.2, 0.6]],
+    [[1.0, 2.0, 3.0]],
+    [[0.0, 0, 0], [0.001, 0, 0]]])
+def test_dense_sampling_points_every_spacing_on_each_segment(path):
+    path = np.asarray(path, float)
+    scene = _Recording()
+    spacing = 0.01
+    found = invariants.dense_min_distance(scene, path, spacing)
+    truth = [path[0]]
+    for a, b in zip(path[:-1], path[1:]):
+        count = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
+        truth += [a + (k / count) * (b - a) for k in range(1, count + 1)]
+    np.testing.assert_allclose(scene.points, truth, atol=1e-12)
+    assert found == pytest.approx(min(np.linalg.norm(truth, axis=1)))
