@@ -125,6 +125,7 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
     """
     total, rest_ms, plan_ms, missed, by_stamp = [], [], [], 0, 0
     node_ms, outside_ms, stages = [], [], {}
+    legs = {'in': [], 'out': [], 'client': []}
     for k in range(warmup + count):
         msg = messages[k % len(messages)]
         with client.cond:
@@ -163,6 +164,8 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
             continue
         by_stamp += abs(hit[3] - stamp0) < 1e-6
         total.append((t_recv - t0) * 1e3)
+        with client.cond:
+            info = client.path_infos.get(int(stamp_ns))
         if diag:
             plan_ms.append(float(diag[0][1]['planning_ms']))
             rest_ms.append(total[-1] - plan_ms[-1])
@@ -175,10 +178,20 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
                     name, _, value = item.rpartition(' ')
                     if name:
                         stages.setdefault(name, []).append(float(value))
+                if info is not None:
+                    # The path's DDS sample times (system clock, as the input's stamp):
+                    # written by the node, received by this client's DDS layer.
+                    source_ns, received_ns = info
+                    # input_to_path ends when publish() returns, a little after the
+                    # sample's source time: 'in' is a lower bound.
+                    legs['in'].append((source_ns - int(stamp_ns)) * 1e-6 - node_ms[-1])
+                    legs['out'].append((received_ns - source_ns) * 1e-6)
+                    legs['client'].append(hit[1] * 1e3 - received_ns * 1e-6)
     return {'count': count, 'missed': missed, 'latency_ms': common.stats(total),
             'rest_ms': common.stats(rest_ms), 'plan_ms': common.stats(plan_ms),
             'node_input_to_path_ms': common.stats(node_ms),
             'outside_node_ms': common.stats(outside_ms),
+            'outside_split_ms': {k: common.stats(v) for k, v in legs.items()},
             'node_stages_ms': {k: common.stats(v) for k, v in stages.items()},
             'matched_by_stamp': by_stamp, 'samples_ms': total}
 
@@ -209,7 +222,7 @@ def run(updates: int) -> dict:
            'sphere_A': ca.tolist(), 'sphere_B': cb.tolist(),
            'goals': [g.tolist() for g in goals],
            'in_process_plan_ms': {'A': ra.planning_ms, 'B': rb.planning_ms}}
-    client = common.RosClient('bench_latency_client')
+    client = _Client('bench_latency_client')
     try:
         with common.PlannerProcess(params, 'latency_planner') as node:
             t0 = time.perf_counter()
@@ -258,6 +271,26 @@ def run(updates: int) -> dict:
     finally:
         client.close()
     return out
+
+
+class _Client(common.RosClient):
+    """The bench client, whose planned_path callback also gets the DDS message info.
+
+    ``path_infos`` maps a path's stamp (ns) to its (source_timestamp, received_timestamp)
+    in ns (system clock): when the node wrote it and when this client's DDS layer received
+    it. No second subscription: the node's publisher serves exactly the readers it would.
+    """
+
+    def __init__(self, name: str) -> None:
+        self.path_infos = {}
+        super().__init__(name)
+
+    def _on_path(self, msg, info) -> None:
+        super()._on_path(msg)
+        stamp = msg.header.stamp.sec * 1000000000 + msg.header.stamp.nanosec
+        with self.cond:
+            self.path_infos[stamp] = (int(info['source_timestamp']),
+                                      int(info['received_timestamp']))
 
 
 def node_stages(scene, ca, cb, repeats: int) -> dict:
@@ -347,14 +380,19 @@ def node_split_markdown(data: dict) -> str:
             if name not in names:
                 names.append(name)
     rows = []
-    for name in names + ['input_to_path', 'outside']:
-        row = [{'input_to_path': 'node: input accepted -> path published',
-                'outside': 'outside the node (DDS both ways, executors, client)'}.get(
-                    name, name)]
+    labels = {'input_to_path': 'node: input accepted -> path published',
+              'outside': 'outside the node (DDS both ways, executors, client)',
+              'in': '- client publish -> node accepted (DDS, node executor, callback; '
+                    'a lower bound)',
+              'out': '- node writes the path -> client DDS receives it',
+              'client': '- client DDS receipt -> client callback (client executor)'}
+    for name in names + ['input_to_path', 'outside', 'in', 'out', 'client']:
+        row = [labels.get(name, name)]
         for key in ('obstacles', 'goal'):
             r = data[key]
             v = {'input_to_path': r.get('node_input_to_path_ms'),
                  'outside': r.get('outside_node_ms')}.get(name) or \
+                r.get('outside_split_ms', {}).get(name) or \
                 r.get('node_stages_ms', {}).get(name)
             row.append('-' if not v or not v['n'] else '%s / %s' % (
                 common.fmt(v['median'], 1), common.fmt(v['p95'], 1)))
