@@ -56,6 +56,9 @@ REPLAN_POLICIES = ('on_invalid', 'always')
 FEED_STEP = 0.02
 #: At most this many motion frames enter the whole-body clearance check of on_invalid.
 BODY_CHECK_FRAMES = 120
+#: A goal at least this far from every obstacle and wall (scene.distance) is not inside
+#: one; nearer goals are checked obstacle by obstacle (m).
+GOAL_FREE_DISTANCE = 1e-9
 
 #: Reliable, transient local, depth 1: late joiners (RViz, controllers) get the last plan.
 LATCHED_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
@@ -243,6 +246,7 @@ class PlannerNode(Node):
         self._input_received = time.perf_counter()  # when the newest input was accepted
         self._timing: Dict[str, float] = {}  # worker only: stage times of the last plan (ms)
         self._last_mark = 0.0              # worker only: perf_counter of the last stage mark
+        self._deferred_log = ''            # worker only: an info line to log after the path
         self._goal_stamp_ns = self._input_stamp_ns  # of the goal (goal_pose or parameter)
         self._accepted_goal_stamp_ns = self._goal_stamp_ns
         self._cloud_received: Optional[float] = None  # monotonic time of the last cloud
@@ -504,8 +508,15 @@ class PlannerNode(Node):
                     return  # shutting down: publishers may already be gone
                 self._report_internal_error(error)
             finally:
+                self._flush_log()
                 with self._lock:
                     self._planning = False
+
+    def _flush_log(self) -> None:
+        """Log the message deferred until the path is published (worker thread only)."""
+        text, self._deferred_log = self._deferred_log, ''
+        if text:
+            self.get_logger().info(text)
 
     def _report_internal_error(self, error: Exception) -> None:
         try:
@@ -552,6 +563,8 @@ class PlannerNode(Node):
 
     def _goal_problem(self, scene: scene_mod.Scene, goal: np.ndarray) -> Optional[str]:
         """Return why the goal cannot be planned to (inside an obstacle or a wall), or None."""
+        if float(scene.distance(goal.reshape(1, 3))[0]) > GOAL_FREE_DISTANCE:
+            return None  # clear of everything: one stacked evaluation, no names needed
         distances = scene.distances_by_obstacle(goal.reshape(1, 3))[0]
         names = [getattr(o, 'name', '') or type(o).__name__ for o in scene.obstacles] + \
             [getattr(w, 'name', '') or 'wall %d' % i for i, w in enumerate(scene.walls)]
@@ -587,9 +600,11 @@ class PlannerNode(Node):
                 self._publish_diagnostics('OK', 'SUCCEEDED: plan still valid for the new '
                                           'obstacles', result=self._plan.result)
                 return
-            self.get_logger().info('replanning: %s' % reason)
+            # Logged once the path is out (or the attempt ended): logging costs ~1 ms.
+            self._deferred_log = 'replanning: %s' % reason
         reason = self._goal_problem(scene, goal)
         if reason:
+            self._flush_log()
             self._reject_goal(snap, reason)
             return
         problem = PlanningProblem(scene=scene, start=np.array(settings['start'], float),
@@ -599,12 +614,15 @@ class PlannerNode(Node):
         self._mark('prepare')
         result = planners.plan(problem, cancel=lambda: self._stale(preempt))
         self._mark('plan')
+        if not result.succeeded:
+            self._flush_log()  # before the outcome's own log lines
         if self._stop:
             return
         if self._preempt_version != preempt:
             self._requeue(kinds)  # a newer goal, parameter or replan: drop, plan again
             return
         if result.status is PlanStatus.CANCELLED or self._cancel_requested:
+            self._flush_log()
             self._last_attempt_ok = False
             self.get_logger().warning('plan cancelled; the last plan stays published')
             self._publish_diagnostics('WARN', 'CANCELLED: cancelled by ~/cancel', result=result)
@@ -668,6 +686,7 @@ class PlannerNode(Node):
             motion = follow.compute_motion(result.path, arm, problem.straight_length,
                                            feed_step=FEED_STEP)
         except ValueError as error:
+            self._flush_log()
             self.get_logger().error('no motion for the planned path: %s' % error)
             motion = None
         self._mark('motion')
@@ -684,6 +703,7 @@ class PlannerNode(Node):
             late = invariants.check_plan(dataclasses.replace(problem, scene=newest), result,
                                          motion)
             if late:
+                self._flush_log()
                 self.get_logger().info('replanning: the plan violates obstacles that '
                                        'arrived while planning: %s' % '; '.join(late))
                 self._requeue(kinds | {'obstacles'})
@@ -700,6 +720,7 @@ class PlannerNode(Node):
         self._publish_path(result, frame_id, int(snap['input_stamp_ns']))
         self._mark('path')
         self._timing['input_to_path'] = (self._last_mark - snap['received']) * 1e3
+        self._flush_log()
         model = cables.CableModel(per_link=int(settings['cables.per_link']),
                                   radius=float(settings['cables.radius']),
                                   disc_offset=float(settings['cables.disc_offset']))
@@ -739,6 +760,7 @@ class PlannerNode(Node):
     def _invariant_violated(self, problem: PlanningProblem, result: PlanResult, snap: dict,
                             kinds: Set[str], violations: List[str]) -> None:
         """Report a result that breaks its own claims; it is never published."""
+        self._flush_log()
         self._last_attempt_ok = False
         if 'goal' in kinds:
             self._restore_goal(snap['version'])

@@ -193,6 +193,11 @@ def test_process_with_params_file_full_interface_then_sigint(client):
     assert seconds < 1.0
     assert 'Traceback' not in process.stderr, process.stderr
     assert 'plan SUCCEEDED: variant ES3' in process.stderr
+    # The reason for replanning is logged after the new path is out, but before its summary.
+    lines = process.stderr.splitlines()
+    replans = [i for i, line in enumerate(lines) if 'replanning: new obstacles' in line]
+    assert replans, process.stderr
+    assert any('plan SUCCEEDED' in line for line in lines[replans[0] + 1:]), process.stderr
 
 
 def test_process_no_arguments_one_summary_then_sigterm(client):
