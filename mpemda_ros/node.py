@@ -279,7 +279,8 @@ class PlannerNode(Node):
         self._stream_timer = self.create_timer(1.0 / float(self._settings['setpoint_rate']),
                                                self._on_stream_timer)
         self.create_timer(1.0, self._on_diagnostics_timer)
-        self.create_timer(0.1, self._on_cloud_watchdog)
+        self._watchdog_timer = self.create_timer(0.1, self._on_cloud_watchdog)
+        self._update_timers()
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._worker = threading.Thread(target=self._run, name='mpemda_planner_worker',
@@ -335,7 +336,26 @@ class PlannerNode(Node):
             self.destroy_timer(self._stream_timer)
             self._stream_timer = self.create_timer(1.0 / float(new['setpoint_rate']),
                                                    self._on_stream_timer)
+        self._update_timers()
         return SetParametersResult(successful=True)
+
+    def _update_timers(self) -> None:
+        """Run the stream timer only while streaming, the cloud watchdog only while watching.
+
+        Every executor wake-up holds the GIL for ~0.7 ms (rclpy's Python executor), time
+        the worker loses while planning: an idle node wakes once a second, not 31 times.
+        Executor thread only (construction, parameter and cloud callbacks, the watchdog).
+        """
+        with self._lock:
+            streaming = bool(self._settings['stream_setpoints'])
+            watching = float(self._settings['cloud.timeout']) > 0.0 and \
+                self._cloud_received is not None and not self._cloud_stale
+        for timer, wanted in ((self._stream_timer, streaming),
+                              (self._watchdog_timer, watching)):
+            if wanted and timer.is_canceled():
+                timer.reset()
+            elif not wanted and not timer.is_canceled():
+                timer.cancel()
 
     # ------------------------------------------------------------------ callbacks
     def _request_locked(self, kind: str, stamp_ns: int = 0) -> None:
@@ -427,6 +447,7 @@ class PlannerNode(Node):
             self._cloud_received = time.monotonic()
             resumed, self._cloud_stale = self._cloud_stale, False
             self._request_locked('obstacles', _stamp_ns(msg.header.stamp))
+        self._update_timers()
         if resumed:
             self.get_logger().info('obstacle_cloud resumed')
 
@@ -441,6 +462,7 @@ class PlannerNode(Node):
             if age <= timeout:
                 return
             self._cloud_stale = True
+        self._update_timers()  # stopped until the next cloud
         reason = ('no obstacle_cloud for %.1f s (cloud.timeout %g s); the last cloud is kept'
                   % (age, timeout))
         self.get_logger().warning('cloud stale: %s' % reason)

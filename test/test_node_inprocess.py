@@ -360,6 +360,30 @@ def test_trajectory_names_and_timing(fresh):
     assert np.all(np.abs(angles) < math.pi)
 
 
+def test_stream_setpoints_off_and_on_and_a_new_rate(fresh):
+    # stream_setpoints: false stops the stream (and its timer); true restarts it, also at a
+    # rate changed meanwhile.
+    planner, client = fresh
+    try:
+        assert client.set_parameters(stream_setpoints=False)[0].successful
+        time.sleep(0.2)
+        assert planner._stream_timer.is_canceled()
+        before = client.count('setpoints')
+        time.sleep(0.4)
+        assert client.count('setpoints') == before
+        assert client.set_parameters(setpoint_rate=40.0)[0].successful
+        time.sleep(0.3)
+        assert client.count('setpoints') == before
+        assert client.set_parameters(stream_setpoints=True)[0].successful
+        time.sleep(0.1)
+        start = client.count('setpoints')
+        time.sleep(1.0)
+        assert 25 <= client.count('setpoints') - start <= 50  # 40 Hz
+    finally:
+        reset = client.set_parameters(stream_setpoints=True, setpoint_rate=20.0)
+        assert all(r.successful for r in reset)
+
+
 def test_setpoints_and_cable_commands_stream(fresh):
     _, client = fresh
     after_sp, after_cc = client.count('setpoints'), client.count('cables')
