@@ -13,6 +13,7 @@ Conventions
   while our :class:`~mpemda_ros.scene.Cylinder` has its origin at the bottom face centre.
 """
 
+import array
 import math
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
@@ -496,13 +497,49 @@ def path_to_msg(path: np.ndarray, frame_id: str, stamp: Optional[Time] = None) -
     msg = Path(header=header)
     if len(path) == 0:
         return msg
-    tangents = np.diff(path, axis=0)
-    tangents = np.vstack([tangents, tangents[-1:]]) if len(tangents) else np.array([[1.0, 0, 0]])
-    quats = [_quaternion_of(m) for m in _rotations_x_to(tangents).tolist()]
-    msg.poses = [PoseStamped(header=header, pose=PoseMsg(
-        position=Point(x=x, y=y, z=z), orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])))
-        for (x, y, z), q in zip(path.tolist(), quats)]
+    rows = path.tolist()
+    if len(rows) <= _PYTHON_POSES:
+        # A short path (the usual planned path has 10-30 points): plain Python floats are
+        # faster than numpy's per-call overhead, which a cold cache makes 5x larger.
+        tangents = [[b[0] - a[0], b[1] - a[1], b[2] - a[2]] for a, b in zip(rows, rows[1:])]
+        tangents = tangents + tangents[-1:] if tangents else [[1.0, 0.0, 0.0]]
+        quats = [_quaternion_of(_rotation_x_to_rows(t)) for t in tangents]
+    else:
+        tangents = np.diff(path, axis=0)
+        tangents = np.vstack([tangents, tangents[-1:]]) if len(tangents) else \
+            np.array([[1.0, 0, 0]])
+        quats = [_quaternion_of(m) for m in _rotations_x_to(tangents).tolist()]
+    if _FAST_POSES:
+        # Slot by slot (see _FAST_POINTS): Python floats from tolist() and _quaternion_of.
+        msg.poses = [_filled(PoseStamped, header=header, pose=_filled(
+            PoseMsg, position=_filled(Point, x=x, y=y, z=z),
+            orientation=_filled(Quaternion, x=q[0], y=q[1], z=q[2], w=q[3])))
+            for (x, y, z), q in zip(path.tolist(), quats)]
+    else:
+        msg.poses = [PoseStamped(header=header, pose=PoseMsg(
+            position=Point(x=x, y=y, z=z),
+            orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])))
+            for (x, y, z), q in zip(path.tolist(), quats)]
     return msg
+
+
+#: Paths of at most this many points get their orientations in plain Python floats.
+_PYTHON_POSES = 64
+
+
+def _rotation_x_to_rows(direction: List[float]) -> List[List[float]]:
+    """Return :func:`rotation_x_to` of one direction as nested lists, in plain Python."""
+    dx, dy, dz = direction
+    norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if not (math.isfinite(norm) and norm >= 1e-12):
+        return [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    x = (dx / norm, dy / norm, dz / norm)
+    # helper x x, helper = world z unless x is (nearly) vertical, then world y.
+    y = (-x[1], x[0], 0.0) if abs(x[2]) < 0.9 else (x[2], 0.0, -x[0])
+    scale = math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+    y = (y[0] / scale, y[1] / scale, y[2] / scale)
+    z = (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
+    return [[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]]
 
 
 def path_from_msg(msg: Path) -> np.ndarray:
@@ -557,12 +594,59 @@ def joint_trajectory_msg(joint_names: Sequence[str], positions: np.ndarray,
     nanoseconds = np.rint(clipped * 1e9).astype(np.int64)
     seconds = (nanoseconds // 1_000_000_000).tolist()
     remainders = (nanoseconds % 1_000_000_000).tolist()
-    msg.points = [JointTrajectoryPoint(
-        positions=position_bytes[i * width:(i + 1) * width],
-        velocities=velocity_bytes[i * width:(i + 1) * width],
-        time_from_start=Duration(sec=sec, nanosec=nanosec))
-        for i, (sec, nanosec) in enumerate(zip(seconds, remainders))]
+    if _FAST_POINTS:
+        msg.points = [_trajectory_point(position_bytes[i * width:(i + 1) * width],
+                                        velocity_bytes[i * width:(i + 1) * width], sec, nanosec)
+                      for i, (sec, nanosec) in enumerate(zip(seconds, remainders))]
+    else:
+        msg.points = [JointTrajectoryPoint(
+            positions=position_bytes[i * width:(i + 1) * width],
+            velocities=velocity_bytes[i * width:(i + 1) * width],
+            time_from_start=Duration(sec=sec, nanosec=nanosec))
+            for i, (sec, nanosec) in enumerate(zip(seconds, remainders))]
     return msg
+
+
+def _slotted(*classes: type) -> bool:
+    """Return whether every generated message class keeps each field ``f`` in slot ``_f``."""
+    return all({'_check_fields'} | {'_' + name for name in cls.get_fields_and_field_types()}
+               <= set(getattr(cls, '__slots__', ())) for cls in classes)
+
+
+#: The generated message classes keep every field ``f`` in the slot ``_f`` (rosidl's Python
+#: generator); then trajectory points and path poses are filled slot by slot (6 us -> 1 us
+#: a point: the constructor's keyword handling, field checks, per-call imports and default
+#: sub-messages are skipped; the values are float64 bytes, Python floats and ints made
+#: here). test_conversions checks that the messages equal the constructor's, field by field
+#: and serialized.
+_FAST_POINTS = _slotted(JointTrajectoryPoint, Duration)
+_FAST_POSES = _slotted(PoseStamped, PoseMsg, Point, Quaternion)
+
+
+def _filled(cls: type, **fields: object) -> object:
+    """Return a message of ``cls`` with every field given (already of the field's type)."""
+    msg = cls.__new__(cls)
+    msg._check_fields = False
+    for name, value in fields.items():
+        setattr(msg, '_' + name, value)
+    return msg
+
+
+def _trajectory_point(positions: bytes, velocities: bytes, sec: int,
+                      nanosec: int) -> JointTrajectoryPoint:
+    """Return a JointTrajectoryPoint of float64 bytes and a checked (sec, nanosec)."""
+    duration = Duration.__new__(Duration)
+    duration._check_fields = False
+    duration._sec = sec
+    duration._nanosec = nanosec
+    point = JointTrajectoryPoint.__new__(JointTrajectoryPoint)
+    point._check_fields = False
+    point._positions = array.array('d', positions)
+    point._velocities = array.array('d', velocities)
+    point._accelerations = array.array('d')
+    point._effort = array.array('d')
+    point._time_from_start = duration
+    return point
 
 
 def joint_state_msg(joint_names: Sequence[str], positions: Sequence[float],

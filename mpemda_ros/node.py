@@ -17,6 +17,7 @@ worker prepared.
 """
 
 import dataclasses
+import gc
 import math
 import os
 import signal
@@ -55,6 +56,9 @@ REPLAN_POLICIES = ('on_invalid', 'always')
 FEED_STEP = 0.02
 #: At most this many motion frames enter the whole-body clearance check of on_invalid.
 BODY_CHECK_FRAMES = 120
+#: A goal at least this far from every obstacle and wall (scene.distance) is not inside
+#: one; nearer goals are checked obstacle by obstacle (m).
+GOAL_FREE_DISTANCE = 1e-9
 
 #: Reliable, transient local, depth 1: late joiners (RViz, controllers) get the last plan.
 LATCHED_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
@@ -239,6 +243,10 @@ class PlannerNode(Node):
         self._version = 0              # bumped by every input change (input sequence number)
         self._preempt_version = 0      # bumped by the changes that cancel a running plan
         self._input_stamp_ns = self.get_clock().now().nanoseconds  # of the newest input
+        self._input_received = time.perf_counter()  # when the newest input was accepted
+        self._timing: Dict[str, float] = {}  # worker only: stage times of the last plan (ms)
+        self._last_mark = 0.0              # worker only: perf_counter of the last stage mark
+        self._deferred_log = ''            # worker only: an info line to log after the path
         self._goal_stamp_ns = self._input_stamp_ns  # of the goal (goal_pose or parameter)
         self._accepted_goal_stamp_ns = self._goal_stamp_ns
         self._cloud_received: Optional[float] = None  # monotonic time of the last cloud
@@ -271,7 +279,8 @@ class PlannerNode(Node):
         self._stream_timer = self.create_timer(1.0 / float(self._settings['setpoint_rate']),
                                                self._on_stream_timer)
         self.create_timer(1.0, self._on_diagnostics_timer)
-        self.create_timer(0.1, self._on_cloud_watchdog)
+        self._watchdog_timer = self.create_timer(0.1, self._on_cloud_watchdog)
+        self._update_timers()
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._worker = threading.Thread(target=self._run, name='mpemda_planner_worker',
@@ -327,7 +336,26 @@ class PlannerNode(Node):
             self.destroy_timer(self._stream_timer)
             self._stream_timer = self.create_timer(1.0 / float(new['setpoint_rate']),
                                                    self._on_stream_timer)
+        self._update_timers()
         return SetParametersResult(successful=True)
+
+    def _update_timers(self) -> None:
+        """Run the stream timer only while streaming, the cloud watchdog only while watching.
+
+        Every executor wake-up holds the GIL for ~0.7 ms (rclpy's Python executor), time
+        the worker loses while planning: an idle node wakes once a second, not 31 times.
+        Executor thread only (construction, parameter and cloud callbacks, the watchdog).
+        """
+        with self._lock:
+            streaming = bool(self._settings['stream_setpoints'])
+            watching = float(self._settings['cloud.timeout']) > 0.0 and \
+                self._cloud_received is not None and not self._cloud_stale
+        for timer, wanted in ((self._stream_timer, streaming),
+                              (self._watchdog_timer, watching)):
+            if wanted and timer.is_canceled():
+                timer.reset()
+            elif not wanted and not timer.is_canceled():
+                timer.cancel()
 
     # ------------------------------------------------------------------ callbacks
     def _request_locked(self, kind: str, stamp_ns: int = 0) -> None:
@@ -340,6 +368,7 @@ class PlannerNode(Node):
         if kind != 'obstacles' or (self._planning and 'obstacles' not in self._running_kinds):
             self._preempt_version += 1
         self._input_stamp_ns = stamp_ns or self.get_clock().now().nanoseconds
+        self._input_received = time.perf_counter()
         self._kinds.add(kind)
         self._wake.notify_all()
 
@@ -418,6 +447,7 @@ class PlannerNode(Node):
             self._cloud_received = time.monotonic()
             resumed, self._cloud_stale = self._cloud_stale, False
             self._request_locked('obstacles', _stamp_ns(msg.header.stamp))
+        self._update_timers()
         if resumed:
             self.get_logger().info('obstacle_cloud resumed')
 
@@ -432,6 +462,7 @@ class PlannerNode(Node):
             if age <= timeout:
                 return
             self._cloud_stale = True
+        self._update_timers()  # stopped until the next cloud
         reason = ('no obstacle_cloud for %.1f s (cloud.timeout %g s); the last cloud is kept'
                   % (age, timeout))
         self.get_logger().warning('cloud stale: %s' % reason)
@@ -472,6 +503,7 @@ class PlannerNode(Node):
             'version': self._version, 'preempt': self._preempt_version,
             'input_stamp_ns': self._input_stamp_ns, 'goal_stamp_ns': self._goal_stamp_ns,
             'planning_started_ns': self.get_clock().now().nanoseconds,
+            'received': self._input_received, 'woken': time.perf_counter(),
             'settings': dict(self._settings),
             'base_scene': self._base_scene, 'goal': self._goal.copy(),
             'goal_direction': None if self._goal_direction is None
@@ -498,8 +530,15 @@ class PlannerNode(Node):
                     return  # shutting down: publishers may already be gone
                 self._report_internal_error(error)
             finally:
+                self._flush_log()
                 with self._lock:
                     self._planning = False
+
+    def _flush_log(self) -> None:
+        """Log the message deferred until the path is published (worker thread only)."""
+        text, self._deferred_log = self._deferred_log, ''
+        if text:
+            self.get_logger().info(text)
 
     def _report_internal_error(self, error: Exception) -> None:
         try:
@@ -546,6 +585,8 @@ class PlannerNode(Node):
 
     def _goal_problem(self, scene: scene_mod.Scene, goal: np.ndarray) -> Optional[str]:
         """Return why the goal cannot be planned to (inside an obstacle or a wall), or None."""
+        if float(scene.distance(goal.reshape(1, 3))[0]) > GOAL_FREE_DISTANCE:
+            return None  # clear of everything: one stacked evaluation, no names needed
         distances = scene.distances_by_obstacle(goal.reshape(1, 3))[0]
         names = [getattr(o, 'name', '') or type(o).__name__ for o in scene.obstacles] + \
             [getattr(w, 'name', '') or 'wall %d' % i for i, w in enumerate(scene.walls)]
@@ -556,8 +597,16 @@ class PlannerNode(Node):
         where = 'outside the walls' if inside[0] in walls else 'inside an obstacle'
         return 'goal %s is %s (%s)' % (np.round(goal, 4).tolist(), where, ', '.join(inside))
 
+    def _mark(self, stage: str) -> None:
+        """Record the time since the previous mark as ``stage`` (ms, worker thread only)."""
+        now = time.perf_counter()
+        self._timing[stage] = self._timing.get(stage, 0.0) + (now - self._last_mark) * 1e3
+        self._last_mark = now
+
     def _handle(self, kinds: Set[str], snap: dict) -> None:
         preempt, settings = snap['preempt'], snap['settings']
+        self._timing = {'wake': (snap['woken'] - snap['received']) * 1e3}
+        self._last_mark = snap['woken']
         if 'replan' in kinds:
             self._reload_scene_file(snap)
         scene = self._build_scene(snap)
@@ -568,26 +617,34 @@ class PlannerNode(Node):
         if kinds == {'obstacles'} and settings['replan_policy'] == 'on_invalid' and \
                 self._plan is not None and self._last_attempt_ok:
             reason = self._violation(scene, settings)
+            self._mark('check')
             if reason is None:
                 self._publish_diagnostics('OK', 'SUCCEEDED: plan still valid for the new '
                                           'obstacles', result=self._plan.result)
                 return
-            self.get_logger().info('replanning: %s' % reason)
+            # Logged once the path is out (or the attempt ended): logging costs ~1 ms.
+            self._deferred_log = 'replanning: %s' % reason
         reason = self._goal_problem(scene, goal)
         if reason:
+            self._flush_log()
             self._reject_goal(snap, reason)
             return
         problem = PlanningProblem(scene=scene, start=np.array(settings['start'], float),
                                   goal=goal, straight_length=float(settings['straight_length']),
                                   config=planner_config(settings),
                                   goal_direction=snap['goal_direction'])
+        self._mark('prepare')
         result = planners.plan(problem, cancel=lambda: self._stale(preempt))
+        self._mark('plan')
+        if not result.succeeded:
+            self._flush_log()  # before the outcome's own log lines
         if self._stop:
             return
         if self._preempt_version != preempt:
             self._requeue(kinds)  # a newer goal, parameter or replan: drop, plan again
             return
         if result.status is PlanStatus.CANCELLED or self._cancel_requested:
+            self._flush_log()
             self._last_attempt_ok = False
             self.get_logger().warning('plan cancelled; the last plan stays published')
             self._publish_diagnostics('WARN', 'CANCELLED: cancelled by ~/cancel', result=result)
@@ -651,11 +708,14 @@ class PlannerNode(Node):
             motion = follow.compute_motion(result.path, arm, problem.straight_length,
                                            feed_step=FEED_STEP)
         except ValueError as error:
+            self._flush_log()
             self.get_logger().error('no motion for the planned path: %s' % error)
             motion = None
+        self._mark('motion')
         # The invariant: what will be published keeps the limits the result claims,
         # recomputed independently of the planner (mpemda_ros.invariants).
         violations = invariants.check_plan(problem, result, motion)
+        self._mark('invariants')
         if violations:
             self._invariant_violated(problem, result, snap, kinds, violations)
             return
@@ -665,6 +725,7 @@ class PlannerNode(Node):
             late = invariants.check_plan(dataclasses.replace(problem, scene=newest), result,
                                          motion)
             if late:
+                self._flush_log()
                 self.get_logger().info('replanning: the plan violates obstacles that '
                                        'arrived while planning: %s' % '; '.join(late))
                 self._requeue(kinds | {'obstacles'})
@@ -679,6 +740,9 @@ class PlannerNode(Node):
         # that joint_trajectory and planner_markers always match planned_path.
         frame_id = str(settings['frame_id'])
         self._publish_path(result, frame_id, int(snap['input_stamp_ns']))
+        self._mark('path')
+        self._timing['input_to_path'] = (self._last_mark - snap['received']) * 1e3
+        self._flush_log()
         model = cables.CableModel(per_link=int(settings['cables.per_link']),
                                   radius=float(settings['cables.radius']),
                                   disc_offset=float(settings['cables.disc_offset']))
@@ -706,7 +770,8 @@ class PlannerNode(Node):
                                        'n/a' if result.n is None else '%g' % result.n,
                                        m.P_long, m.max_psi_deg, m.min_d_obs, m.J100,
                                        result.planning_ms))
-        self._publish_diagnostics('OK', 'SUCCEEDED', result=result)
+        self._mark('after_path')
+        self._publish_diagnostics('OK', 'SUCCEEDED', result=result, timing=self._timing)
 
     def _obstacle_snapshot(self, goal: np.ndarray) -> dict:
         with self._lock:
@@ -717,6 +782,7 @@ class PlannerNode(Node):
     def _invariant_violated(self, problem: PlanningProblem, result: PlanResult, snap: dict,
                             kinds: Set[str], violations: List[str]) -> None:
         """Report a result that breaks its own claims; it is never published."""
+        self._flush_log()
         self._last_attempt_ok = False
         if 'goal' in kinds:
             self._restore_goal(snap['version'])
@@ -767,7 +833,8 @@ class PlannerNode(Node):
 
     def _publish_diagnostics(self, level: str, message: str,
                              result: Optional[PlanResult] = None,
-                             input_warning: str = '') -> None:
+                             input_warning: str = '',
+                             timing: Optional[Dict[str, float]] = None) -> None:
         if result is None and self._plan is not None:
             result = self._plan.result
         values: Dict[str, object] = {'status': '', 'reason': '', 'variant': '', 'n': '',
@@ -800,6 +867,12 @@ class PlannerNode(Node):
             values['scene_warning'] = self._scene_warning
         if input_warning:
             values['input_warning'] = input_warning
+        if timing:
+            # Where the node's time went for this plan (ms, worker clock): from accepting
+            # the input to the published path, and each stage (docs/interface.md).
+            values['input_to_path_ms'] = timing.get('input_to_path', '')
+            values['stages_ms'] = ', '.join('%s %.2f' % (k, v) for k, v in timing.items()
+                                            if k != 'input_to_path')
         msg = conversions.diagnostics_msg(level, message, values,
                                           stamp=self.get_clock().now().to_msg())
         self._last_diagnostics = msg
@@ -848,6 +921,12 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
     try:
         node = PlannerNode()
         executor.add_node(node)
+        # Everything made so far (modules, message classes, the node) lives as long as the
+        # process: keep it out of the cyclic garbage collector. Else a full collection
+        # scans those ~65 000 objects every few updates, a 25-75 ms pause of the worker
+        # (measured: p95 of the GC time per update 26-32 ms, after freezing 0.7 ms).
+        gc.collect()
+        gc.freeze()
         while not _STOP_SIGNALS and rclpy.ok():
             executor.spin_once(timeout_sec=SPIN_PERIOD)
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mpemda_ros import conversions as conv
@@ -244,6 +245,61 @@ def test_path_message_round_trip_and_orientation():
     assert np.allclose(x_axis, np.array([1, 1, 0]) / math.sqrt(2))
 
 
+@pytest.mark.parametrize('fast', [True, False])
+def test_path_message_equals_constructor_built_message(monkeypatch, fast):
+    from geometry_msgs.msg import Pose, Quaternion
+    from nav_msgs.msg import Path
+    from rclpy.serialization import deserialize_message, serialize_message
+    monkeypatch.setattr(conv, '_FAST_POSES', fast and conv._FAST_POSES)
+    rng = np.random.default_rng(5)
+    path = np.concatenate([[[0.0, 0, 0], [7, 0, 0], [7, 0, 0]], rng.normal(size=(20, 3))])
+    stamp = conv.Time(sec=12, nanosec=345)
+    msg = conv.path_to_msg(path, 'world', stamp)
+    # The truth: constructors, and each orientation from rotation_x_to of the tangent.
+    tangents = np.vstack([np.diff(path, axis=0), path[-1:] - path[-2:-1]])
+    truth = Path()
+    truth.header.frame_id, truth.header.stamp = 'world', stamp
+    for p, t in zip(path, tangents):
+        q = conv.matrix_to_quaternion(conv.rotation_x_to(t))
+        truth.poses.append(PoseStamped(header=truth.header, pose=Pose(
+            position=Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+            orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))))
+    assert len(msg.poses) == len(truth.poses)
+    for got, want in zip(msg.poses, truth.poses):
+        assert got.header == want.header and got.pose.position == want.pose.position
+        a = [got.pose.orientation.x, got.pose.orientation.y, got.pose.orientation.z,
+             got.pose.orientation.w]
+        b = [want.pose.orientation.x, want.pose.orientation.y, want.pose.orientation.z,
+             want.pose.orientation.w]
+        assert all(type(v) is float for v in a)
+        assert np.allclose(a, b, atol=1e-12) or np.allclose(a, -np.array(b), atol=1e-12)
+    back = deserialize_message(serialize_message(msg), Path)
+    assert back == msg and np.array_equal(conv.path_from_msg(back), path)
+    msg.poses[0].pose.position.x = 1.0  # still an ordinary, checked message
+
+
+def test_short_and_long_paths_get_the_same_orientations(monkeypatch):
+    # Short paths are oriented in plain Python, long ones with numpy: the same poses.
+    rng = np.random.default_rng(8)
+    path = np.concatenate([[[0.0, 0, 0], [7, 0, 0], [7, 0, 0], [7, 0, 1], [7, 0.05, 2]],
+                           np.cumsum(rng.normal(size=(30, 3)), axis=0)])
+    short = conv.path_to_msg(path, 'world')
+    monkeypatch.setattr(conv, '_PYTHON_POSES', 0)
+    long = conv.path_to_msg(path, 'world')
+    for a, b in zip(short.poses, long.poses):
+        qa, qb = a.pose.orientation, b.pose.orientation
+        assert np.allclose([qa.x, qa.y, qa.z, qa.w], [qb.x, qb.y, qb.z, qb.w], atol=1e-14)
+        assert a.pose.position == b.pose.position
+    for direction in list(rng.normal(size=(50, 3))) + [[0, 0, 1], [0, 0, -2], [0, 0.1, 0.95],
+                                                       [0, 0, 0], [1e-13, 0, 0],
+                                                       [np.nan, 0, 0]]:
+        rows = conv._rotation_x_to_rows([float(v) for v in direction])
+        np.testing.assert_allclose(rows, conv.rotation_x_to(np.asarray(direction, float)),
+                                   atol=1e-15)
+    single = conv.path_to_msg(np.array([[1.0, 2.0, 3.0]]), 'world')
+    assert len(single.poses) == 1 and single.poses[0].pose.orientation.w == 1.0
+
+
 def test_trajectory_message_times_and_velocities():
     names = ['base_feed', 'link1_yaw', 'link1_pitch']
     positions = np.array([[0.0, 0, 0], [0.5, 0.1, 0], [1.0, 0.2, 0]])
@@ -253,6 +309,43 @@ def test_trajectory_message_times_and_velocities():
     t = [p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in msg.points]
     assert np.allclose(t, times)
     assert np.allclose(msg.points[1].velocities, [0.5, 0.1, 0.0])
+
+
+def _trajectory_by_constructors(names, positions, times):
+    """The truth: every point made by the message constructors from Python floats."""
+    dt = np.gradient(times)
+    velocities = np.gradient(positions, axis=0) / np.where(dt > 0, dt, np.inf)[:, None]
+    msg = JointTrajectory(joint_names=list(names))
+    msg.header.frame_id = 'world'
+    msg.points = [JointTrajectoryPoint(positions=[float(v) for v in p],
+                                       velocities=[float(v) for v in v_],
+                                       time_from_start=conv.duration_from_seconds(t))
+                  for p, v_, t in zip(positions.tolist(), velocities.tolist(), times.tolist())]
+    return msg
+
+
+@pytest.mark.parametrize('fast', [True, False])
+def test_joint_trajectory_equals_constructor_built_message(monkeypatch, fast):
+    # The points are filled slot by slot when the generated classes allow it; the message
+    # must equal (and serialize as) the one the constructors build, and stay a valid message.
+    from rclpy.serialization import deserialize_message, serialize_message
+    monkeypatch.setattr(conv, '_FAST_POINTS', fast and conv._FAST_POINTS)
+    rng = np.random.default_rng(3)
+    names = ['base_feed'] + ['j%d' % i for i in range(6)]
+    positions = rng.normal(size=(40, 7))
+    times = np.concatenate([[0.0], np.cumsum(rng.uniform(0.0, 0.2, 39))])
+    times[5] = times[4]  # two points at one time: velocity 0 there
+    times[-1] = 1.9999999995  # rounds up to a whole second
+    msg = conv.joint_trajectory_msg(names, positions, times, 'world')
+    truth = _trajectory_by_constructors(names, positions, times)
+    assert msg == truth
+    data = serialize_message(msg)
+    assert data == serialize_message(truth)
+    back = deserialize_message(data, JointTrajectory)
+    assert back == truth and back.points[-1].time_from_start.sec == 2
+    assert list(back.points[7].accelerations) == [] and list(back.points[7].effort) == []
+    back.points[0].positions[0] = 1.5  # the arrays are ordinary float64 arrays
+    msg.points[0].positions = [1.0] * 7
 
 
 def test_duration_conversion():

@@ -321,6 +321,29 @@ def test_goal_pose_gives_path_to_goal(fresh):
     assert msg.header.frame_id == 'world'
 
 
+def test_diagnostics_split_the_time_to_the_path(fresh):
+    # The node reports where its time went from accepting an input to publishing the path:
+    # the stages add up to it, plan() is within its stage, and it is within the latency
+    # the client measures from publishing the goal to receiving the path.
+    _, client = fresh
+    after, diag = client.count('path'), client.count('diagnostics')
+    goal = [19.5, 0.5, 0.5]
+    started = time.perf_counter()
+    client.publish_goal(goal)
+    assert client.wait('path', after, lambda m: np.allclose(path_of(m)[-1], goal))
+    latency_ms = (time.perf_counter() - started) * 1e3
+    status = client.wait_diagnostic(diag, 'SUCCEEDED')
+    values = {kv.key: kv.value for kv in status.values}
+    to_path = float(values['input_to_path_ms'])
+    stages = dict((name, float(ms)) for name, _, ms in
+                  (item.rpartition(' ') for item in values['stages_ms'].split(', ')))
+    before_path = ['wake', 'prepare', 'plan', 'motion', 'invariants', 'path']
+    assert list(stages) == before_path + ['after_path']
+    assert sum(stages[k] for k in before_path) == pytest.approx(to_path, abs=0.05)
+    assert float(values['planning_ms']) <= stages['plan'] + 0.05
+    assert 0.0 < to_path < latency_ms and min(stages.values()) >= 0.0
+
+
 def test_trajectory_names_and_timing(fresh):
     _, client = fresh
     traj = client.latest('trajectory')
@@ -335,6 +358,30 @@ def test_trajectory_names_and_timing(fresh):
     assert np.allclose(t * 0.5, base - base[0], atol=1e-6)
     angles = np.array([p.positions[1:] for p in traj.points])
     assert np.all(np.abs(angles) < math.pi)
+
+
+def test_stream_setpoints_off_and_on_and_a_new_rate(fresh):
+    # stream_setpoints: false stops the stream (and its timer); true restarts it, also at a
+    # rate changed meanwhile.
+    planner, client = fresh
+    try:
+        assert client.set_parameters(stream_setpoints=False)[0].successful
+        time.sleep(0.2)
+        assert planner._stream_timer.is_canceled()
+        before = client.count('setpoints')
+        time.sleep(0.4)
+        assert client.count('setpoints') == before
+        assert client.set_parameters(setpoint_rate=40.0)[0].successful
+        time.sleep(0.3)
+        assert client.count('setpoints') == before
+        assert client.set_parameters(stream_setpoints=True)[0].successful
+        time.sleep(0.1)
+        start = client.count('setpoints')
+        time.sleep(1.0)
+        assert 25 <= client.count('setpoints') - start <= 50  # 40 Hz
+    finally:
+        reset = client.set_parameters(stream_setpoints=True, setpoint_rate=20.0)
+        assert all(r.successful for r in reset)
 
 
 def test_setpoints_and_cable_commands_stream(fresh):
