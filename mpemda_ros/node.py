@@ -240,6 +240,7 @@ class PlannerNode(Node):
         self._accepted_goal = (self._goal.copy(), None)
         self._marker_obstacles: Dict[conversions.MarkerKey, object] = {}
         self._cloud_points: Optional[np.ndarray] = None
+        self._cloud_cache: Optional[tuple] = None    # (key, points, PointCloud): worker only
         self._version = 0              # bumped by every input change (input sequence number)
         self._preempt_version = 0      # bumped by the changes that cancel a running plan
         self._input_stamp_ns = self.get_clock().now().nanoseconds  # of the newest input
@@ -553,14 +554,27 @@ class PlannerNode(Node):
         # Read without the lock: planners call this at every step; a torn read is harmless.
         return self._stop or self._cancel_requested or self._preempt_version != preempt
 
+    def _cloud_obstacle(self, points: np.ndarray, settings: dict) -> scene_mod.PointCloud:
+        """Return the PointCloud of a received cloud, built (KD-tree) once per message.
+
+        Goal-only replans and the late-obstacle check reuse it (worker thread only).
+        """
+        key = (id(points), float(settings['cloud.inflation']),
+               float(settings['cloud.voxel_size']))
+        cached = self._cloud_cache
+        if cached is not None and cached[0] == key and cached[1] is points:
+            return cached[2]
+        cloud = scene_mod.PointCloud(points=points, inflation=key[1], voxel_size=key[2],
+                                     name='obstacle_cloud')
+        self._cloud_cache = (key, points, cloud)
+        return cloud
+
     def _build_scene(self, snap: dict) -> scene_mod.Scene:
         settings = snap['settings']
         base = snap['base_scene']
         obstacles = tuple(base.obstacles) + tuple(snap['markers'])
         if snap['cloud'] is not None:
-            obstacles += (scene_mod.PointCloud(
-                points=snap['cloud'], inflation=float(settings['cloud.inflation']),
-                voxel_size=float(settings['cloud.voxel_size']), name='obstacle_cloud'),)
+            obstacles += (self._cloud_obstacle(snap['cloud'], settings),)
         return base.replace(obstacles=obstacles, start=np.array(settings['start'], float),
                             straight_length=float(settings['straight_length']),
                             goal=snap['goal'], frame_id=str(settings['frame_id']))

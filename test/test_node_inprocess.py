@@ -465,6 +465,34 @@ def test_best_effort_cloud_replans_around_points(fresh):
     check_plan(path_of(msg), [20, 0, 0], scene.replace(obstacles=scene.obstacles + (cloud,)))
 
 
+def test_cloud_tree_is_built_once_per_message(fresh):
+    planner, client = fresh
+    # Clear of the path: the validity check builds the cloud and keeps the plan.
+    centre = point_at_x(path_of(client.latest('path')), 15.0) + np.array([0.0, 0.0, 2.5])
+    points = centre + np.random.default_rng(4).normal(scale=0.1, size=(300, 3))
+    client.cloud_pub.publish(conv.xyz_to_pointcloud2(points, 'world'))
+    deadline = time.monotonic() + TIMEOUT
+    while time.monotonic() < deadline and (planner._cloud_cache is None or
+                                           len(planner._cloud_cache[2].points) != 300):
+        time.sleep(0.02)
+    assert wait_idle(planner)
+    first = planner._cloud_cache[2]
+    np.testing.assert_allclose(first.points, points.astype(np.float32), atol=0)
+    # A goal-only replan plans with the same cloud object (its KD-tree is not rebuilt).
+    after = client.count('path')
+    assert client.set_parameters(goal=[20.0, 0.3, 0.0])[0].successful
+    assert client.wait('path', after, lambda m: np.allclose(path_of(m)[-1], [20, 0.3, 0]))
+    assert wait_idle(planner)
+    assert planner._cloud_cache[2] is first
+    # A new message gives a new cloud.
+    client.cloud_pub.publish(conv.xyz_to_pointcloud2(points + 0.01, 'world'))
+    deadline = time.monotonic() + TIMEOUT
+    while planner._cloud_cache[2] is first and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert wait_idle(planner)
+    assert planner._cloud_cache[2] is not first
+
+
 @pytest.mark.parametrize('values, text', [
     ({'variant': 'XYZ'}, 'unknown variant'),
     ({'n': 0.5}, 'n must be >= 1'),
