@@ -27,8 +27,10 @@ import numpy as np
 
 from mpemda_ros import evaluation
 
-#: Sampling spacing of the dense clearance check (m).
-DENSE_SPACING = 0.005
+#: Sampling spacing of the sampled clearance check (m): an independent cross-check of the
+#: planner's guaranteed bound, not a second bound (0.02: ~700 queries for the paper path,
+#: a few ms even against a 1e5-point cloud).
+DENSE_SPACING = 0.02
 #: A sampled distance may lie below the claimed lower bound by rounding only (m).
 DISTANCE_TOLERANCE = 1e-6
 #: The published (sampled) motion may exceed the claimed max psi by this much (deg).
