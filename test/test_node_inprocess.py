@@ -330,10 +330,19 @@ def test_diagnostics_split_the_time_to_the_path(fresh):
     goal = [19.5, 0.5, 0.5]
     started = time.perf_counter()
     client.publish_goal(goal)
-    assert client.wait('path', after, lambda m: np.allclose(path_of(m)[-1], goal))
+    path = client.wait('path', after, lambda m: np.allclose(path_of(m)[-1], goal))
+    assert path is not None
     latency_ms = (time.perf_counter() - started) * 1e3
-    status = client.wait_diagnostic(diag, 'SUCCEEDED')
-    values = {kv.key: kv.value for kv in status.values}
+    # The status of this plan (its input stamp is the path's), not a 1 Hz repeat of the last.
+    stamp = str(path.header.stamp.sec * 10 ** 9 + path.header.stamp.nanosec)
+
+    def this_plan(msg):
+        return any(s.name.startswith(NODE) and 'SUCCEEDED' in s.message and
+                   {kv.key: kv.value for kv in s.values}.get('plan_input_stamp_ns') == stamp
+                   for s in msg.status)
+    status = client.wait('diagnostics', diag, this_plan)
+    assert status is not None
+    values = {kv.key: kv.value for kv in status.status[0].values}
     to_path = float(values['input_to_path_ms'])
     stages = dict((name, float(ms)) for name, _, ms in
                   (item.rpartition(' ') for item in values['stages_ms'].split(', ')))
