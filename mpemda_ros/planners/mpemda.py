@@ -530,6 +530,9 @@ class _VariableStepWalk(_Walk):
         self.first_n = first_n
         self.n = first_n
         self._lengths = {}
+        # (point, E there) of the last choice: the next step starts from it and need not
+        # evaluate E again (one distance round fewer per step).
+        self._known_energy = None
         # Segment checks with the patches (_search_caps_steps): for a walk run alone; a
         # batch of walks shares its distance calls anyway (_VariableStepBatch).
         self.speculate = True
@@ -620,9 +623,14 @@ class _VariableStepWalk(_Walk):
                                                     count=self.cfg.candidates)
             next_state = self.next_state(choice, choice.cap)
             self.chosen_n.append(next_state[1])
+            self._known_energy = (choice.point, float(choice.energy))
             return choice, next_state
-        energy_here = yield 'eval', point[None, :], None
-        energy_here = float(energy_here[0][0])
+        known = self._known_energy
+        if known is not None and known[0] is point:
+            energy_here = known[1]      # E of the point chosen by the previous step
+        else:
+            energy_here = yield 'eval', point[None, :], None
+            energy_here = float(energy_here[0][0])
         choices, hits = yield from self._search_each(point, caps, closing)
         aheads = [None] * len(caps)
         if rule == 'lookahead':
@@ -651,6 +659,7 @@ class _VariableStepWalk(_Walk):
         if best is None:
             return None, state
         self.chosen_n.append(best[1][1])
+        self._known_energy = (best[0].point, float(best[0].energy))
         return best
 
     def _search_each(self, point: np.ndarray, caps: List[_Cap], closing: bool):
