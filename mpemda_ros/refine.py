@@ -531,12 +531,14 @@ def plot_J_vs_time(entries: Sequence[Tuple[str, float, float]], filename: str,
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7.0, 4.5))
+    fig, ax = plt.subplots(figsize=(9.0, 4.5))
+    markers = 'osD^vP*Xh<>p'
     try:
-        for name, ms, J100 in entries:
-            ax.scatter([max(float(ms), 1e-3)], [float(J100)], s=36)
-            ax.annotate(str(name), (max(float(ms), 1e-3), float(J100)),
-                        textcoords='offset points', xytext=(5, 4), fontsize=8)
+        # A legend, not labels at the points: infeasible planners all sit at J = 0.
+        for k, (name, ms, J100) in enumerate(entries):
+            ax.scatter([max(float(ms), 1e-3)], [float(J100)], s=40,
+                       marker=markers[k % len(markers)], label=str(name))
+        ax.legend(fontsize=7, loc='upper left', bbox_to_anchor=(1.01, 1.0))
         ax.set_xscale('log')
         ax.set_xlabel('planning time (ms, log scale)')
         ax.set_ylabel('J x 100 (Eq. 8)')
