@@ -27,6 +27,8 @@ repeats the same calls. The next update is sent only after the /diagnostics of t
 ``bench/results/latency.json``.
 """
 
+import contextlib
+import gc
 import os
 import sys
 
@@ -115,6 +117,22 @@ def goal_msg(goal):
     msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in goal)
     msg.pose.orientation.w = 1.0
     return msg
+
+
+@contextlib.contextmanager
+def no_full_collections():
+    """Keep this (client) process from full garbage collections meanwhile.
+
+    Measured: a few 20-45 ms full collections of the client per 200 updates, which were
+    timed as the node's latency. The node does the same (docs/interface.md, Timers).
+    """
+    thresholds = gc.get_threshold()
+    gc.collect()
+    gc.set_threshold(thresholds[0], thresholds[1], 1 << 30)
+    try:
+        yield
+    finally:
+        gc.set_threshold(*thresholds)
 
 
 def measure(client, messages, publish, accept, count: int, warmup: int = 3,
@@ -243,8 +261,9 @@ def run(updates: int) -> dict:
             def publish_goal(msg):
                 last['path'] = client.paths[-1][2]
                 client.pub_goal.publish(msg)
-            out['goal'] = measure(client, [goal_msg(g) for g in order], publish_goal,
-                                  new_goal_path, updates)
+            with no_full_collections():
+                out['goal'] = measure(client, [goal_msg(g) for g in order], publish_goal,
+                                      new_goal_path, updates)
             print('goal_pose -> planned_path: p50 %.1f ms p95 %.1f ms (missed %d)' % (
                 out['goal']['latency_ms']['median'], out['goal']['latency_ms']['p95'],
                 out['goal']['missed']), flush=True)
@@ -262,8 +281,9 @@ def run(updates: int) -> dict:
                 client.pub_obstacles.publish(msg)
             messages = [common.sphere_marker_array(ca, SPHERE_RADIUS),
                         common.sphere_marker_array(cb, SPHERE_RADIUS)]
-            out['obstacles'] = measure(client, messages, publish_obstacles, new_obstacle_path,
-                                       updates)
+            with no_full_collections():
+                out['obstacles'] = measure(client, messages, publish_obstacles,
+                                           new_obstacle_path, updates)
             print('obstacles -> planned_path: p50 %.1f ms p95 %.1f ms (missed %d)' % (
                 out['obstacles']['latency_ms']['median'],
                 out['obstacles']['latency_ms']['p95'], out['obstacles']['missed']), flush=True)
@@ -304,7 +324,6 @@ def node_stages(scene, ca, cb, repeats: int) -> dict:
     the trajectory and marker messages. The garbage collector is frozen as in the node's
     process (``node.main``).
     """
-    import gc
     from mpemda_ros import cables, conversions, evaluation, follow, invariants, node
     from mpemda_ros.planners import plan
     sa, sb = _with_sphere(scene, ca), _with_sphere(scene, cb)

@@ -56,6 +56,12 @@ REPLAN_POLICIES = ('on_invalid', 'always')
 FEED_STEP = 0.02
 #: At most this many motion frames enter the whole-body clearance check of on_invalid.
 BODY_CHECK_FRAMES = 120
+#: Full (generation 2) garbage collections are not left to the interpreter, which runs them
+#: in the middle of a plan (20-45 ms pauses, a few per 100 updates: the latency's p95):
+#: the worker runs them once it has been idle this long after a plan (s) ...
+IDLE_GC_AFTER = 0.2
+#: ... or between two plans when the inputs never left it idle for this long (s).
+FULL_GC_PERIOD = 10.0
 #: A goal at least this far from every obstacle and wall (scene.distance) is not inside
 #: one; nearer goals are checked obstacle by obstacle (m).
 GOAL_FREE_DISTANCE = 1e-9
@@ -256,6 +262,9 @@ class PlannerNode(Node):
         self._kinds: Set[str] = set()  # what changed since the worker last looked
         self._cancel_requested = False
         self._planning = False
+        self._gc_due = False                # a plan ran since the last full collection
+        self._last_full_gc = time.monotonic()
+        self._full_collections = 0          # run by the worker (tests and diagnostics)
         self._running_kinds: frozenset = frozenset()   # what the running plan answers
         self._stop = False
         self._last_attempt_ok = False
@@ -514,16 +523,25 @@ class PlannerNode(Node):
 
     def _run(self) -> None:
         while True:
+            idle = False
             with self._wake:
                 while not self._stop and not self._kinds:
-                    self._wake.wait()
+                    if not self._gc_due:
+                        self._wake.wait()
+                    elif not self._wake.wait(IDLE_GC_AFTER) and not self._kinds:
+                        idle = True     # no input for IDLE_GC_AFTER after a plan
+                        break
                 if self._stop:
                     return
-                kinds, self._kinds = self._kinds, set()
-                self._running_kinds = frozenset(kinds)
-                snap = self._snapshot()
-                self._cancel_requested = False
-                self._planning = True
+                if not idle:
+                    kinds, self._kinds = self._kinds, set()
+                    self._running_kinds = frozenset(kinds)
+                    snap = self._snapshot()
+                    self._cancel_requested = False
+                    self._planning = True
+            if idle:
+                self._collect_garbage()   # outside the lock: callbacks need not wait
+                continue
             try:
                 self._handle(kinds, snap)
             except Exception as error:  # noqa: B902  the worker must survive anything
@@ -534,6 +552,16 @@ class PlannerNode(Node):
                 self._flush_log()
                 with self._lock:
                     self._planning = False
+                self._gc_due = True
+                if time.monotonic() - self._last_full_gc > FULL_GC_PERIOD:
+                    self._collect_garbage()   # never idle: between plans, at most every 10 s
+
+    def _collect_garbage(self) -> None:
+        """Run a full garbage collection (worker thread; see IDLE_GC_AFTER)."""
+        gc.collect()
+        self._gc_due = False
+        self._last_full_gc = time.monotonic()
+        self._full_collections += 1
 
     def _flush_log(self) -> None:
         """Log the message deferred until the path is published (worker thread only)."""
@@ -907,6 +935,8 @@ _STOP_SIGNALS: List[int] = []
 WORKER_JOIN_TIMEOUT = 0.3
 #: Longest sleep of the main loop in ``spin_once`` (s): bounds the reaction to a signal.
 SPIN_PERIOD = 0.05
+#: Third threshold of gc.set_threshold that keeps the interpreter from full collections.
+GC_NO_AUTOMATIC_FULL = 1 << 30
 
 
 def _on_stop_signal(signum: int, frame: object) -> None:
@@ -932,6 +962,7 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
     node = None
     executor = SingleThreadedExecutor()
     code = 0
+    thresholds = gc.get_threshold()
     try:
         node = PlannerNode()
         executor.add_node(node)
@@ -941,6 +972,8 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
         # (measured: p95 of the GC time per update 26-32 ms, after freezing 0.7 ms).
         gc.collect()
         gc.freeze()
+        # No automatic full collections: the worker runs them when idle (IDLE_GC_AFTER).
+        gc.set_threshold(thresholds[0], thresholds[1], GC_NO_AUTOMATIC_FULL)
         while not _STOP_SIGNALS and rclpy.ok():
             executor.spin_once(timeout_sec=SPIN_PERIOD)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -952,6 +985,7 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
         sys.stderr.write('%s: cannot start: %s\n' % (NODE_NAME, error))
         code = 1
     finally:
+        gc.set_threshold(*thresholds)     # as before (main() may be embedded)
         if node is not None:
             node.stop(WORKER_JOIN_TIMEOUT)
         executor.shutdown(timeout_sec=0.2)

@@ -474,6 +474,36 @@ def test_best_effort_cloud_replans_around_points(fresh):
     check_plan(path_of(msg), [20, 0, 0], scene.replace(obstacles=scene.obstacles + (cloud,)))
 
 
+def test_full_garbage_collection_runs_when_idle_after_a_plan(fresh):
+    # The worker, not the interpreter, runs the full collections: once it has been idle
+    # for IDLE_GC_AFTER after a plan, in its own thread, so that no plan pays for one.
+    import gc
+    from mpemda_ros import node as node_mod
+    planner, client = fresh
+    threads = []
+
+    def spy(phase, info):
+        if phase == 'stop' and info.get('generation') == 2:
+            threads.append(threading.current_thread())
+    before = planner._full_collections
+    gc.callbacks.append(spy)
+    try:
+        after = client.count('path')
+        client.publish_goal([19.5, 0.5, 0.5])
+        assert client.wait('path', after) is not None
+        deadline = time.monotonic() + node_mod.IDLE_GC_AFTER + TIMEOUT
+        while planner._full_collections == before and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        gc.callbacks.remove(spy)
+    assert planner._full_collections == before + 1
+    assert not planner._gc_due
+    assert planner._worker in threads
+    # Idle with nothing new: no further collections.
+    time.sleep(3 * node_mod.IDLE_GC_AFTER)
+    assert planner._full_collections == before + 1
+
+
 def test_cloud_tree_is_built_once_per_message(fresh):
     planner, client = fresh
     # Clear of the path: the validity check builds the cloud and keeps the plan.
