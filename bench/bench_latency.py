@@ -324,11 +324,12 @@ def node_stages(scene, ca, cb, repeats: int) -> dict:
     the trajectory and marker messages. The garbage collector is frozen as in the node's
     process (``node.main``).
     """
-    from mpemda_ros import cables, conversions, evaluation, follow, invariants, node
+    from mpemda_ros import cables, conversions, evaluation, follow, invariants, node, sweep
     from mpemda_ros.planners import plan
     sa, sb = _with_sphere(scene, ca), _with_sphere(scene, cb)
-    pa = common.problem_for(sa, variant=VARIANT, n=1.5)
-    pb = common.problem_for(sb, variant=VARIANT, n=1.5)
+    # As the node plans: without the whole-body clearance, which follows the path.
+    pa = common.problem_for(sa, variant=VARIANT, n=1.5, body_clearance=False)
+    pb = common.problem_for(sb, variant=VARIANT, n=1.5, body_clearance=False)
     arm = follow.ArmModel()
     ra = plan(pa)
     motion_a = follow.compute_motion(ra.path, arm, pa.straight_length, feed_step=node.FEED_STEP)
@@ -357,6 +358,7 @@ def node_stages(scene, ca, cb, repeats: int) -> dict:
 
     def body():
         node.PlannerNode._body_clearance(sb, holder['m'])
+        sweep.sweep_limits(holder['r'].path, arm, pb.straight_length, scene=sb)
 
     def messages():
         m, r = holder['m'], holder['r']
@@ -370,7 +372,7 @@ def node_stages(scene, ca, cb, repeats: int) -> dict:
         for name, fn in (('validity check', check), ('plan()', planning), ('motion', motion),
                          ('invariant check', invariant), ('path message', path_message),
                          ('after the path: cables', cable),
-                         ('after the path: body clearance', body),
+                         ('after the path: body clearances (validity, diagnostics)', body),
                          ('after the path: trajectory + markers', messages)):
             out[name] = common.stats(common.time_ms(fn, repeats))
     finally:

@@ -46,7 +46,8 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from mpemda_ros import cables, conversions, evaluation, follow, invariants, planners, resources
+from mpemda_ros import (cables, conversions, evaluation, follow, invariants, planners,
+                        resources, sweep)
 from mpemda_ros import scene as scene_mod
 from mpemda_ros.planners.base import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
 
@@ -159,7 +160,10 @@ def planner_config(settings: Dict[str, object]) -> PlannerConfig:
         psi_limit_deg=float(settings['psi_limit_deg']),
         link_length=float(settings['link_length']), num_links=int(settings['num_links']),
         clearance=float(settings['clearance']), aim_distance=str(settings['aim_distance']),
-        refine=bool(settings['refine']))
+        refine=bool(settings['refine']),
+        # The whole-body clearance is not part of what the path claims: computed once the
+        # path is out (PlannerNode._accept), ~2.5 ms off the replanning latency.
+        body_clearance=False)
 
 
 def validate_settings(settings: Dict[str, object]) -> Optional[str]:
@@ -785,6 +789,16 @@ class PlannerNode(Node):
         self._mark('path')
         self._timing['input_to_path'] = (self._last_mark - snap['received']) * 1e3
         self._flush_log()
+        metrics = result.metrics
+        if metrics is not None and math.isnan(metrics.min_body_clearance):
+            # The guaranteed whole-body clearance of the plan (for /diagnostics), now that
+            # the path is out: the same evaluation plan() makes with body_clearance.
+            try:
+                body = sweep.sweep_limits(result.path, arm, problem.straight_length,
+                                          scene=problem.scene).min_body_clearance
+            except ValueError:      # cannot happen for a path whose motion was computed
+                body = math.nan
+            result.metrics = dataclasses.replace(metrics, min_body_clearance=float(body))
         model = cables.CableModel(per_link=int(settings['cables.per_link']),
                                   radius=float(settings['cables.radius']),
                                   disc_offset=float(settings['cables.disc_offset']))

@@ -351,6 +351,12 @@ def test_diagnostics_split_the_time_to_the_path(fresh):
     assert sum(stages[k] for k in before_path) == pytest.approx(to_path, abs=0.05)
     assert float(values['planning_ms']) <= stages['plan'] + 0.05
     assert 0.0 < to_path < latency_ms and min(stages.values()) >= 0.0
+    # The whole-body clearance, computed after the path went out, is the planner's own
+    # guaranteed bound of this path (the same sweep, same scene).
+    from mpemda_ros import follow, sweep
+    expected = sweep.sweep_limits(path_of(path), follow.ArmModel(), 7.0,
+                                  scene=paper_scene()).min_body_clearance
+    assert float(values['min_body_clearance']) == pytest.approx(expected, abs=1e-6)  # 6 digits
 
 
 def test_trajectory_names_and_timing(fresh):

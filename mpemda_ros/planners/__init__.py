@@ -109,7 +109,8 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
     if variant != 'AUTO':
         # The search alone (validation included), before the honest evaluation.
         result.info = dict(result.info, search_ms=(time.perf_counter() - started) * 1e3)
-        result = _finish(problem, result, started, failed_motion=True)
+        result = _finish(problem, result, started, body=problem.config.body_clearance,
+                         failed_motion=True)
     _apply_refinement(problem, result, cancel)
     result.planning_ms = (time.perf_counter() - started) * 1e3
     return result
@@ -273,7 +274,7 @@ def _select(problem: PlanningProblem, results: List[PlanResult], started: float)
     best = dataclasses.replace(best)
     if best.path is not None and len(best.path) >= 2:
         from mpemda_ros.evaluation import evaluate_path
-        best.metrics = evaluate_path(problem, best.path, body=True)
+        best.metrics = evaluate_path(problem, best.path, body=problem.config.body_clearance)
     best.sweep = tuple(results)
     best.planning_ms = (time.perf_counter() - started) * 1e3
     return best

@@ -77,6 +77,10 @@ class PlannerConfig:
         (the end of the straight feed, (7, 0, 0) in the paper) or ``'start'``.
     refine : bool
         Apply the J-optimal refinement to the planned path.
+    body_clearance : bool
+        Compute the whole-body clearance in the evaluation of :func:`plan`
+        (``PathMetrics.min_body_clearance``, beyond Eq. 8; nan when False). The node plans
+        without it and computes it once the path is published.
     potential_join : str
         ``'paper'`` keeps the jump of Eq. 7 at d = 0.8, ``'continuous'`` removes it
         (:mod:`mpemda_ros.potential`).
@@ -109,6 +113,7 @@ class PlannerConfig:
     first_direction_mode: str = 'cap'
     backward_target: str = 'knee'
     refine: bool = False
+    body_clearance: bool = True
     potential_join: str = 'paper'
     final_connection: str = 'paper'
     vs_rule: str = 'lookahead'
