@@ -178,3 +178,24 @@ def test_hairpin_jump_stays_on_the_safe_side():
     chords = sweep.sweep_limits(path, ARM, 7.0, scene=scene)
     assert chords.max_psi_deg >= motion.max_psi_deg - 1e-6
     assert chords.min_body_clearance <= _brute_clearance(scene, path) + 1e-9
+
+
+def test_subsample_is_a_lower_bound_of_the_full_sweep(paper_scene):
+    # AUTO prunes with it: its samples are a subset of the full sweep's, so its max psi
+    # can never exceed the evaluated one (else a better candidate could be pruned).
+    rng = np.random.default_rng(9)
+    paths = _planner_paths(paper_scene) + [_random_path(rng) for _ in range(10)]
+    for path in paths:
+        full = sweep.sweep_limits(path, ARM, 7.0).max_psi_deg
+        for k in (2, 5, 12, 40):
+            coarse = sweep.sweep_limits(path, ARM, 7.0, subsample=k)
+            assert coarse.max_psi_deg <= full + 1e-12
+            assert math.isnan(coarse.min_body_clearance)
+    # Where the chord family does not hold: a coarse sample of exact poses.
+    bent = np.array([[0.0, 0, 0], [3.0, 0, 0], [12.0, 5.0, 0], [18.5, 5.0, 0]])
+    coarse = sweep.sweep_limits(bent, ARM, 7.0, subsample=12)
+    assert not coarse.exact
+    dense = follow.compute_motion(bent, ARM, 7.0, feed_step=0.002).max_psi_deg
+    assert coarse.max_psi_deg <= dense + 0.01     # exact poses: below the true maximum
+    with pytest.raises(ValueError, match='subsample'):
+        sweep.sweep_limits(bent, ARM, 7.0, subsample=0)
