@@ -467,11 +467,11 @@ class Cuboid(_Primitive):
 
 
 @dataclasses.dataclass(frozen=True)
-class Cylinder(_Primitive):
-    """Cylinder of ``radius`` and ``height``: bottom face centred at the origin, axis +z.
+class _RoundSolid(_Primitive):
+    """Base of the solids of revolution about body +z from z = 0 to ``height``.
 
-    Distance (a product of a disc and a slab): ``sqrt(max(rho - r, 0)^2 + dz^2)`` with
-    ``rho = sqrt(x^2 + y^2)`` and ``dz = max(-z, z - h, 0)``.
+    Fields ``radius``, ``height`` (both finite and > 0), ``pose``, ``name``; the solid lies
+    within ``hypot(radius, height)`` of the body origin.
     """
 
     radius: float
@@ -479,15 +479,10 @@ class Cylinder(_Primitive):
     pose: Pose = dataclasses.field(default_factory=_default_pose)
     name: str = ''
 
-    _kernel = staticmethod(_k_cylinder)
-
     def __post_init__(self) -> None:
         object.__setattr__(self, 'radius', _finite_positive(self.radius, 'radius'))
         object.__setattr__(self, 'height', _finite_positive(self.height, 'height'))
         self._check_pose()
-
-    def _params(self) -> Tuple[float, ...]:
-        return (self.radius, 0.5 * self.height)
 
     def bounding_radius(self) -> float:
         """Return the radius of a sphere about the body origin holding the solid."""
@@ -495,7 +490,21 @@ class Cylinder(_Primitive):
 
 
 @dataclasses.dataclass(frozen=True)
-class Cone(_Primitive):
+class Cylinder(_RoundSolid):
+    """Cylinder of ``radius`` and ``height``: bottom face centred at the origin, axis +z.
+
+    Distance (a product of a disc and a slab): ``sqrt(max(rho - r, 0)^2 + dz^2)`` with
+    ``rho = sqrt(x^2 + y^2)`` and ``dz = max(-z, z - h, 0)``.
+    """
+
+    _kernel = staticmethod(_k_cylinder)
+
+    def _params(self) -> Tuple[float, ...]:
+        return (self.radius, 0.5 * self.height)
+
+
+@dataclasses.dataclass(frozen=True)
+class Cone(_RoundSolid):
     """Cone: apex at the body origin, axis +z, base disc of ``radius`` at ``z = height``.
 
     Eq. 3 splits the meridian half-plane (rho, z) into five areas: 4-1 above the base disc
@@ -507,25 +516,11 @@ class Cone(_Primitive):
     inside.
     """
 
-    radius: float
-    height: float
-    pose: Pose = dataclasses.field(default_factory=_default_pose)
-    name: str = ''
-
     _kernel = staticmethod(_k_cone)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, 'radius', _finite_positive(self.radius, 'radius'))
-        object.__setattr__(self, 'height', _finite_positive(self.height, 'height'))
-        self._check_pose()
 
     def _params(self) -> Tuple[float, ...]:
         r, h = self.radius, self.height
         return (r, h, 1.0 / (r * r + h * h))
-
-    def bounding_radius(self) -> float:
-        """Return the radius of a sphere about the body origin holding the solid."""
-        return math.hypot(self.radius, self.height)
 
 
 @dataclasses.dataclass(frozen=True)
