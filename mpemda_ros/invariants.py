@@ -56,27 +56,11 @@ def dense_min_distance(scene, path: np.ndarray, spacing: float = DENSE_SPACING) 
     return float(np.min(scene.distance(np.concatenate(pieces))))
 
 
-def psi_from_joints(joints: np.ndarray) -> np.ndarray:
-    """Return the deflections psi_i (F, N) in degrees from joint positions (F, N+1, 3).
+def _link_cosines(joints: np.ndarray) -> tuple:
+    """Return the link lengths (F, N) and cos psi_i (F, N) of joints (F, N+1, 3).
 
-    psi_1 is the angle of link 1 against the platform axis +X, psi_i (i > 1) the angle
-    between link i and link i-1.
-    """
-    joints = np.asarray(joints, float)
-    links = np.diff(joints, axis=1)
-    norms = np.linalg.norm(links, axis=2, keepdims=True)
-    axes = links / np.where(norms > 0.0, norms, np.nan)
-    previous = np.concatenate([np.broadcast_to([[[1.0, 0.0, 0.0]]],
-                                               (len(joints), 1, 3)), axes[:, :-1]], axis=1)
-    cosines = np.clip(np.sum(axes * previous, axis=2), -1.0, 1.0)
-    return np.degrees(np.arccos(cosines))
-
-
-def _links_and_max_psi(joints: np.ndarray) -> tuple:
-    """Return the link lengths (F, N) and the largest psi_i (deg) of joints (F, N+1, 3).
-
-    The same angles as :func:`psi_from_joints`, with one arccos of the smallest cosine
-    (arccos decreases) and the link lengths computed once for both checks.
+    Column 0 is link 1 against the platform axis +X, column i (i > 0) link i+1 against
+    link i; nan where a link has zero length.
     """
     links = np.diff(joints, axis=1)
     lengths = np.sqrt(np.einsum('fnk,fnk->fn', links, links))
@@ -84,17 +68,30 @@ def _links_and_max_psi(joints: np.ndarray) -> tuple:
     first = links[:, 0, 0] / safe[:, 0]                                  # against +X
     between = np.einsum('fnk,fnk->fn', links[:, 1:], links[:, :-1]) / (safe[:, 1:] *
                                                                        safe[:, :-1])
-    cosines = np.concatenate([first[:, None], between], axis=1)
-    if np.isnan(cosines).any():
-        return lengths, float('nan')
-    return lengths, float(np.degrees(np.arccos(np.clip(cosines.min(), -1.0, 1.0))))
+    return lengths, np.concatenate([first[:, None], between], axis=1)
+
+
+def _angle_cosines(positions: np.ndarray) -> np.ndarray:
+    """Return cos psi_i = cos alpha_i cos theta_i (F, N) of setpoints (F, 1 + 2N) (Eq. 1)."""
+    return np.cos(positions[:, 1::2]) * np.cos(positions[:, 2::2])
+
+
+def _degrees(cosines: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip(cosines, -1.0, 1.0)))
+
+
+def psi_from_joints(joints: np.ndarray) -> np.ndarray:
+    """Return the deflections psi_i (F, N) in degrees from joint positions (F, N+1, 3).
+
+    psi_1 is the angle of link 1 against the platform axis +X, psi_i (i > 1) the angle
+    between link i and link i-1.
+    """
+    return _degrees(_link_cosines(np.asarray(joints, float))[1])
 
 
 def psi_from_angles(positions: np.ndarray) -> np.ndarray:
     """Return psi_i (F, N) in degrees from published setpoints (F, 1 + 2N) (Eq. 1)."""
-    positions = np.asarray(positions, float)
-    alpha, theta = positions[:, 1::2], positions[:, 2::2]
-    return np.degrees(np.arccos(np.clip(np.cos(alpha) * np.cos(theta), -1.0, 1.0)))
+    return _degrees(_angle_cosines(np.asarray(positions, float)))
 
 
 def check_plan(problem, result, motion: Optional[object]) -> List[str]:
@@ -153,7 +150,8 @@ def check_plan(problem, result, motion: Optional[object]) -> List[str]:
     if not (np.all(np.isfinite(joints)) and np.all(np.isfinite(positions))):
         problems.append('the motion holds non-finite values')
         return problems
-    links, psi_joints = _links_and_max_psi(joints)
+    # The largest psi is the arccos of the smallest cosine (arccos decreases): one arccos.
+    links, cosines = _link_cosines(joints)
     worst = float(np.max(np.abs(links - float(config.link_length))))
     if worst > GEOMETRY_TOLERANCE:
         problems.append('a link of the motion is %.6f m off its length %.4f m'
@@ -161,10 +159,10 @@ def check_plan(problem, result, motion: Optional[object]) -> List[str]:
     tip = float(np.linalg.norm(joints[-1, -1] - np.asarray(problem.goal, float)))
     if tip > GEOMETRY_TOLERANCE:
         problems.append('the motion ends with the tip %.6f m from the goal' % tip)
-    alpha, theta = positions[:, 1::2], positions[:, 2::2]
-    psi_angles = float(np.degrees(np.arccos(np.clip(
-        np.min(np.cos(alpha) * np.cos(theta)), -1.0, 1.0))))
-    psi = max(psi_joints, psi_angles) if math.isfinite(psi_joints) else float('nan')
+    if np.isnan(cosines).any():
+        psi = float('nan')
+    else:
+        psi = float(_degrees(min(cosines.min(), _angle_cosines(positions).min())))
     if not psi < float(config.psi_limit_deg):
         problems.append('motion max psi %.3f deg >= limit %.3f deg'
                         % (psi, config.psi_limit_deg))
