@@ -183,11 +183,13 @@ def _inside(s: np.ndarray, parts: List[Tuple[float, float]]) -> np.ndarray:
 
 
 def _deflections(chords: _Chords, s: np.ndarray, psi_parts: List[Tuple[float, float]],
-                 first_end: float) -> Tuple[np.ndarray, np.ndarray]:
-    """Return the largest deflection (M,) at every sample and its joint (M, 3).
+                 first_end: float) -> Tuple[np.ndarray, ...]:
+    """Return the largest deflection (M,) at every sample, its joint (M, 3) and the chord.
 
     ``g(s)`` (angle of C(s) and C(n(s)), joint n(s)) inside ``psi_parts``, ``h(s)``
-    (angle of +X and C(s), joint p(s)) for s <= ``first_end``; -inf elsewhere.
+    (angle of +X and C(s), joint p(s)) for s <= ``first_end``; -inf elsewhere. The chord
+    C(s) is returned as ``p(s)`` (M, 3), ``n(s)`` (M,) and ``p(n(s))`` (M, 3) for the
+    clearance (:meth:`_Chords.one_link`).
     """
     p, s1, p1, k1 = chords.heads(s)
     _, s2, p2 = chords.ext.next_joint(k1, p1)
@@ -196,7 +198,7 @@ def _deflections(chords: _Chords, s: np.ndarray, psi_parts: List[Tuple[float, fl
     h = np.where(s <= first_end, _angle(np.broadcast_to([1.0, 0.0, 0.0], c1.shape), c1),
                  -np.inf)
     at_h = h > g
-    return np.where(at_h, h, g), np.where(at_h[:, None], p, p1)
+    return np.where(at_h, h, g), np.where(at_h[:, None], p, p1), p, s1, p1
 
 
 def _goal_feed(ext: _ExtendedPath) -> float:
@@ -298,7 +300,7 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
              for lo, hi in link_parts]
     if subsample > 1:
         s = np.unique(np.concatenate([grid[::subsample] for grid in grids]))
-        key, where = _deflections(chords, s, psi_parts, first_end)
+        key, where = _deflections(chords, s, psi_parts, first_end)[:2]
         best = int(np.argmax(key))
         return Sweep(max_psi_deg=float(np.degrees(key[best])),
                      max_psi_joint=where[best].copy(), min_body_clearance=math.nan,
@@ -311,23 +313,29 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
                              [first_end], [hi for _, hi in psi_parts]])
     s = np.concatenate(grids + [events[_inside(events, link_parts)]])
     s = np.unique(s)
-    key, where = _deflections(chords, s, psi_parts, first_end)
+    found = _deflections(chords, s, psi_parts, first_end)
     # Dense fill around every local maximum close to the largest (kinks and smooth peaks).
-    top = float(key.max())
-    near = int(np.count_nonzero(key >= top - math.radians(PEAK_WINDOW_DEG)))
-    extra = _refine_peaks(s, key, min(max(near, 1), PEAK_COUNT), PEAK_POINTS)
+    top = float(found[0].max())
+    near = int(np.count_nonzero(found[0] >= top - math.radians(PEAK_WINDOW_DEG)))
+    extra = _refine_peaks(s, found[0], min(max(near, 1), PEAK_COUNT), PEAK_POINTS)
     extra = extra[_inside(extra, link_parts)]
     if extra.size:
-        k2, w2 = _deflections(chords, extra, psi_parts, first_end)
+        more = _deflections(chords, extra, psi_parts, first_end)
         s = np.concatenate([s, extra])
-        key, where = np.concatenate([key, k2]), np.concatenate([where, w2])
+        found = tuple(np.concatenate([a, b]) for a, b in zip(found, more))
+    key, where, tails, head_s, heads = found
     best = int(np.argmax(key))
     clearance = math.nan
     if scene is not None:
         clearance = math.inf
+        # The chords of the samples (their ends are known from the deflections), sorted;
+        # the grid of each part holds its end points.
+        values, first = np.unique(s, return_index=True)
         for lo, hi in link_parts:      # one interval unless the arm is longer than its path
-            grid = np.unique(np.append(s[(s >= lo) & (s <= hi)], [lo, hi]))
-            params, joints = chords.one_link(grid)
+            index = first[(values >= lo) & (values <= hi)]
+            grid = s[index]
+            params = np.stack([grid, head_s[index]], axis=1)
+            joints = np.stack([tails[index], heads[index]], axis=1)
             clearance = min(clearance, _clearance(
                 scene, joints, params, spacing, clearance_threshold,
                 sampler=(grid, params, chords.one_link), block=CLEARANCE_BLOCK,
