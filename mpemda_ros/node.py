@@ -250,7 +250,7 @@ class PlannerNode(Node):
         self._accepted_goal = (self._goal.copy(), None)
         self._marker_obstacles: Dict[conversions.MarkerKey, object] = {}
         self._cloud_points: Optional[np.ndarray] = None
-        self._cloud_cache: Optional[tuple] = None    # (key, points, PointCloud): worker only
+        self._cloud_cache: Optional[tuple] = None    # (settings, points, PointCloud): worker
         self._version = 0              # bumped by every input change (input sequence number)
         self._preempt_version = 0      # bumped by the changes that cancel a running plan
         self._input_stamp_ns = self.get_clock().now().nanoseconds  # of the newest input
@@ -591,12 +591,11 @@ class PlannerNode(Node):
 
         Goal-only replans and the late-obstacle check reuse it (worker thread only).
         """
-        key = (id(points), float(settings['cloud.inflation']),
-               float(settings['cloud.voxel_size']))
+        key = (float(settings['cloud.inflation']), float(settings['cloud.voxel_size']))
         cached = self._cloud_cache
         if cached is not None and cached[0] == key and cached[1] is points:
             return cached[2]
-        cloud = scene_mod.PointCloud(points=points, inflation=key[1], voxel_size=key[2],
+        cloud = scene_mod.PointCloud(points=points, inflation=key[0], voxel_size=key[1],
                                      name='obstacle_cloud')
         self._cloud_cache = (key, points, cloud)
         return cloud

@@ -225,8 +225,8 @@ def _run_grid(problem: PlanningProblem, variants, n_values, cancel,
         raw = raws[index]
         bound = bounds[index]
         if 0.0 <= bound and best_J > 0.0 and bound > best_J:
-            # Second, tighter bound: max psi of a coarse sample of the motion (exact poses,
-            # so a lower bound of the true max psi), at a quarter of the full motion's cost.
+            # Second, tighter bound: max psi of a subsample of the sweep's own grid (a
+            # subset of the evaluation's samples, so a lower bound of its max psi).
             bound = J_upper_bound(problem, raw.path, max_psi_lower_bound(problem, raw.path),
                                   min_d_obs=coarse_high[index])
         if bound < 0.0 or (bound <= best_J and best_J > 0.0):
