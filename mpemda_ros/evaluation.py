@@ -213,6 +213,60 @@ def J_upper_bound(problem: PlanningProblem, path: np.ndarray,
     return J
 
 
+class CompletionBound:
+    """An upper bound of J over every completion of unfinished walks (AUTO's early stop).
+
+    A walk from its origin to its target has so far ``travelled`` and is ``remaining``
+    away; the path it would end with passes through every discrete point chosen so far.
+    Hence, by the triangle inequality and because min d_obs is a minimum along the path:
+
+    * P_long >= |start - knee| + travelled + remaining (the planned part runs from the knee
+      to the goal, in either planning direction);
+    * min d_obs <= the smallest d_obs at the chosen points (the lower bound of
+      :func:`path_min_distance` cannot exceed any sampled distance);
+    * max psi >= 0.
+
+    J of Eq. 8 grows with min d_obs and falls with P_long (above P_min), and is 0 when a
+    constraint fails, so ``psi_limit (d - clearance)^3 / (P - P_min)^3`` with those bounds
+    is at least the J of any completion (0 when ``d <= clearance`` or ``P >= P_max``, inf
+    when ``P <= P_min``). A walk whose bound lies below :attr:`best_J`, the best J of the
+    candidates already evaluated, cannot win and is abandoned.
+    """
+
+    def __init__(self, problem: PlanningProblem) -> None:
+        cfg = problem.config
+        self.best_J = 0.0
+        self._feed = float(np.linalg.norm(problem.knee - np.asarray(problem.start, float)))
+        self._low, self._high = problem.length_bounds
+        self._psi_limit = float(cfg.psi_limit_deg)
+        self._clearance = float(cfg.clearance)
+
+    def upper(self, travelled: np.ndarray, remaining: np.ndarray,
+              min_d_obs: np.ndarray) -> np.ndarray:
+        """Return the bound of J for walks (W,) from their travelled, remaining and min d_obs.
+
+        Parameters
+        ----------
+        travelled, remaining, min_d_obs : ndarray, shape (W,)
+            Planned length so far, straight distance to the target and the smallest d_obs
+            at the chosen points (inf while none is chosen).
+        """
+        p_long = self._feed + np.asarray(travelled, float) + np.asarray(remaining, float)
+        excess = np.asarray(min_d_obs, float) - self._clearance
+        over = p_long - self._low
+        with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+            bound = self._psi_limit * excess ** 3 / over ** 3
+        bound = np.where(over <= 0.0, np.inf, bound)
+        return np.where((excess <= 0.0) | (p_long >= self._high), 0.0, bound)
+
+    def hopeless(self, travelled: np.ndarray, remaining: np.ndarray,
+                 min_d_obs: np.ndarray) -> np.ndarray:
+        """Return which walks (W,) cannot beat :attr:`best_J` (none while it is 0)."""
+        if self.best_J <= 0.0:
+            return np.zeros(np.shape(travelled), bool)
+        return self.upper(travelled, remaining, min_d_obs) < self.best_J
+
+
 def max_psi_lower_bound(problem: PlanningProblem, path: np.ndarray,
                         subsample: int = 12) -> float:
     """Return a lower bound of the evaluated max psi (degrees) from a coarse sample.

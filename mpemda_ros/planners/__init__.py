@@ -183,15 +183,20 @@ def _run_grid(problem: PlanningProblem, variants, n_values, cancel,
     ES variants run over ``n_values`` (default: the config's n grid); VS variants over
     ``vs_values`` (their first-step n_1) when given, else over the same grid.
 
-    With ``prune``, the motion (the expensive part of the evaluation) is computed in the
-    order of an upper bound of J that needs no motion (max psi >= 0), and skipped for
-    candidates whose bound cannot beat the best feasible J found; a second bound from a
-    coarse sample of the motion (a lower bound of max psi) prunes most of the rest. The
-    winner is the same as without pruning. Skipped candidates keep their search status,
-    carry the cheap metrics and ``info['pruned'] = True``.
+    With ``prune`` (AUTO), the candidates are judged as their walks end, and the best
+    feasible J found so far stops the rest early (the winner is the same as without
+    pruning):
+
+    * a walk whose every completion scores J below it is abandoned before its next step
+      (:class:`mpemda_ros.evaluation.CompletionBound`);
+    * a walk that reached its target is evaluated over its whole motion only when an upper
+      bound of its J that needs no motion (max psi >= 0, the coarse path clearance), and
+      then one from a subsample of the sweep (a lower bound of max psi), can beat it.
+
+    Skipped and abandoned candidates carry the cheap metrics and ``info['pruned'] = True``.
     """
-    from mpemda_ros.evaluation import (evaluate_path, J_upper_bound, max_psi_lower_bound,
-                                       paths_min_distance)
+    from mpemda_ros.evaluation import (CompletionBound, evaluate_path, J_upper_bound,
+                                       max_psi_lower_bound, paths_min_distance)
     from mpemda_ros.planners.mpemda import plan_mpemda_batch
     grid = problem.config.n_grid() if n_values is None else np.asarray(n_values, float)
     specs = [(variant, None if n is None else float(n)) for variant in variants
@@ -201,48 +206,63 @@ def _run_grid(problem: PlanningProblem, variants, n_values, cancel,
     if cancel is not None and cancel():
         return [PlanResult(status=PlanStatus.CANCELLED, reason='cancelled by the caller',
                            variant=specs[0][0] if specs else '')]
-    raws = plan_mpemda_batch(problem, specs, cancel)
-    for raw in raws:
-        raw.info['search_ms'] = raw.planning_ms
-    paths = [raw.path for raw in raws]
     if not prune:
+        raws = plan_mpemda_batch(problem, specs, cancel)
+        for raw in raws:
+            raw.info['search_ms'] = raw.planning_ms
         # The path clearance of every candidate in one call (the same values path by path).
-        min_d = paths_min_distance(problem.scene, paths)
+        min_d = paths_min_distance(problem.scene, [raw.path for raw in raws])
         return [_finish(problem, raw, _search_start(raw), body=False, min_d_obs=d)
                 for raw, d in zip(raws, min_d)]
-    # Coarse samples of every candidate in one call: their smallest distance is an upper
-    # bound of the fine path clearance (hence of J), their Lipschitz bound a lower bound
-    # (the clearance reported for a pruned candidate). The fine clearance is computed for
-    # the candidates that are evaluated.
-    coarse_low, coarse_high = paths_min_distance(problem.scene, paths, PRUNE_SPACING,
-                                                 with_upper=True)
-    bounds = []
-    for raw, d in zip(raws, coarse_high):
-        reached = raw.status is PlanStatus.SUCCEEDED and len(raw.path) >= 2
-        bounds.append(J_upper_bound(problem, raw.path, min_d_obs=d) if reached else -1.0)
-    best_J = 0.0
-    for index in np.argsort(bounds)[::-1]:
-        raw = raws[index]
-        bound = bounds[index]
-        if 0.0 <= bound and best_J > 0.0 and bound > best_J:
-            # Second, tighter bound: max psi of a subsample of the sweep's own grid (a
-            # subset of the evaluation's samples, so a lower bound of its max psi).
-            bound = J_upper_bound(problem, raw.path, max_psi_lower_bound(problem, raw.path),
-                                  min_d_obs=coarse_high[index])
-        if bound < 0.0 or (bound <= best_J and best_J > 0.0):
-            if bound >= 0.0:
+    bound = CompletionBound(problem)
+    judged = set()
+
+    def judge(ended) -> None:
+        # The walks that reached their target, best bound first. Coarse samples of all of
+        # them in one call: their smallest distance is an upper bound of the fine path
+        # clearance (hence of J), their Lipschitz bound a lower bound (the clearance
+        # reported for a skipped candidate).
+        reached = [raw for _, raw in ended if raw.status is PlanStatus.SUCCEEDED and
+                   len(raw.path) >= 2 and not raw.info.get('pruned')]
+        judged.update(id(raw) for raw in reached)
+        if not reached:
+            return
+        coarse_low, coarse_high = paths_min_distance(
+            problem.scene, [raw.path for raw in reached], PRUNE_SPACING, with_upper=True)
+        bounds = [J_upper_bound(problem, raw.path, min_d_obs=d)
+                  for raw, d in zip(reached, coarse_high)]
+        for index in np.argsort(bounds)[::-1]:
+            raw, upper = reached[index], bounds[index]
+            if bound.best_J > 0.0 and upper > bound.best_J:
+                # Second, tighter bound: max psi of a subsample of the sweep's own grid (a
+                # subset of the evaluation's samples, so a lower bound of its max psi).
+                upper = J_upper_bound(problem, raw.path, max_psi_lower_bound(problem, raw.path),
+                                      min_d_obs=coarse_high[index])
+            if bound.best_J > 0.0 and upper <= bound.best_J:
                 raw.info['pruned'] = True
                 raw.metrics = evaluate_path(problem, raw.path, with_motion=False,
                                             min_d_obs=coarse_low[index])
                 raw.reason = 'not evaluated: J upper bound %.4f <= best J %.4f' % (
-                    bound, best_J)
-            else:
-                _finish(problem, raw, _search_start(raw), body=False,
-                        min_d_obs=coarse_low[index])
-            continue
-        _finish(problem, raw, _search_start(raw), body=False)
-        if raw.status is PlanStatus.SUCCEEDED:
-            best_J = max(best_J, raw.metrics.J)
+                    upper, bound.best_J)
+                continue
+            started = time.perf_counter()
+            _finish(problem, raw, started, body=False)
+            raw.info['eval_ms'] = raw.planning_ms
+            if raw.status is PlanStatus.SUCCEEDED:
+                bound.best_J = max(bound.best_J, raw.metrics.J)
+
+    raws = plan_mpemda_batch(problem, specs, cancel, bound=bound, on_end=judge)
+    for raw in raws:
+        raw.info['search_ms'] = raw.planning_ms
+    # The rest (failed, cancelled or abandoned walks): cheap metrics of the partial path.
+    rest = [raw for raw in raws if id(raw) not in judged]
+    coarse_low = paths_min_distance(problem.scene, [raw.path for raw in rest], PRUNE_SPACING)
+    for raw, d in zip(rest, coarse_low):
+        _finish(problem, raw, _search_start(raw), body=False, min_d_obs=d)
+    for raw in raws:
+        # Judged candidates: their share of the batch plus their own evaluation.
+        if 'eval_ms' in raw.info:
+            raw.planning_ms = raw.info['search_ms'] + raw.info.pop('eval_ms')
     return raws
 
 

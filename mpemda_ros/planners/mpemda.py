@@ -332,6 +332,10 @@ class _Walk:
         # Set for backward walks that end on the knee: the first-point angle there.
         self.junction_angle: Optional[float] = None
         self.chosen_n: List[float] = []
+        # AUTO's early stop (mpemda_ros.evaluation.CompletionBound): set by a batch.
+        self.bound = None
+        self.pruned = False
+        self.min_d_obs = math.inf        # smallest d_obs at the chosen points
 
     def run(self, first_axis: Optional[np.ndarray], exact_first: bool = False) -> None:
         """Walk until the target is within one step, or fail with a status."""
@@ -392,12 +396,22 @@ class _Walk:
                                'admissible path within the length budget'
                                % (budget, travelled, remaining))
                 return
+            if self.bound is not None and self.bound.hopeless(
+                    np.array(travelled), np.array(remaining), np.array(self.min_d_obs)):
+                self.status, self.pruned = PlanStatus.NO_PATH, True
+                self.reason = 'abandoned after step %d: no completion can score J above ' \
+                    '%.4f, below the best J %.4f found' % (
+                        self.steps, float(self.bound.upper(travelled, remaining,
+                                                           self.min_d_obs)),
+                        self.bound.best_J)
+                return
             choice, state = yield from self.step(point, state)
             if choice is None:
                 self.status = PlanStatus.NO_PATH
                 self.reason = 'no admissible selection range at step %d' % (self.steps + 1)
                 return
             self.steps += 1
+            self.min_d_obs = min(self.min_d_obs, float(choice.d_obs))
             if choice.d_obs <= 0.0:
                 self.points.append(choice.point)
                 self.status = PlanStatus.COLLISION
@@ -758,10 +772,13 @@ class _VariableStepWalk(_Walk):
 class _WalkOutcome:
     """What a finished walk reports: its discrete points, status and closing flags."""
 
-    __slots__ = ('points', 'status', 'reason', 'steps', 'final_ok', 'chosen_n', 'psi_max')
+    __slots__ = ('points', 'status', 'reason', 'steps', 'final_ok', 'chosen_n', 'psi_max',
+                 'pruned')
 
-    def __init__(self, points, status, reason, steps, final_ok, chosen_n, psi_max) -> None:
+    def __init__(self, points, status, reason, steps, final_ok, chosen_n, psi_max,
+                 pruned=False) -> None:
         self.points = points
+        self.pruned = pruned
         self.status = status
         self.reason = reason
         self.steps = steps
@@ -787,13 +804,16 @@ class _EqualStepBatch:
     order are those of :meth:`_Walk.run` with the ES step of :func:`best_on_caps` and
     :func:`_refine`, per walk: in-reach closing by ``final_connection``, step cap, length
     budget, collision, orbit and stall; ``cancel`` is checked once per lockstep step and
-    stops every unfinished walk with CANCELLED.
+    stops every unfinished walk with CANCELLED. With a ``bound``
+    (:class:`mpemda_ros.evaluation.CompletionBound`), walks that cannot beat its ``best_J``
+    any more are abandoned (NO_PATH, ``pruned``) before their next step.
     """
 
     def __init__(self, problem: PlanningProblem, specs: Sequence[Tuple[str, float]],
-                 cancel: Optional[CancelCallback]) -> None:
+                 cancel: Optional[CancelCallback], bound=None) -> None:
         cfg = problem.config
         self.problem, self.cfg, self.scene, self.cancel = problem, cfg, problem.scene, cancel
+        self.bound = bound
         self.psi_max = psi_max = math.radians(cfg.psi_max_deg)
         count = int(cfg.candidates)
         turning = cfg.link_length / (2.0 * math.sin(psi_max / 2.0))
@@ -854,6 +874,8 @@ class _EqualStepBatch:
         self.steps = np.zeros(size, int)
         self.chosen = np.zeros(size, int)
         self.final_ok = np.ones(size, bool)
+        self.min_d_obs = np.full(size, np.inf)       # smallest d_obs at the chosen points
+        self.pruned = np.zeros(size, bool)
         self.active = np.ones(size, bool)
         self.status = [PlanStatus.SUCCEEDED] * size
         self.reason = [''] * size
@@ -898,48 +920,73 @@ class _EqualStepBatch:
                               self.cos_gamma[walks], self.has_junction[walks],
                               self.cos_junction[walks])
 
-    def run(self) -> None:
-        """Step every walk until it ends (module docstring; :meth:`_Walk.run`)."""
-        cfg = self.cfg
+    def run(self, on_end=None) -> None:
+        """Step every walk until it ends (module docstring; :meth:`_Walk.run`).
+
+        ``on_end(walks)``, when given, is called after every lockstep step with the walks
+        (indices) that ended in it, before the next step (it may raise ``bound.best_J``).
+        """
         while self.active.any():
             walks = np.flatnonzero(self.active)
-            if self.cancel is not None and self.cancel():
-                self._stop(walks, PlanStatus.CANCELLED, ['cancelled by the caller'] * len(walks))
-                return
-            delta = self.target[walks] - self.point[walks]
-            remaining = _norms(delta)
-            in_reach = remaining <= self.length[walks] + 1e-12
-            if in_reach.any():
-                close = remaining < 1e-12
-                safe = np.where(close, 1.0, remaining)
-                cos_half = np.where(self.started[walks], self.cos_gamma[walks],
-                                    self.cos_first[walks])
-                final_in = close | (np.einsum('jk,jk->j', delta / safe[:, None],
-                                              self.axis[walks]) >= cos_half - 1e-9)
-                junction_in = close | ~self.has_junction[walks] | \
-                    (-delta[:, 0] / safe >= self.cos_junction[walks] - 1e-9)
-                closing_ok = final_in & junction_in
-                done = in_reach & ((cfg.final_connection == 'paper') | closing_ok)
-                if done.any():
-                    ended = walks[done]
-                    self.final_ok[ended] = closing_ok[done]
-                    self._append(ended, self.target[ended])
-                    self._stop(ended, PlanStatus.SUCCEEDED, [''] * len(ended))
-            capped = self.active[walks] & (self.steps[walks] >= cfg.max_steps)
-            if capped.any():
-                self._stop(walks[capped], PlanStatus.NO_PATH, [
-                    'step cap of %d reached %.2f from the target' % (cfg.max_steps, r)
-                    for r in remaining[capped]])
-            over = self.active[walks] & (self.travelled[walks] + remaining >
-                                         self.budget[walks])
-            if over.any():
-                self._stop(walks[over], PlanStatus.NO_PATH, [
-                    'path longer than %.1f (%.2f planned, %.2f still to go): no admissible '
-                    'path within the length budget' % (b, t, r) for b, t, r in zip(
-                        self.budget[walks[over]], self.travelled[walks[over]], remaining[over])])
-            keep = self.active[walks]
-            if keep.any():
-                self._step(walks[keep], remaining[keep])
+            self._lockstep(walks)
+            if on_end is not None:
+                ended = walks[~self.active[walks]]
+                if len(ended):
+                    on_end(ended)
+
+    def _lockstep(self, walks: np.ndarray) -> None:
+        """Apply the end tests to the active ``walks``, then step those still active."""
+        cfg = self.cfg
+        if self.cancel is not None and self.cancel():
+            self._stop(walks, PlanStatus.CANCELLED, ['cancelled by the caller'] * len(walks))
+            return
+        delta = self.target[walks] - self.point[walks]
+        remaining = _norms(delta)
+        in_reach = remaining <= self.length[walks] + 1e-12
+        if in_reach.any():
+            close = remaining < 1e-12
+            safe = np.where(close, 1.0, remaining)
+            cos_half = np.where(self.started[walks], self.cos_gamma[walks],
+                                self.cos_first[walks])
+            final_in = close | (np.einsum('jk,jk->j', delta / safe[:, None],
+                                          self.axis[walks]) >= cos_half - 1e-9)
+            junction_in = close | ~self.has_junction[walks] | \
+                (-delta[:, 0] / safe >= self.cos_junction[walks] - 1e-9)
+            closing_ok = final_in & junction_in
+            done = in_reach & ((cfg.final_connection == 'paper') | closing_ok)
+            if done.any():
+                ended = walks[done]
+                self.final_ok[ended] = closing_ok[done]
+                self._append(ended, self.target[ended])
+                self._stop(ended, PlanStatus.SUCCEEDED, [''] * len(ended))
+        capped = self.active[walks] & (self.steps[walks] >= cfg.max_steps)
+        if capped.any():
+            self._stop(walks[capped], PlanStatus.NO_PATH, [
+                'step cap of %d reached %.2f from the target' % (cfg.max_steps, r)
+                for r in remaining[capped]])
+        over = self.active[walks] & (self.travelled[walks] + remaining >
+                                     self.budget[walks])
+        if over.any():
+            self._stop(walks[over], PlanStatus.NO_PATH, [
+                'path longer than %.1f (%.2f planned, %.2f still to go): no admissible '
+                'path within the length budget' % (b, t, r) for b, t, r in zip(
+                    self.budget[walks[over]], self.travelled[walks[over]], remaining[over])])
+        if self.bound is not None:
+            live = self.active[walks]
+            hopeless = live & self.bound.hopeless(self.travelled[walks], remaining,
+                                                  self.min_d_obs[walks])
+            if hopeless.any():
+                ended = walks[hopeless]
+                self.pruned[ended] = True
+                upper = self.bound.upper(self.travelled[ended], remaining[hopeless],
+                                         self.min_d_obs[ended])
+                self._stop(ended, PlanStatus.NO_PATH, [
+                    'abandoned after step %d: no completion can score J above %.4f, '
+                    'below the best J %.4f found' % (s, u, self.bound.best_J)
+                    for s, u in zip(self.steps[ended], upper)])
+        keep = self.active[walks]
+        if keep.any():
+            self._step(walks[keep], remaining[keep])
 
     def _step(self, walks: np.ndarray, remaining: np.ndarray) -> None:
         """Take one ES step for each of ``walks`` (best_on_caps + _refine, vectorized)."""
@@ -963,6 +1010,7 @@ class _EqualStepBatch:
         """Record the chosen points and apply the collision, orbit and stall tests."""
         self.steps[walks] += 1
         self.chosen[walks] += 1
+        self.min_d_obs[walks] = np.minimum(self.min_d_obs[walks], new_dobs)
         hit = new_dobs <= 0.0
         if hit.any():
             self._append(walks[hit], new_point[hit])
@@ -1006,12 +1054,16 @@ class _EqualStepBatch:
                     self._stop(walks[mask], status, [
                         text % (s, d) for s, d in zip(self.since[walks[mask]], distance[mask])])
 
+    def outcome(self, w: int) -> _WalkOutcome:
+        """Return the :class:`_WalkOutcome` of walk ``w`` (so far, while it is active)."""
+        return _WalkOutcome(self._buffer[w, :self._count[w]].copy(), self.status[w],
+                            self.reason[w], int(self.steps[w]), bool(self.final_ok[w]),
+                            [float(self.n[w])] * int(self.chosen[w]), self.psi_max,
+                            bool(self.pruned[w]))
+
     def outcomes(self) -> List[_WalkOutcome]:
         """Return one :class:`_WalkOutcome` per walk, in the order of the specs."""
-        return [_WalkOutcome(self._buffer[w, :self._count[w]].copy(), self.status[w],
-                             self.reason[w], int(self.steps[w]), bool(self.final_ok[w]),
-                             [float(self.n[w])] * int(self.chosen[w]), self.psi_max)
-                for w in range(self.size)]
+        return [self.outcome(w) for w in range(self.size)]
 
 
 class _VariableStepBatch:
@@ -1028,7 +1080,7 @@ class _VariableStepBatch:
     """
 
     def __init__(self, problem: PlanningProblem, specs: Sequence[Tuple[str, float]],
-                 cancel: Optional[CancelCallback]) -> None:
+                 cancel: Optional[CancelCallback], bound=None) -> None:
         self.problem, self.cfg, self.scene, self.cancel = problem, problem.config, \
             problem.scene, cancel
         self._cancelled = False
@@ -1040,32 +1092,42 @@ class _VariableStepBatch:
             walk = _VariableStepWalk(problem, origin, target, walk_cancel, n)
             walk.junction_angle = junction
             walk.speculate = len(specs) == 1
+            walk.bound = bound
             self.walks.append(walk)
             self.forward.append(forward)
             self._setups.append((first_axis, exact))
 
-    def run(self) -> None:
-        """Run every walk to its end (class docstring)."""
+    def run(self, on_end=None) -> None:
+        """Run every walk to its end (class docstring).
+
+        ``on_end(walks)``, when given, is called after every round with the walks
+        (indices) that ended in it, before the next round.
+        """
         cfg = self.cfg
         if self.cancel is not None:
             self._cancelled = bool(self.cancel())
-        pending = []                # (walk, generator, request)
-        for walk, (first_axis, exact) in zip(self.walks, self._setups):
+        pending = []                # (index, walk, generator, request)
+        ended = []
+        for k, (walk, (first_axis, exact)) in enumerate(zip(self.walks, self._setups)):
             steps = walk.walk_steps(first_axis, exact)
             request = _advance_search(steps, None)
             if request is not None:
-                pending.append((walk, steps, request))
+                pending.append((k, walk, steps, request))
+            else:
+                ended.append(k)
+        if ended and on_end is not None:
+            on_end(np.array(ended))
         while pending:
-            sizes = [request[1].size // 3 for _, _, request in pending]
-            flat = np.concatenate([request[1].reshape(-1, 3) for _, _, request in pending])
+            sizes = [request[1].size // 3 for _, _, _, request in pending]
+            flat = np.concatenate([request[1].reshape(-1, 3) for _, _, _, request in pending])
             d_all = self.scene.distance(flat)
-            evals = [k for k, (_, _, request) in enumerate(pending) if request[0] == 'eval']
+            evals = [k for k, (_, _, _, request) in enumerate(pending) if request[0] == 'eval']
             offsets = np.concatenate([[0], np.cumsum(sizes)])
             replies = [d_all[offsets[k]:offsets[k + 1]].reshape(request[1].shape[:-1])
-                       for k, (_, _, request) in enumerate(pending)]
+                       for k, (_, _, _, request) in enumerate(pending)]
             if evals:
                 index = np.concatenate([np.arange(offsets[k], offsets[k + 1]) for k in evals])
-                targets = np.repeat(np.array([pending[k][0].target for k in evals]),
+                targets = np.repeat(np.array([pending[k][1].target for k in evals]),
                                     [sizes[k] for k in evals], axis=0)
                 energy, _ = _energy_of(flat[index], d_all[index], targets, cfg.aim_distance,
                                        cfg.potential_join)
@@ -1076,12 +1138,16 @@ class _VariableStepBatch:
                     start += sizes[k]
             if self.cancel is not None:
                 self._cancelled = bool(self.cancel())
-            still = []
-            for (walk, steps, _), reply in zip(pending, replies):
+            still, ended = [], []
+            for (number, walk, steps, _), reply in zip(pending, replies):
                 request = _advance_search(steps, reply)
                 if request is not None:
-                    still.append((walk, steps, request))
+                    still.append((number, walk, steps, request))
+                else:
+                    ended.append(number)
             pending = still
+            if ended and on_end is not None:
+                on_end(np.array(ended))
 
 
 def _advance_search(steps, reply):
@@ -1389,12 +1455,13 @@ def plan_mpemda(problem: PlanningProblem, variant: str, n: Optional[float] = Non
 
 
 def plan_mpemda_batch(problem: PlanningProblem, specs: Sequence[Tuple[str, Optional[float]]],
-                      cancel: Optional[CancelCallback] = None) -> List[PlanResult]:
+                      cancel: Optional[CancelCallback] = None, bound=None,
+                      on_end=None) -> List[PlanResult]:
     """Plan several (variant, n) at once: the ES ones in lockstep, then the VS ones.
 
     Each result equals that of :func:`plan_mpemda` for its (variant, n) (the ES walks share
     their ``scene.distance`` calls, see :class:`_EqualStepBatch`, and so do the VS walks,
-    see :class:`_VariableStepBatch`).
+    see :class:`_VariableStepBatch`), unless a ``bound`` abandons it.
 
     Parameters
     ----------
@@ -1406,6 +1473,14 @@ def plan_mpemda_batch(problem: PlanningProblem, specs: Sequence[Tuple[str, Optio
         Checked once per lockstep step of the ES walks (every unfinished one is then
         CANCELLED), and once per lockstep round of the VS walks (each unfinished one
         then ends CANCELLED at the start of its next step).
+    bound : mpemda_ros.evaluation.CompletionBound, optional
+        Walks that cannot beat its ``best_J`` any more end NO_PATH before their next
+        step, with ``info['pruned'] = True`` (AUTO's early stop).
+    on_end : callable, optional
+        ``on_end([(index into specs, PlanResult), ...])`` with the raw results of the walks
+        that ended in a lockstep step or round, before the next one (where AUTO evaluates
+        them and raises ``bound.best_J``). Its time is not part of the ``planning_ms``
+        shares.
 
     Returns
     -------
@@ -1414,25 +1489,37 @@ def plan_mpemda_batch(problem: PlanningProblem, specs: Sequence[Tuple[str, Optio
     """
     specs = [(variant, problem.config.n if n is None else float(n)) for variant, n in specs]
     results: List[Optional[PlanResult]] = [None] * len(specs)
+    spent = [0.0]           # time inside on_end, kept out of the shares
+
+    def report(indices, make) -> None:
+        ready = []
+        for w in indices.tolist():
+            k, walk, forward = make(w)
+            results[k] = _result(problem, specs[k][0], specs[k][1], walk, forward)
+            ready.append((k, results[k]))
+        if on_end is not None:
+            entered = time.perf_counter()
+            on_end(ready)
+            spent[0] += time.perf_counter() - entered
+
     equal = [k for k, (variant, _) in enumerate(specs) if variant.startswith('ES')]
     if equal:
         started = time.perf_counter()
-        batch = _EqualStepBatch(problem, [specs[k] for k in equal], cancel)
-        batch.run()
-        share = (time.perf_counter() - started) * 1e3 / len(equal)
-        for k, walk in zip(equal, batch.outcomes()):
-            variant, n = specs[k]
-            results[k] = _result(problem, variant, n, walk, variant.endswith('1'))
+        es_batch = _EqualStepBatch(problem, [specs[k] for k in equal], cancel, bound)
+        es_batch.run(lambda ended: report(ended, lambda w: (
+            equal[w], es_batch.outcome(w), specs[equal[w]][0].endswith('1'))))
+        share = ((time.perf_counter() - started) - spent[0]) * 1e3 / len(equal)
+        for k in equal:
             results[k].planning_ms = share
     variable = [k for k, result in enumerate(results) if result is None]
     if variable:
+        spent[0] = 0.0
         started = time.perf_counter()
-        batch = _VariableStepBatch(problem, [specs[k] for k in variable], cancel)
-        batch.run()
-        share = (time.perf_counter() - started) * 1e3 / len(variable)
-        for k, walk, forward in zip(variable, batch.walks, batch.forward):
-            variant, n = specs[k]
-            results[k] = _result(problem, variant, n, walk, forward)
+        vs_batch = _VariableStepBatch(problem, [specs[k] for k in variable], cancel, bound)
+        vs_batch.run(lambda ended: report(ended, lambda w: (
+            variable[w], vs_batch.walks[w], vs_batch.forward[w])))
+        share = ((time.perf_counter() - started) - spent[0]) * 1e3 / len(variable)
+        for k in variable:
             results[k].planning_ms = share
     return results
 
@@ -1445,6 +1532,8 @@ def _result(problem: PlanningProblem, variant: str, n: float, walk, forward: boo
         'junction_ok': True, 'final_ok': walk.final_ok, 'forward': forward,
         'discrete_points': len(planned), 'chosen_n': list(walk.chosen_n),
     }
+    if getattr(walk, 'pruned', False):
+        info['pruned'] = True
     reasons = []
     if walk.status is PlanStatus.SUCCEEDED:
         if forward:
