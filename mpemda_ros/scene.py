@@ -247,56 +247,69 @@ class Pose:
 
 
 # ---------------------------------------------------------------------------------------
-# Body-frame kernels.  Each takes the body coordinates x, y, z as (n, m) arrays (n obstacles
-# of one kind, m points; the arrays are scratch and are overwritten) and the parameters as
-# (n, 1) arrays.  ``signed`` kernels return a value that is the exact distance outside and
-# <= 0 inside; ``squared`` kernels return the exact squared distance (0 inside).
+# Body-frame kernels.  Each takes the body coordinates of m points in n obstacles of one kind
+# as a (3 n, m) block (rows: the n x, then the n y, then the n z coordinates; scratch, it is
+# overwritten), n, and the parameters: a tuple of (n, 1) columns followed by all of them
+# stacked into one (k n, 1) column.  ``signed`` kernels return a value that is the exact
+# distance outside and <= 0 inside; ``squared`` kernels return the exact squared distance
+# (0 inside).  A call costs a few microseconds per numpy operation whatever m is (the
+# planner asks a few hundred points at a time), so the kernels use as few as they can:
+# whole-block operations where all rows are treated alike.
 # ---------------------------------------------------------------------------------------
 
-def _k_sphere(x, y, z, p):
-    """Signed distance to spheres of radius ``p[0]`` (centre at the origin)."""
+def _radial(b: np.ndarray, n: int) -> np.ndarray:
+    """Return sqrt(x^2 + y^2) (n, m) in the x rows of a block (its y rows are overwritten).
+
+    (np.hypot is exact too, but several times slower per element.)
+    """
+    x, y = b[:n], b[n:2 * n]
     x *= x
     y *= y
-    z *= z
     x += y
-    x += z
-    np.sqrt(x, out=x)
-    x -= p[0]
-    return x
+    return np.sqrt(x, out=x)
 
 
-def _k_cuboid(x, y, z, p):
+def _k_sphere(b, n, p):
+    """Signed distance to spheres of radius ``p[0]`` (centre at the origin)."""
+    b *= b
+    r = b[:n]
+    r += b[n:2 * n]
+    r += b[2 * n:]
+    np.sqrt(r, out=r)
+    r -= p[0]
+    return r
+
+
+def _k_cuboid(b, n, p):
     """Squared distance to boxes of half extents ``p[0:3]`` (centre at the origin)."""
-    for c, h in ((x, p[0]), (y, p[1]), (z, p[2])):
-        np.abs(c, out=c)
-        c -= h
-        np.maximum(c, 0.0, out=c)
-        c *= c
-    x += y
-    x += z
-    return x
+    np.abs(b, out=b)
+    b -= p[-1]                                   # the half extents, stacked like b's rows
+    np.maximum(b, 0.0, out=b)
+    b *= b
+    out = b[:n]
+    out += b[n:2 * n]
+    out += b[2 * n:]
+    return out
 
 
-def _k_cylinder(x, y, z, p):
+def _k_cylinder(b, n, p):
     """Squared distance to cylinders, radius ``p[0]``, half height ``p[1]``, z in [0, h]."""
     r, hc = p[0], p[1]
-    x *= x
-    y *= y
-    x += y
-    np.sqrt(x, out=x)
-    x -= r
-    np.maximum(x, 0.0, out=x)
-    x *= x
+    rho = _radial(b, n)
+    rho -= r
+    np.maximum(rho, 0.0, out=rho)
+    rho *= rho
+    z = b[2 * n:]
     z -= hc
     np.abs(z, out=z)
     z -= hc
     np.maximum(z, 0.0, out=z)
     z *= z
-    x += z
-    return x
+    rho += z
+    return rho
 
 
-def _k_cone(x, y, z, p):
+def _k_cone(b, n, p):
     """Squared distance to cones: apex at the origin, axis +z, base radius r at z = h.
 
     The cone is a solid of revolution, so the distance is the 2D distance in the meridian
@@ -306,12 +319,10 @@ def _k_cone(x, y, z, p):
     distances; inside (z <= h and h rho <= r z): 0.  This reproduces Eq. 3 area by area.
     """
     r, h, inv_l2 = p[0], p[1], p[2]
-    x *= x
-    y *= y
-    x += y
-    rho = np.sqrt(x, out=x)
+    rho = _radial(b, n)
+    z = b[2 * n:]
     # slant: t = clip((r rho + h z) / (r^2 + h^2), 0, 1), |(rho, z) - t (r, h)|^2
-    t = np.multiply(rho, r, out=y)
+    t = np.multiply(rho, r, out=b[n:2 * n])
     hz = z * h
     t += hz
     t *= inv_l2
@@ -337,12 +348,13 @@ def _k_cone(x, y, z, p):
     return rho
 
 
-def _k_incyl(x, y, z, p):
+def _k_incyl(b, n, p):
     """Squared distance to incomplete cylinders (see :class:`IncompleteCylinder`).
 
     Parameters ``p``: radius r, cut a, half chord s = sqrt(r^2 - a^2), half height h/2.
     """
     r, a, s, hc = p[0], p[1], p[2], p[3]
+    x, y = b[:n], b[n:2 * n]
     ay = np.abs(y)
     wedge = s * x
     wedge += a * ay
@@ -357,21 +369,26 @@ def _k_incyl(x, y, z, p):
     ay *= ay
     dx += ay
     # arc: max(rho - r, 0)
-    x *= x
-    y *= y
-    x += y
-    np.sqrt(x, out=x)
-    x -= r
-    np.maximum(x, 0.0, out=x)
-    x *= x
-    np.copyto(x, dx, where=wedge)
+    rho = _radial(b, n)
+    rho -= r
+    np.maximum(rho, 0.0, out=rho)
+    rho *= rho
+    np.copyto(rho, dx, where=wedge)
+    z = b[2 * n:]
     z -= hc
     np.abs(z, out=z)
     z -= hc
     np.maximum(z, 0.0, out=z)
     z *= z
-    x += z
-    return x
+    rho += z
+    return rho
+
+
+def _kernel_params(rows: np.ndarray) -> Tuple[np.ndarray, ...]:
+    """Return a kernel's parameters from an (n, k) table: k columns (n, 1), then (k n, 1)."""
+    rows = np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)
+    columns = tuple(np.ascontiguousarray(rows[:, j:j + 1]) for j in range(rows.shape[1]))
+    return columns + (np.ascontiguousarray(rows.T.reshape(-1, 1)),)
 
 
 def _eval_kernel(kernel, squared: bool, params: Tuple[float, ...],
@@ -379,8 +396,7 @@ def _eval_kernel(kernel, squared: bool, params: Tuple[float, ...],
     """Evaluate one primitive's kernel on world points: (M, 3) -> (M,)."""
     p = _as_points(points)
     local = np.ascontiguousarray(((p - pose.translation) @ pose.rotation).T)
-    prm = tuple(np.full((1, 1), v) for v in params)
-    out = kernel(local[0:1], local[1:2], local[2:3], prm)[0]
+    out = kernel(local, 1, _kernel_params([params]))[0]
     if squared:
         np.sqrt(out, out=out)
     np.maximum(out, 0.0, out=out)
@@ -1102,8 +1118,7 @@ class _Evaluator:
                 for o in objs:
                     col = o.pose.rotation[:, k]
                     rows.append(np.append(col, -col @ o.pose.translation))
-            prm = np.array([o._params() for o in objs], dtype=np.float64)
-            params = tuple(np.ascontiguousarray(prm[:, j:j + 1]) for j in range(prm.shape[1]))
+            params = _kernel_params([o._params() for o in objs])
             self.groups.append((kernel, squared, start, len(objs), params))
         self.wall_start = len(rows)
         self.n_walls = len(walls)
@@ -1141,7 +1156,7 @@ class _Evaluator:
         direct = None
         for kernel, squared, start, n, params in self.groups:
             blk = loc[start:start + 3 * n]
-            res = kernel(blk[0:n], blk[n:2 * n], blk[2 * n:3 * n], params)
+            res = kernel(blk, n, params)
             red = res[0] if n == 1 else res.min(axis=0)
             if squared:
                 if sq is None:
