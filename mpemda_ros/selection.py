@@ -219,4 +219,7 @@ def rotate_local(local: np.ndarray, axes: np.ndarray) -> np.ndarray:
     -------
     ndarray, shape (K, M, 3)
     """
+    if len(axes) == 1:
+        # One axis (a walk run alone): a 2-D product, without the batched matmul's overhead.
+        return (local[0] @ frame_from_axis(axes[0]).T)[None]
     return np.matmul(local, frames_from_axes(axes).transpose(0, 2, 1))

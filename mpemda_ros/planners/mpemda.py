@@ -910,8 +910,11 @@ class _EqualStepBatch:
         """Return (E, d_obs), shape (J, M), for points (J, M, 3) of ``walks`` (one call)."""
         count = points.shape[1]
         flat = points.reshape(-1, 3)
-        energy, d_obs = _energy(self.scene, flat, np.repeat(self.target[walks], count, axis=0),
-                                self.cfg.aim_distance, self.cfg.potential_join)
+        # One walk: its target broadcasts (the same values as repeating it per point).
+        targets = self.target[walks[0]] if len(walks) == 1 else \
+            np.repeat(self.target[walks], count, axis=0)
+        energy, d_obs = _energy(self.scene, flat, targets, self.cfg.aim_distance,
+                                self.cfg.potential_join)
         return energy.reshape(-1, count), d_obs.reshape(-1, count)
 
     def _closing_mask(self, walks, point, candidates):
@@ -1177,14 +1180,16 @@ def _closing_masks(point, candidates, target, reach, cos_half, has_junction, cos
     return ok & junction
 
 
+_SEGMENT_T = (np.arange(1, SEGMENT_SAMPLES + 1) / SEGMENT_SAMPLES)[None, None, :, None]
+
+
 def _segment_samples(origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Return the SEGMENT_SAMPLES points (J, S, K, 3) of segments origins[j] -> ends[j, s].
 
     The samples are at t = 1/K, ..., 1 (the end point included, the origin not).
     """
-    t = (np.arange(1, SEGMENT_SAMPLES + 1) / SEGMENT_SAMPLES)[None, None, :, None]
     start = origins[:, None, None, :]
-    return start + t * (ends[:, :, None, :] - start)
+    return start + _SEGMENT_T * (ends[:, :, None, :] - start)
 
 
 def _segments_clear_steps(origins: np.ndarray, ends: np.ndarray, clearance: float):
@@ -1298,7 +1303,8 @@ def _search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
     if len(check):
         if speculate:
             pick = np.where(refined[check], best2[check], npatch)
-            clear = np.stack([seg_clear[check, pick], seg_clear[check, npatch]], axis=1)
+            clear = np.empty((len(check), 2), bool)
+            clear[:, 0], clear[:, 1] = seg_clear[check, pick], seg_clear[check, npatch]
         else:
             ends = np.concatenate([choice[0][check, None], grid_point[check, None]], axis=1)
             clear = yield from _segments_clear_steps(origin[check], ends, clearance)
