@@ -29,7 +29,12 @@ Number = Union[float, np.ndarray]
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 
 
-def _check_n(n: Number) -> np.ndarray:
+def _check_n(n: Number) -> Number:
+    if type(n) is float or type(n) is int:
+        # A plain number (walk set-up, once per walk): no array round trip, same arithmetic.
+        if not (math.isfinite(n) and n >= 1.0):
+            raise ValueError('n must be finite and >= 1, got %r' % (n,))
+        return float(n)
     n_arr = np.asarray(n, dtype=float)
     if not np.all(np.isfinite(n_arr)) or np.any(n_arr < 1.0):
         raise ValueError('n must be finite and >= 1, got %r' % (n,))
