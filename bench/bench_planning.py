@@ -4,12 +4,15 @@ Run: ``python bench/bench_planning.py [--quick] [--repeats R]`` (one core for BL
 ES1..VS3 plan with n = 1.5 (VS: n_1 = 1.5), APF1..APF4 with their defaults, AUTO runs the
 six MPE-MDA variants over the n grid (1.0..3.0 step 0.1) and keeps the feasible path of
 highest J; AUTO+refine adds the J-optimal refinement when mpemda_ros.refine exists.
-``planning_ms`` is what ``plan()`` reports (request to evaluated result). For the single
-variants ``search ms`` is the part before the evaluation (``info['search_ms']``); ``eval ms``
-is ``evaluate_path(problem, path, body=False)`` on the returned path alone (the Eq. 8
-metrics: P_long, max psi over the motion, min d_obs along the path, J) and ``body ms`` what
-the whole-body clearance adds to it (``body=True`` minus ``body=False``), both timed
-separately. Writes ``bench/results/planning.json``.
+``planning_ms`` is what ``plan()`` reports (request to the evaluated result) with the node's
+configuration, ``PlannerConfig(body_clearance=False)``: the planned path with the Eq. 8
+metrics (P_long, max psi over the whole motion, min d_obs along the path, J, feasible),
+which is what the node publishes. The node computes the whole-body clearance (beyond Eq. 8,
+not part of feasibility) after the path is out: ``body ms`` is its cost, timed separately
+(``evaluate_path(..., body=True)`` minus ``body=False`` on the returned path), and the
+``body clearance`` column its value. For the single variants ``search ms`` is the part
+before the evaluation (``info['search_ms']``); ``eval ms`` is ``evaluate_path(problem, path,
+body=False)`` on the returned path alone. Writes ``bench/results/planning.json``.
 """
 
 import os
@@ -18,6 +21,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
 
+import dataclasses  # noqa: E402
 import time  # noqa: E402
 
 GOAL_SINGLE_MS = 5.0
@@ -27,9 +31,10 @@ GOAL_AUTO_MS = 100.0
 def cases():
     """Return the (label, config dict) of every benchmarked planner."""
     from mpemda_ros.planners import VARIANTS
-    out = [(v, {'variant': v, 'n': 1.5}) for v in VARIANTS]
+    node = {'body_clearance': False}        # the node's PlannerConfig (module docstring)
+    out = [(v, dict(node, variant=v, n=1.5)) for v in VARIANTS]
     if common.refine_available():
-        out.append(('AUTO+refine', {'variant': 'AUTO', 'refine': True}))
+        out.append(('AUTO+refine', dict(node, variant='AUTO', refine=True)))
     return out
 
 
@@ -54,6 +59,10 @@ def run_case(scene, config: dict, repeats: int) -> dict:
         bodies = common.time_ms(lambda: evaluate_path(problem, result.path, body=True),
                                 max(5, repeats // 2))
     m = result.metrics
+    if m is not None and len(result.path) >= 2 and reached:
+        # The whole-body clearance the node adds after publishing the path.
+        body_m = evaluate_path(problem, result.path, body=True)
+        m = dataclasses.replace(m, min_body_clearance=body_m.min_body_clearance)
     # AUTO's winner carries its share of the batch, not a search time of the request.
     search = [v for v in search if v is not None] if config['variant'] != 'AUTO' else []
     body = common.stats(bodies)
@@ -117,8 +126,8 @@ def goals(rows: dict, refine: bool) -> str:
     split = singles[best]
     lines = [
         '- Goal "one MPE-MDA variant <= %.0f ms": fastest feasible is %s, median %.1f ms, '
-        'p95 %.1f ms: **%s** (search %.1f ms, Eq. 8 evaluation %.1f ms, whole-body '
-        'clearance %.1f ms).' % (
+        'p95 %.1f ms: **%s** (search %.1f ms, Eq. 8 evaluation %.1f ms; the whole-body '
+        'clearance the node adds after publishing the path: %.1f ms).' % (
             GOAL_SINGLE_MS, best, t_best['median'], t_best['p95'],
             'met' if t_best['median'] <= GOAL_SINGLE_MS else 'not met',
             split['search_ms']['median'] if split.get('search_ms') else float('nan'),
@@ -153,8 +162,10 @@ def main() -> None:
     rows = run(repeats)
     text = markdown(rows, repeats)
     notes = ('%d timed runs per planner after one warm-up; planning_ms as plan() reports it '
-             '(request to the evaluated result, whole-body clearance included); paper scene, '
-             'n = 1.5 for the single ES/VS variants.\n\n' % repeats) + goals(rows, refine)
+             'with the node\'s configuration (request to the Eq. 8-evaluated path; the '
+             'whole-body clearance, which the node computes after publishing the path, is '
+             'the separate "body ms" column); paper scene, n = 1.5 for the single ES/VS '
+             'variants.\n\n' % repeats) + goals(rows, refine)
     common.report('planning', '1. Planning time per variant (paper scene)', text,
                   {'repeats': repeats, 'refine_available': refine, 'rows': rows}, notes)
 
