@@ -162,7 +162,7 @@ def main() -> None:
     rows = run(repeats)
     text = markdown(rows, repeats)
     notes = ('%d timed runs per planner after one warm-up; planning_ms as plan() reports it '
-             'with the node\'s configuration (request to the Eq. 8-evaluated path; the '
+             'with the node configuration (request to the Eq. 8-evaluated path; the '
              'whole-body clearance, which the node computes after publishing the path, is '
              'the separate "body ms" column); paper scene, n = 1.5 for the single ES/VS '
              'variants.\n\n' % repeats) + goals(rows, refine)
