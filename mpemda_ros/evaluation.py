@@ -21,6 +21,7 @@
   past its straight feed before the tip reaches the goal).
 """
 
+import math
 from typing import Optional, Sequence, Tuple
 
 import numpy as np
@@ -265,6 +266,19 @@ class CompletionBound:
         if self.best_J <= 0.0:
             return np.zeros(np.shape(travelled), bool)
         return self.upper(travelled, remaining, min_d_obs) < self.best_J
+
+    def hopeless_one(self, travelled: float, remaining: float, min_d_obs: float) -> bool:
+        """Return :meth:`hopeless` of one walk, in plain floats (a VS walk asks every step)."""
+        if self.best_J <= 0.0:
+            return False
+        p_long = self._feed + travelled + remaining
+        excess = min_d_obs - self._clearance
+        if excess <= 0.0 or p_long >= self._high:
+            return True                       # every completion fails: J = 0
+        over = p_long - self._low
+        if over <= 0.0 or math.isinf(excess):
+            return False
+        return self._psi_limit * excess ** 3 / over ** 3 < self.best_J
 
 
 def max_psi_lower_bound(problem: PlanningProblem, path: np.ndarray,

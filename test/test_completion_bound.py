@@ -106,3 +106,19 @@ def test_early_stop_keeps_the_winner_and_abandons_walks(problem):
         assert twin.metrics.J <= auto.metrics.J
     # Fewer walk steps in all: what the early stop saves.
     assert sum(r.steps for r in auto.sweep) < sum(r.steps for r in full)
+
+
+def test_scalar_and_array_forms_agree(problem):
+    bound = CompletionBound(problem)
+    rng = np.random.default_rng(7)
+    travelled = rng.uniform(0.0, 20.0, 4000)
+    remaining = rng.uniform(0.0, 15.0, 4000)
+    min_d = np.where(rng.random(4000) < 0.05, np.inf, rng.uniform(0.0, 2.0, 4000))
+    for best in (0.0, 0.05, 0.585, 3.0):
+        bound.best_J = best
+        arrays = bound.hopeless(travelled, remaining, min_d)
+        scalars = [bound.hopeless_one(float(t), float(r), float(d))
+                   for t, r, d in zip(travelled, remaining, min_d)]
+        assert arrays.tolist() == scalars
+        if best > 0.0:
+            assert 0 < arrays.sum() < len(arrays)

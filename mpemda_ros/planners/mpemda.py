@@ -396,8 +396,8 @@ class _Walk:
                                'admissible path within the length budget'
                                % (budget, travelled, remaining))
                 return
-            if self.bound is not None and self.bound.hopeless(
-                    np.array(travelled), np.array(remaining), np.array(self.min_d_obs)):
+            if self.bound is not None and self.bound.hopeless_one(
+                    travelled, float(remaining), self.min_d_obs):
                 self.status, self.pruned = PlanStatus.NO_PATH, True
                 self.reason = 'abandoned after step %d: no completion can score J above ' \
                     '%.4f, below the best J %.4f found' % (
@@ -544,6 +544,7 @@ class _VariableStepWalk(_Walk):
         self.first_n = first_n
         self.n = first_n
         self._lengths = {}
+        self._admissible = {}
         # (point, E there) of the last choice: the next step starts from it and need not
         # evaluate E again (one distance round fewer per step).
         self._known_energy = None
@@ -580,20 +581,23 @@ class _VariableStepWalk(_Walk):
     def caps(self, state) -> List[_Cap]:
         """Return the admissible selection surfaces after ``state`` (Eq. 17)."""
         axis, n_prev, gamma_prev, first = state
-        n_values = self.n_set
-        if first and self.first_n is not None:
-            n_values = np.array([self.first_n])
-        gammas = selection.variable_step_angle(n_prev, gamma_prev, n_values, self.psi_max)
-        caps = []
-        for n, gamma in zip(n_values, np.atleast_1d(gammas)):
-            if gamma <= 1e-6:
-                continue
-            length = self.length_of(float(n))
-            if axis is None:
-                caps.append(_Cap(np.array([0.0, 0.0, 1.0]), math.pi, length, n, gamma))
-            else:
-                caps.append(_Cap(axis, gamma, length, n, gamma))
-        return caps
+        key = (n_prev, gamma_prev, first)
+        admissible = self._admissible.get(key)
+        if admissible is None:
+            # (n, gamma_n, l_n) of the admissible n_{w+1}: they depend on (n_w, gamma_w)
+            # only, which repeat (a walk asks them several times per step).
+            n_values = self.n_set
+            if first and self.first_n is not None:
+                n_values = np.array([self.first_n])
+            gammas = selection.variable_step_angle(n_prev, gamma_prev, n_values, self.psi_max)
+            admissible = [(float(n), float(gamma), self.length_of(float(n)))
+                          for n, gamma in zip(n_values, np.atleast_1d(gammas))
+                          if gamma > 1e-6]
+            self._admissible[key] = admissible
+        if axis is None:
+            return [_Cap(np.array([0.0, 0.0, 1.0]), math.pi, length, n, gamma)
+                    for n, gamma, length in admissible]
+        return [_Cap(axis, gamma, length, n, gamma) for n, gamma, length in admissible]
 
     def reach(self, state) -> float:
         """Return the termination distance: the longest admissible step (Section III).
