@@ -122,3 +122,15 @@ def test_scalar_and_array_forms_agree(problem):
         assert arrays.tolist() == scalars
         if best > 0.0:
             assert 0 < arrays.sum() < len(arrays)
+
+
+def test_auto_without_body_clearance_reports_the_metrics_of_its_path(problem):
+    """The node's configuration: the winner keeps the metrics its evaluation computed."""
+    config = PlannerConfig(variant='AUTO', body_clearance=False)
+    result = plan(dataclasses.replace(problem, config=config))
+    assert result.status is PlanStatus.SUCCEEDED
+    again = evaluate_path(dataclasses.replace(problem, config=config), result.path, body=False)
+    assert np.isnan(result.metrics.min_body_clearance) and np.isnan(again.min_body_clearance)
+    for key, value in again.as_dict().items():
+        if key != 'min_body_clearance':
+            assert getattr(result.metrics, key) == value, key

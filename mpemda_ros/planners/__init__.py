@@ -292,7 +292,11 @@ def _select(problem: PlanningProblem, results: List[PlanResult], started: float)
             best.reason = 'no candidate meets all constraints; least violating: ' + \
                 (best.reason or best.status.value)
     best = dataclasses.replace(best)
-    if best.path is not None and len(best.path) >= 2:
+    evaluated = bool(feasible) and best.metrics is not None and \
+        not problem.config.body_clearance
+    if best.path is not None and len(best.path) >= 2 and not evaluated:
+        # With the whole-body clearance (the candidates were evaluated without it); a
+        # feasible winner without it already carries exactly these metrics.
         from mpemda_ros.evaluation import evaluate_path
         best.metrics = evaluate_path(problem, best.path, body=problem.config.body_clearance)
     best.sweep = tuple(results)
