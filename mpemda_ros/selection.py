@@ -36,7 +36,7 @@ def _check_n(n: Number) -> Number:
             raise ValueError('n must be finite and >= 1, got %r' % (n,))
         return float(n)
     n_arr = np.asarray(n, dtype=float)
-    if not np.all(np.isfinite(n_arr)) or np.any(n_arr < 1.0):
+    if not np.isfinite(n_arr).all() or (n_arr < 1.0).any():
         raise ValueError('n must be finite and >= 1, got %r' % (n,))
     return n_arr
 
@@ -151,7 +151,7 @@ def _cap_local(half_angle: float, count: int) -> np.ndarray:
 
 def frame_from_axis(axis: np.ndarray) -> np.ndarray:
     """Return a rotation matrix whose third column is the unit ``axis``, shape (3, 3)."""
-    ax, ay, az = (float(v) for v in np.asarray(axis, dtype=float).reshape(3))
+    ax, ay, az = np.asarray(axis, dtype=float).reshape(3).tolist()
     norm = math.sqrt(ax * ax + ay * ay + az * az)
     if not math.isfinite(norm) or norm < 1e-12:
         raise ValueError('axis must be a non-zero finite vector, got %r' % (axis,))
@@ -193,7 +193,7 @@ def frames_from_axes(axes: np.ndarray) -> np.ndarray:
         return np.array([frame_from_axis(axis) for axis in axes]).reshape(-1, 3, 3)
     ax, ay, az = axes[:, 0], axes[:, 1], axes[:, 2]
     norm = np.sqrt(ax * ax + ay * ay + az * az)
-    if not np.all(np.isfinite(norm)) or np.any(norm < 1e-12):
+    if not np.isfinite(norm).all() or (norm < 1e-12).any():
         raise ValueError('axes must be non-zero finite vectors')
     ax, ay, az = ax / norm, ay / norm, az / norm
     helper_x = np.abs(ax) < 0.9

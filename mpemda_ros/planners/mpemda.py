@@ -182,7 +182,7 @@ def _segment_clear_steps(origin: np.ndarray, ends: np.ndarray, clearance: float)
     t = (np.arange(1, SEGMENT_SAMPLES + 1) / SEGMENT_SAMPLES)[None, :, None]
     samples = origin + t * (ends[:, None, :] - origin)
     d = yield 'dist', samples, None
-    return np.all(d > clearance, axis=1)
+    return (d > clearance).all(axis=1)
 
 
 def best_on_caps(field: PotentialField, origin: np.ndarray, caps: Sequence[_Cap],
@@ -238,13 +238,13 @@ def _best_on_caps_steps(origin: np.ndarray, caps: Sequence[_Cap], clearance: flo
     points = origin + directions * lengths[:, None]
     energy, d_obs = yield 'eval', points, None
     free = d_obs > clearance
-    if prefer is not None and np.any(free):
+    if prefer is not None and free.any():
         preferred = free & prefer(points, owner)
-        if np.any(preferred):
+        if preferred.any():
             free = preferred
         else:
             prefer = None
-    any_free = bool(np.any(free))
+    any_free = bool(free.any())
     masked = np.where(free, energy, np.inf) if any_free else energy.copy()
     best = int(np.argmin(masked))
     choice = _Choice(points[best], directions[best], float(energy[best]), float(d_obs[best]),
@@ -271,7 +271,7 @@ def _best_on_caps_steps(origin: np.ndarray, caps: Sequence[_Cap], clearance: flo
             # Every free end point has a blocked segment: keep the best end point.
             return refined
         ok = yield from _segment_clear_steps(origin, points[order], clearance)
-        if np.any(ok):
+        if ok.any():
             pick = int(order[int(np.argmax(ok))])
             return _Choice(points[pick], directions[pick], float(energy[pick]),
                            float(d_obs[pick]), caps[int(owner[pick])], True)
@@ -302,7 +302,7 @@ def _refine_steps(origin: np.ndarray, choice: _Choice, clearance: float, count: 
     ok &= energy < choice.energy
     if prefer is not None:
         ok &= prefer(points, np.full(len(points), owner))
-    if not np.any(ok):
+    if not ok.any():
         return choice
     best = int(np.argmin(np.where(ok, energy, np.inf)))
     return _Choice(points[best], dirs[best], float(energy[best]), float(d_obs[best]), cap,
@@ -545,6 +545,7 @@ class _VariableStepWalk(_Walk):
         self.n = first_n
         self._lengths = {}
         self._admissible = {}
+        self._stacks = {}
         # (point, E there) of the last choice: the next step starts from it and need not
         # evaluate E again (one distance round fewer per step).
         self._known_energy = None
@@ -702,13 +703,19 @@ class _VariableStepWalk(_Walk):
                 return self._closing_masks(point, candidates, reach[lookup[rows]],
                                            cos_half[lookup[rows]])
             prefer = (with_pref, mask)
+        halves = tuple(cap.half_angle for cap in caps)
+        stacks = self._stacks.get(halves)
+        if stacks is None:
+            # The candidate and patch directions of these caps about +Z (read-only, reused
+            # by every step with the same half-angles).
+            stacks = (np.array([selection.cap_local(half, count) for half in halves]),
+                      np.array([_patch_local(half, count) for half in halves]),
+                      np.array([math.cos(min(half, math.pi)) for half in halves]))
+            self._stacks[halves] = stacks
         found = yield from _search_caps_steps(
             self.cfg.clearance, np.tile(point, (size, 1)),
             np.array([cap.axis for cap in caps], float), np.array([cap.length for cap in caps]),
-            np.array([selection.cap_local(cap.half_angle, count) for cap in caps]),
-            np.array([_patch_local(cap.half_angle, count) for cap in caps]),
-            np.array([math.cos(min(cap.half_angle, math.pi)) for cap in caps]), prefer,
-            self.speculate)
+            stacks[0], stacks[1], stacks[2], prefer, self.speculate)
         hits = np.zeros(size, bool)
         if prefer is not None:
             rows = with_pref[found[4][with_pref]]
@@ -745,8 +752,12 @@ class _VariableStepWalk(_Walk):
         aheads = [None] * len(choices)
         if not sets:
             return aheads
-        local = np.array([selection.cap_local(half, LOOKAHEAD_CANDIDATES)
-                          for _, _, half in sets])
+        halves = tuple(half for _, _, half in sets)
+        local = self._stacks.get(('ahead',) + halves)
+        if local is None:
+            local = np.array([selection.cap_local(half, LOOKAHEAD_CANDIDATES)
+                              for half in halves])
+            self._stacks[('ahead',) + halves] = local
         dirs = selection.rotate_local(local, np.array([axis for _, axis, _ in sets]))
         lengths = np.array(lengths)
         points = np.array([origin for origin, _, _ in sets])[:, None, :] + \
@@ -757,7 +768,7 @@ class _VariableStepWalk(_Walk):
         for k in np.unique(owners).tolist():
             mine = np.flatnonzero(owners == k)
             e, f = energy[mine].ravel(), free[mine].ravel()
-            best = int(np.argmin(np.where(f, e, np.inf) if np.any(f) else e))
+            best = int(np.argmin(np.where(f, e, np.inf) if f.any() else e))
             aheads[k] = (float(e[best]), float(lengths[mine[best // points.shape[1]]]),
                          bool(f[best]))
         return aheads
@@ -1202,7 +1213,7 @@ def _segments_clear_steps(origins: np.ndarray, ends: np.ndarray, clearance: floa
     A search generator (:func:`_serve`).
     """
     d = yield 'dist', _segment_samples(origins, ends), None
-    return np.all(d > clearance, axis=2)
+    return (d > clearance).all(axis=2)
 
 
 def _search_caps(evaluate, scene, clearance: float, origin: np.ndarray, axis: np.ndarray,
@@ -1264,7 +1275,7 @@ def _search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
     free = d_obs > clearance
     preferring = np.zeros(len(rows), bool)
     if prefer is not None:
-        end = prefer[0][np.any(free[prefer[0]], axis=1)]
+        end = prefer[0][free[prefer[0]].any(axis=1)]
         if len(end):
             preferred = free[end] & prefer[1](end, points[end])
             has = preferred.any(axis=1)
@@ -1286,7 +1297,7 @@ def _search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
         samples = _segment_samples(origin, ends_all)                           # (J, P+1, S, 3)
         penergy, pd_obs = yield 'eval', np.concatenate(
             [ppoints, samples.reshape(len(rows), -1, 3)], axis=1), rows
-        seg_clear = np.all(pd_obs[:, npatch:].reshape(samples.shape[:3]) > clearance, axis=2)
+        seg_clear = (pd_obs[:, npatch:].reshape(samples.shape[:3]) > clearance).all(axis=2)
         penergy, pd_obs = penergy[:, :npatch], pd_obs[:, :npatch]
     else:
         penergy, pd_obs = yield 'eval', ppoints, rows
