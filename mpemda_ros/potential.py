@@ -56,15 +56,23 @@ def distance_potential(distance: np.ndarray, join: str = 'paper') -> np.ndarray:
     out = d.copy()
     if not d.size or d.min() > D_EXP:
         return out        # all in the linear section (d_aim far from the target, say)
-    mid = (d > D_CUBIC) & (d <= D_EXP)
-    out[mid] = -18811.0 * np.exp(-9.0 * d[mid]) + d[mid]
-    low = (d > D_MIN) & (d <= D_CUBIC)
-    dl = d[low]
-    cubic = ((-276.0 * dl + 456.0) * dl - 83.0) * dl - 96.0
-    if join == 'continuous':
-        cubic += _JUMP * (dl - D_MIN) / (D_CUBIC - D_MIN)
-    out[low] = cubic
-    out[d <= D_MIN] = F_FLOOR
+    # The other sections on the points at or below 2.5 only, each formula on its own
+    # points (as few array operations as possible: the planner calls this per step).
+    near = d <= D_EXP
+    dn = d[near]
+    f = np.multiply(dn, -9.0)
+    np.exp(f, out=f)
+    f *= -18811.0
+    f += dn                                      # -18811 exp(-9 d) + d
+    low = dn <= D_CUBIC
+    if low.any():
+        dl = dn[low]
+        cubic = ((-276.0 * dl + 456.0) * dl - 83.0) * dl - 96.0
+        if join == 'continuous':
+            cubic += _JUMP * (dl - D_MIN) / (D_CUBIC - D_MIN)
+        f[low] = cubic
+        f[dn <= D_MIN] = F_FLOOR
+    out[near] = f
     return out
 
 
