@@ -127,65 +127,104 @@ class _ExtendedPath:
         dirs = np.vstack([self.seg_dir, self.seg_dir[-1]])
         lens = np.append(self.seg_len, far)
         cum = np.append(self.cum, self.total + far)
-        self._nv = len(verts)
-        self._vt = np.ascontiguousarray(verts.T)                              # (3, K+1)
-        self._vn2 = np.einsum('ij,ij->i', verts, verts)
-        self._idx = np.arange(self._nv)
         self._segdata = np.hstack([verts[:-1], dirs, lens[:, None], cum[:-1, None]])
+        # The vectorized chain works on contiguous 1-D coordinate arrays (a numpy call on
+        # F values costs about as much as one on F x 3, and far less than a strided one).
+        self._vx, self._vy, self._vz = np.array(verts.T)                      # (K+1,) each
+        self._sx, self._sy, self._sz, self._ux, self._uy, self._uz, self._slen, \
+            self._scum = np.array(self._segdata.T)                          # (K,) each
+        # The vertices less than L of arc length beyond a joint on the path are inside its
+        # ball (chord <= arc): the search starts at the first vertex at least ``_skip`` of
+        # arc beyond it. The margin covers rounding and joint 0's offset from the path
+        # within the ray tolerance.
+        self._cum_ext = cum                                                   # (K+1,)
+        self._skip = arm.link_length * (1.0 - 1e-6)
         # Python lists for the scalar chain of the root finder.
         self._v = verts.tolist()
         self._d = dirs.tolist()
         self._len = lens.tolist()
         self._cum = cum.tolist()
 
-    # -- joint 0 ----------------------------------------------------------------------
-    def base(self, feeds: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """Return joint 0 (F, 3) and the path parameter where the search starts (F,)."""
-        j0 = np.empty((len(feeds), 3))
-        j0[:] = self.start
-        j0[:, 0] += feeds - self.arm.arm_length
-        s0 = np.minimum(feeds, self.arm.arm_length + self.straight_run)
-        return j0, s0
-
     # -- vectorized chain -------------------------------------------------------------
-    def next_joint(self, k: np.ndarray, joint: np.ndarray) \
+    def _step(self, m: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) \
+            -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Return segment, s_next and x, y, z (F,) of the joints after the joints x, y, z.
+
+        ``m`` (F,) int is the first vertex that may end the next joint's segment: beyond
+        the current joint's segment and not beyond the first vertex at distance >= L (see
+        :meth:`_start`); it is advanced in place. The segment is the one ending at the
+        first vertex at distance >= L from ``m`` on (the sentinel always is), the joint the
+        larger root of ``|a + t u - J|^2 = L^2`` on it. Only the rows that miss are tested
+        again, one vertex further each time.
+        """
+        l2 = self.arm.link_length ** 2
+        vx, vy, vz = self._vx, self._vy, self._vz
+        dx, dy, dz = vx[m] - x, vy[m] - y, vz[m] - z
+        miss = np.flatnonzero(dx * dx + dy * dy + dz * dz < l2)
+        while miss.size:   # one or two vertex steps on a few rows (the sentinel is a hit)
+            m[miss] += 1
+            mm = m[miss]
+            dx, dy, dz = vx[mm] - x[miss], vy[mm] - y[miss], vz[mm] - z[miss]
+            miss = miss[dx * dx + dy * dy + dz * dz < l2]
+        seg = m - 1
+        ax, ay, az = self._sx[seg], self._sy[seg], self._sz[seg]
+        ux, uy, uz = self._ux[seg], self._uy[seg], self._uz[seg]
+        wx, wy, wz = ax - x, ay - y, az - z
+        b = ux * wx + uy * wy + uz * wz
+        c = (wx * wx + wy * wy + wz * wz) - l2
+        c = b * b - c
+        np.maximum(c, 0.0, out=c)
+        t = np.sqrt(c, out=c)
+        t -= b
+        np.maximum(t, 0.0, out=t)
+        np.minimum(t, self._slen[seg], out=t)
+        return seg, self._scum[seg] + t, ax + t * ux, ay + t * uy, az + t * uz
+
+    def _start(self, s: np.ndarray) -> np.ndarray:
+        """Return the first vertex (F,) int at least ``_skip`` of arc beyond s (F,).
+
+        For joints on the path at the parameters s: the vertices before it are inside the
+        ball (chord <= arc), and it lies beyond the joint's segment.
+        """
+        return self._cum_ext.searchsorted(s + self._skip, side='left')
+
+    def next_joint(self, s: np.ndarray, joint: np.ndarray) \
             -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return (segment (F,), s_next (F,), joint_next (F, 3)) of the next joint.
 
-        ``k`` is the segment holding the current joint (its path parameter lies in
-        ``[cum[k], cum[k+1]]``); the next joint is where the L-sphere about ``joint`` first
-        meets the path beyond: on the segment ending at the first vertex beyond ``k`` at
-        distance >= L (one (F, 3) x (3, K+1) product gives all squared distances).
-        Beyond the goal the path is continued straight along its last segment.
+        ``joint`` (F, 3) lies on the path at the parameters ``s`` (F,); the next joint is
+        where the L-sphere about it first meets the path beyond: on the segment ending at
+        the first vertex beyond the joint's segment at distance >= L (the vertices less
+        than L of arc length beyond it are skipped: chord <= arc). Beyond the goal the path
+        is continued straight along its last segment.
         """
-        l2 = self.arm.link_length ** 2
-        jn2 = np.einsum('ij,ij->i', joint, joint)
-        d2 = (self._vn2 - 2.0 * (joint @ self._vt)) + jn2[:, None]      # (F, K+1)
-        hit = (d2 >= l2) & (self._idx > k[:, None])
-        seg = hit.argmax(axis=1) - 1                # the sentinel is always a hit
-        data = self._segdata[seg]                   # (F, 8): a, u, len, cum
-        a, u = data[:, 0:3], data[:, 3:6]
-        w = a - joint
-        b = np.einsum('ij,ij->i', u, w)
-        c = np.einsum('ij,ij->i', w, w) - l2
-        t = np.maximum(np.sqrt(np.maximum(b * b - c, 0.0)) - b, 0.0)
-        np.minimum(t, data[:, 6], out=t)
-        return seg, data[:, 7] + t, a + t[:, None] * u
+        seg, s1, x, y, z = self._step(self._start(s), joint[:, 0], joint[:, 1], joint[:, 2])
+        out = np.empty((len(s1), 3))
+        out[:, 0], out[:, 1], out[:, 2] = x, y, z
+        return seg, s1, out
 
     def chain(self, feeds: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """Return path parameters (F, N+1) and joint positions (F, N+1, 3) at the feeds.
 
         Beyond the goal the path is continued straight along its last segment.
         """
-        n = self.arm.num_links
-        joints = np.empty((len(feeds), n + 1, 3))
-        params = np.empty((len(feeds), n + 1))
-        joint, s = self.base(feeds)
-        joints[:, 0], params[:, 0] = joint, s
-        k = np.searchsorted(self.cum[1:-1], s, side='right')
-        for i in range(n):   # loop over the N links only
-            k, s, joint = self.next_joint(k, joint)
-            params[:, i + 1], joints[:, i + 1] = s, joint
+        n, nl = self.arm.num_links, self.arm.arm_length
+        nf = len(feeds)
+        joints = np.empty((nf, n + 1, 3))
+        params = np.empty((nf, n + 1))
+        x = feeds - nl
+        x += self.start[0]
+        y, z = np.full(nf, self.start[1]), np.full(nf, self.start[2])
+        s = np.minimum(feeds, nl + self.straight_run)
+        m = self._start(s)
+        off = feeds > nl + self.straight_run
+        if off.any():   # joint 0 has left the path: no arc-length skip for it
+            m[off] = np.searchsorted(self.cum[1:-1], s[off], side='right') + 1
+        params[:, 0], joints[:, 0, 0], joints[:, 0, 1], joints[:, 0, 2] = s, x, y, z
+        for i in range(1, n + 1):   # loop over the N links only
+            _, s, x, y, z = self._step(m, x, y, z)
+            params[:, i], joints[:, i, 0], joints[:, i, 1], joints[:, i, 2] = s, x, y, z
+            m = self._start(s)
         return params, joints
 
     # -- scalar chain (fast for the root finder) ---------------------------------------

@@ -116,7 +116,7 @@ class _Chords:
     def heads(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Return ``p(s)`` (M, 3), ``n(s)`` (M,), ``p(n(s))`` (M, 3) and its segment (M,)."""
         k, p = self.point(s)
-        k1, s1, p1 = self.ext.next_joint(k, p)
+        k1, s1, p1 = self.ext.next_joint(s, p)
         return p, s1, p1, k1
 
     def one_link(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -192,7 +192,7 @@ def _deflections(chords: _Chords, s: np.ndarray, psi_parts: List[Tuple[float, fl
     clearance (:meth:`_Chords.one_link`).
     """
     p, s1, p1, k1 = chords.heads(s)
-    _, s2, p2 = chords.ext.next_joint(k1, p1)
+    _, s2, p2 = chords.ext.next_joint(s1, p1)
     c1, c2 = p1 - p, p2 - p1
     g = np.where(_inside(s, psi_parts), _angle(c1, c2), -np.inf)
     h = np.where(s <= first_end, _angle(np.broadcast_to([1.0, 0.0, 0.0], c1.shape), c1),
