@@ -329,38 +329,68 @@ def joint_rotation(alpha: np.ndarray, theta: np.ndarray) -> np.ndarray:
                      np.stack([-st, z, ct], -1)], -2)
 
 
-def _frames(joints: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return alpha, theta, psi (F, N) by Eq. 1, carrying the frame axes as columns.
+def _hypot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return ``hypot(a, b)`` of unit-vector components (same shape), to 1 ulp.
 
-    With ``u = R_{i-1}^T d_i``: ``cos a = u_x / rho``, ``sin a = u_y / rho``,
-    ``cos t = rho``, ``sin t = -u_z`` (``rho = hypot(u_x, u_y)``), and the columns of
-    ``R_i = R_{i-1} Rz(a) Ry(t)`` are ``x_i = d_i``, ``y_i = -sin a x + cos a y``,
-    ``z_i = sin t (cos a x + sin a y) + cos t z`` (no trigonometric calls in the loop; the
-    angles are taken from all the ``u`` at once afterwards).
+    ``sqrt(a^2 + b^2)`` (np.hypot is several times slower); np.hypot where the squares
+    could underflow (never in practice, but alpha is taken from a / rho, b / rho).
     """
-    axes = _link_axes(joints)
-    nf, n = axes.shape[:2]
-    u = np.empty((3, nf, n))
-    x = np.tile(_E_X, (nf, 1))
-    y = np.tile([0.0, 1.0, 0.0], (nf, 1))
-    z = np.tile([0.0, 0.0, 1.0], (nf, 1))
+    out = np.sqrt(a * a + b * b)
+    tiny = np.flatnonzero(out < 1e-140)
+    if tiny.size:
+        out[tiny] = np.hypot(a[tiny], b[tiny])
+    return out
+
+
+def _frames(joints: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return alpha, theta, psi (F, N) by Eq. 1, carrying the frame axis z as a column.
+
+    With ``u = R_{i-1}^T d_i = (cos a cos t, sin a cos t, -sin t)`` and
+    ``rho = hypot(u_x, u_y) = cos t``, the columns of ``R_i = R_{i-1} Rz(a) Ry(t)`` are
+    ``x_i = d_i``, ``z_i = sin t (cos a x + sin a y) + cos t z = (z - u_z d_i) / rho`` and
+    ``y_i = z_i x x_i`` (``x``, ``y``, ``z``: the columns of ``R_{i-1}``). Hence
+    ``u_x = d_{i-1} . d_i``, ``u_y = z_{i-1} . (d_{i-1} x d_i)`` (taken for all links at
+    once) and ``u_z = z_{i-1} . d_i``: only z is carried through the loop. At ``rho = 0``
+    (theta = +-90 deg, alpha = 0) ``z_i = -u_z x``. The angles are taken from all the
+    ``u`` at once afterwards (no trigonometric calls in the loop).
+    """
+    jt = np.ascontiguousarray(joints.transpose(2, 1, 0))          # (3, N+1, F)
+    d = jt[:, 1:] - jt[:, :-1]                                    # (3, N, F)
+    norm = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])     # (N, F)
+    if np.any(norm <= 0):
+        raise ValueError('two consecutive joints coincide: link axis undefined')
+    d /= norm
+    n, nf = norm.shape
+    prev = np.empty_like(d)                                       # x_{i-1} = d_{i-1}
+    prev[:, 0], prev[1:, 0] = 1.0, 0.0                            # x_0 = e_x
+    prev[:, 1:] = d[:, :-1]
+    cross = np.empty_like(d)                                      # d_{i-1} x d_i
+    cross[0] = prev[1] * d[2] - prev[2] * d[1]
+    cross[1] = prev[2] * d[0] - prev[0] * d[2]
+    cross[2] = prev[0] * d[1] - prev[1] * d[0]
+    u = np.empty((3, n, nf))
+    u[0] = (prev[0] * d[0] + prev[1] * d[1]) + prev[2] * d[2]
+    rho = np.empty((n, nf))
+    z = np.zeros((3, nf))
+    z[2] = 1.0                                                    # z_0 = e_z
     for i in range(n):   # loop over the links only
-        d = axes[:, i]
-        ux, uy, uz = u[:, :, i] = np.einsum('fkj,fj->kf', np.stack([x, y, z], 1), d)
-        rho = np.hypot(ux, uy)
-        safe = rho > 1e-300
-        inv = np.where(safe, 1.0 / np.where(safe, rho, 1.0), 0.0)
-        ca = np.where(safe, ux * inv, 1.0)      # alpha = 0 at theta = +-90
-        sa = uy * inv
-        xa = ca[:, None] * x + sa[:, None] * y
-        y = ca[:, None] * y - sa[:, None] * x
-        z = (-uz)[:, None] * xa + rho[:, None] * z
-        x = d
+        di = d[:, i]
+        uy = u[1, i] = (z[0] * cross[0, i] + z[1] * cross[1, i]) + z[2] * cross[2, i]
+        uz = u[2, i] = (z[0] * di[0] + z[1] * di[1]) + z[2] * di[2]
+        r = rho[i] = _hypot(u[0, i], uy)
+        z -= uz * di
+        flat = r <= 1e-300
+        with np.errstate(divide='ignore', invalid='ignore'):
+            z /= r
+        if flat.any():
+            z[:, flat] = -uz[flat] * prev[:, i, flat]
     ux, uy, uz = u
-    theta = np.arctan2(-uz, np.hypot(ux, uy))
+    theta = np.arctan2(-uz, rho)                 # rho = hypot(u_x, u_y)
     alpha = np.arctan2(uy, ux)
-    psi = np.arctan2(np.hypot(uy, uz), ux)       # cos psi = cos a cos t = u_x
-    return alpha, theta, psi
+    # cos psi = cos a cos t = u_x; the sine without the underflow guard (error < 1e-140).
+    psi = np.arctan2(np.sqrt(uy * uy + uz * uz), ux)
+    return np.ascontiguousarray(alpha.T), np.ascontiguousarray(theta.T), \
+        np.ascontiguousarray(psi.T)
 
 
 def yaw_pitch(joints: Any) -> Tuple[np.ndarray, np.ndarray]:
