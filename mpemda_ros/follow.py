@@ -570,18 +570,22 @@ class Motion:
         return self.feeds / feed_speed
 
 
-def _merge(parts: List[Tuple[np.ndarray, np.ndarray, np.ndarray]], feed_end: float) \
-        -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return the samples of all parts sorted by feed, in [0, feed_end], finite, distinct."""
+def _merge(parts: List[Tuple[np.ndarray, ...]], feed_end: float) -> Tuple[np.ndarray, ...]:
+    """Return the samples of all parts sorted by feed, in [0, feed_end], finite, distinct.
+
+    Every part is ``(feeds (S,), params (S, N+1), *rows)``, the rows holding one entry per
+    sample (joints (S, N+1, 3), peak keys (S,)); returns ``(feeds, params, *rows)``. Of
+    equal feeds (within 1e-12) the first, in the order of the parts, is kept.
+    """
     feeds = np.concatenate([p[0] for p in parts])
     order = np.argsort(feeds, kind='stable')
     feeds = feeds[order]
-    params = np.concatenate([p[1] for p in parts])[order]
-    keep = np.ones(len(feeds), dtype=bool)
-    keep[1:] = np.diff(feeds) > 1e-12      # strictly increasing setpoint times
-    keep &= (feeds >= 0) & (feeds <= feed_end) & np.isfinite(params).all(axis=1)
+    keep = np.concatenate([np.isfinite(p[1]).all(axis=1) for p in parts])[order]
+    keep[1:] &= np.diff(feeds) > 1e-12     # strictly increasing setpoint times
+    keep &= (feeds >= 0) & (feeds <= feed_end)
     order = order[keep]
-    return feeds[keep], params[keep], np.concatenate([p[2] for p in parts])[order]
+    return (feeds[keep],) + tuple(np.concatenate([p[c] for p in parts])[order]
+                                  for c in range(1, len(parts[0])))
 
 
 class _Events:
@@ -761,10 +765,10 @@ def compute_motion(path: Any, arm: ArmModel = ArmModel(), straight_length: float
         ev_p, ev_j = ext.chain(ev)
         events.update(ev[:-1], ev_p[:-1])
         parts.append((ev, ev_p, ev_j))
-        feeds, params, joints = _merge(parts, feed_end)
+        # The peaks are placed on the samples so far: their keys are merged, not the joints.
+        feeds, _, key = _merge([p[:2] + (_peak_key(p[2]),) for p in parts], feed_end)
         # Call 3: the regula-falsi events and a dense fill around the largest peaks.
-        extra = np.concatenate([events.guess(),
-                                _refine_peaks(feeds, _peak_key(joints), 4, 24)])
+        extra = np.concatenate([events.guess(), _refine_peaks(feeds, key, 4, 24)])
         parts.append((extra,) + ext.chain(extra))
     else:
         end_p, end_j = ext.chain(np.array([feed_end]))
