@@ -242,14 +242,18 @@ class _ExtendedPath:
         """
         nl = self.arm.arm_length
         l2 = self.arm.link_length ** 2
-        v, dirs, lens, cum = self._v, self._d, self._len, self._cum
-        jx, jy, jz = self.start[0] + feed - nl, self.start[1], self.start[2]
+        v, dirs, lens, cum, skip = self._v, self._d, self._len, self._cum, self._skip
+        x0, jy, jz = self._v[1]             # the start (Python floats: faster arithmetic)
+        jx = x0 + feed - nl
         s = min(feed, nl + self.straight_run)
         k = min(bisect.bisect_right(cum, s, 0, len(cum) - 2) - 1, len(cum) - 3)
         k = max(k, 0)
         out = [s]
+        # No arc-length skip for joint 0 once it has left the path (as in :meth:`chain`).
+        on_path = feed <= nl + self.straight_run
         for _ in range(self.arm.num_links):
-            m = k + 1
+            m = bisect.bisect_left(cum, s + skip, k + 1) if on_path else k + 1
+            on_path = True
             while True:   # the sentinel ends the walk
                 p = v[m]
                 if (p[0] - jx) ** 2 + (p[1] - jy) ** 2 + (p[2] - jz) ** 2 >= l2:
