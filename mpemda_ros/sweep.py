@@ -108,21 +108,36 @@ class _Chords:
         self.nseg = len(ext.seg_len)
 
     def point(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """Return the segment (M,) and the position (M, 3) at the path parameters s (M,)."""
+        """Return the segment (M,) and the position (3, M) at the path parameters s (M,).
+
+        Components first (contiguous rows for the chain step of the extended path).
+        """
+        ext = self.ext
         k = np.searchsorted(self.marks, s, side='right')
-        data = self.ext._segdata[k]
-        return k, data[:, 0:3] + (s - data[:, 7])[:, None] * data[:, 3:6]
+        t = s - ext._scum[k]
+        p = np.empty((3, len(s)))
+        p[0] = ext._sx[k] + t * ext._ux[k]
+        p[1] = ext._sy[k] + t * ext._uy[k]
+        p[2] = ext._sz[k] + t * ext._uz[k]
+        return k, p
+
+    def follow(self, s: np.ndarray, p: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return ``n(s)`` (M,), ``p(n(s))`` (3, M) and its segment (M,) for p (3, M) at s."""
+        out = np.empty_like(p)
+        k1, s1, out[0], out[1], out[2] = self.ext._step(self.ext._start(s), p[0], p[1], p[2])
+        return s1, out, k1
 
     def heads(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Return ``p(s)`` (M, 3), ``n(s)`` (M,), ``p(n(s))`` (M, 3) and its segment (M,)."""
-        k, p = self.point(s)
-        k1, s1, p1 = self.ext.next_joint(s, p)
-        return p, s1, p1, k1
+        p = self.point(s)[1]
+        s1, p1, k1 = self.follow(s, p)
+        return p.T, s1, p1.T, k1
 
     def one_link(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """Return the chord "motion" at s: params (M, 2) and joints (M, 2, 3)."""
-        p, s1, p1, _ = self.heads(s)
-        return np.stack([s, s1], axis=1), np.stack([p, p1], axis=1)
+        p = self.point(s)[1]
+        s1, p1, _ = self.follow(s, p)
+        return np.stack([s, s1], axis=1), np.stack([p.T, p1.T], axis=1)
 
     def preimages(self, targets: np.ndarray) -> np.ndarray:
         """Return every s < target with ``n(s) = target`` (E,), for targets (T,).
@@ -135,7 +150,7 @@ class _Chords:
             return np.empty(0)
         ext = self.ext
         l2 = ext.arm.link_length ** 2
-        _, q = self.point(targets)
+        q = self.point(targets)[1].T
         seg = ext._segdata[:self.nseg]                              # the real segments
         w = seg[None, :, 0:3] - q[:, None, :]                       # (T, K, 3)
         b = np.einsum('tkj,kj->tk', w, seg[:, 3:6])
@@ -148,18 +163,19 @@ class _Chords:
         cand, goal = s[ok], np.broadcast_to(targets[:, None], s.shape)[ok]
         if cand.size == 0:
             return cand
-        _, s1, _, _ = self.heads(cand)
+        s1 = self.follow(cand, self.point(cand)[1])[0]
         return cand[np.abs(s1 - goal) <= _EVENT_TOL * np.maximum(1.0, np.abs(goal))]
 
 
 def _angle(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Return the angles (M,) between the rows of u and v (M, 3).
+    """Return the angles (M,) between the columns of u and v (3, M).
 
     By atan2 of ``sqrt(|u|^2 |v|^2 - (u.v)^2)`` and ``u.v`` (Lagrange's identity for the
     cross product): well conditioned at large angles, where the maximum is sought.
     """
-    dot = np.einsum('ij,ij->i', u, v)
-    sin2 = np.einsum('ij,ij->i', u, u) * np.einsum('ij,ij->i', v, v) - dot * dot
+    dot = (u[0] * v[0] + u[1] * v[1]) + u[2] * v[2]
+    sin2 = ((u[0] * u[0] + u[1] * u[1]) + u[2] * u[2]) \
+        * ((v[0] * v[0] + v[1] * v[1]) + v[2] * v[2]) - dot * dot
     return np.arctan2(np.sqrt(np.maximum(sin2, 0.0)), dot)
 
 
@@ -184,21 +200,24 @@ def _inside(s: np.ndarray, parts: List[Tuple[float, float]]) -> np.ndarray:
 
 def _deflections(chords: _Chords, s: np.ndarray, psi_parts: List[Tuple[float, float]],
                  first_end: float) -> Tuple[np.ndarray, ...]:
-    """Return the largest deflection (M,) at every sample, its joint (M, 3) and the chord.
+    """Return the largest deflection (M,) at every sample, where it is, and the chord.
 
     ``g(s)`` (angle of C(s) and C(n(s)), joint n(s)) inside ``psi_parts``, ``h(s)``
-    (angle of +X and C(s), joint p(s)) for s <= ``first_end``; -inf elsewhere. The chord
-    C(s) is returned as ``p(s)`` (M, 3), ``n(s)`` (M,) and ``p(n(s))`` (M, 3) for the
+    (angle of +X and C(s), joint p(s)) for s <= ``first_end``; -inf elsewhere. Returns
+    the deflection, a mask (M,) true where it is h (at ``p(s)``, else at ``p(n(s))``), and
+    the chord C(s) as ``p(s)`` (3, M), ``n(s)`` (M,) and ``p(n(s))`` (3, M) for the
     clearance (:meth:`_Chords.one_link`).
     """
-    p, s1, p1, k1 = chords.heads(s)
-    _, s2, p2 = chords.ext.next_joint(s1, p1)
+    p = chords.point(s)[1]
+    s1, p1, _ = chords.follow(s, p)
+    p2 = chords.follow(s1, p1)[1]
     c1, c2 = p1 - p, p2 - p1
     g = np.where(_inside(s, psi_parts), _angle(c1, c2), -np.inf)
-    h = np.where(s <= first_end, _angle(np.broadcast_to([1.0, 0.0, 0.0], c1.shape), c1),
-                 -np.inf)
+    # The angle of +X and C(s): u = e_x in _angle.
+    sin2 = ((c1[0] * c1[0] + c1[1] * c1[1]) + c1[2] * c1[2]) - c1[0] * c1[0]
+    h = np.where(s <= first_end, np.arctan2(np.sqrt(np.maximum(sin2, 0.0)), c1[0]), -np.inf)
     at_h = h > g
-    return np.where(at_h, h, g), np.where(at_h[:, None], p, p1), p, s1, p1
+    return np.where(at_h, h, g), at_h, p, s1, p1
 
 
 def _goal_feed(ext: _ExtendedPath) -> float:
@@ -300,10 +319,11 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
              for lo, hi in link_parts]
     if subsample > 1:
         s = np.unique(np.concatenate([grid[::subsample] for grid in grids]))
-        key, where = _deflections(chords, s, psi_parts, first_end)[:2]
+        key, at_h, tails, _, heads = _deflections(chords, s, psi_parts, first_end)
         best = int(np.argmax(key))
         return Sweep(max_psi_deg=float(np.degrees(key[best])),
-                     max_psi_joint=where[best].copy(), min_body_clearance=math.nan,
+                     max_psi_joint=(tails if at_h[best] else heads)[:, best].copy(),
+                     min_body_clearance=math.nan,
                      platform_ok=True, feed_end=float(feed_end), platform_travel=float(travel),
                      exact=True, samples=int(len(s)))
     # Kinks of g and h: s, n(s) or n(n(s)) on a vertex (the preimages of the vertices).
@@ -322,8 +342,8 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
     if extra.size:
         more = _deflections(chords, extra, psi_parts, first_end)
         s = np.concatenate([s, extra])
-        found = tuple(np.concatenate([a, b]) for a, b in zip(found, more))
-    key, where, tails, head_s, heads = found
+        found = tuple(np.concatenate([a, b], axis=-1) for a, b in zip(found, more))
+    key, at_h, tails, head_s, heads = found
     best = int(np.argmax(key))
     clearance = math.nan
     if scene is not None:
@@ -335,11 +355,12 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
             index = first[(values >= lo) & (values <= hi)]
             grid = s[index]
             params = np.stack([grid, head_s[index]], axis=1)
-            joints = np.stack([tails[index], heads[index]], axis=1)
+            joints = np.stack([tails[:, index].T, heads[:, index].T], axis=1)
             clearance = min(clearance, _clearance(
                 scene, joints, params, spacing, clearance_threshold,
                 sampler=(grid, params, chords.one_link), block=CLEARANCE_BLOCK,
                 pieces=CLEARANCE_PIECES))
-    return Sweep(max_psi_deg=float(np.degrees(key[best])), max_psi_joint=where[best].copy(),
+    return Sweep(max_psi_deg=float(np.degrees(key[best])),
+                 max_psi_joint=(tails if at_h[best] else heads)[:, best].copy(),
                  min_body_clearance=clearance, platform_ok=True, feed_end=float(feed_end),
                  platform_travel=float(travel), exact=True, samples=int(len(s)))
