@@ -160,10 +160,10 @@ class _ExtendedPath:
         l2 = self.arm.link_length ** 2
         vx, vy, vz = self._vx, self._vy, self._vz
         dx, dy, dz = vx[m] - x, vy[m] - y, vz[m] - z
-        miss = np.flatnonzero(dx * dx + dy * dy + dz * dz < l2)
+        miss = (dx * dx + dy * dy + dz * dz < l2).nonzero()[0]
         while miss.size:   # one or two vertex steps on a few rows (the sentinel is a hit)
-            m[miss] += 1
-            mm = m[miss]
+            mm = m[miss] + 1
+            m[miss] = mm
             dx, dy, dz = vx[mm] - x[miss], vy[mm] - y[miss], vz[mm] - z[miss]
             miss = miss[dx * dx + dy * dy + dz * dz < l2]
         seg = m - 1

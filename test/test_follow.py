@@ -53,8 +53,12 @@ PAPER_PATHS = [paper_like_path(), paper_like_path(turns=(20, 20, -20, -20, 15, -
 
 # -- independent brute-force follow-the-leader --------------------------------------------
 
-def brute_joints(path, feed, arm=ARM):
-    """Joint chain by dense sampling + bisection on the arc parameter (no quadratics)."""
+def brute_joints(path, feed, arm=ARM, search_from=None):
+    """Joint chain by dense sampling + bisection on the arc parameter (no quadratics).
+
+    ``search_from``: path parameter where the search for joint 1 starts (default: the feed,
+    joint 0 on the path); the end of the straight run once joint 0 has left the path.
+    """
     nl = arm.num_links * arm.link_length
     pts = np.vstack([path[0] - [nl, 0, 0], path])
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
@@ -65,7 +69,7 @@ def brute_joints(path, feed, arm=ARM):
         return np.stack([np.interp(s, cum, pts[:, c]) for c in range(3)], -1)
 
     joint = path[0] + (feed - nl) * np.array([1.0, 0, 0])
-    s = feed
+    s = feed if search_from is None else search_from
     out = [joint]
     for _ in range(arm.num_links):
         grid = np.linspace(s, cum[-1], 20001)
@@ -90,6 +94,24 @@ def test_joints_match_brute_force_on_corner_path():
     got = joint_positions(path, feeds)
     for f, g in zip(feeds, got):
         np.testing.assert_allclose(g, brute_joints(path, f), atol=1e-9)
+
+
+def test_joints_match_brute_force_with_short_segments_and_joint0_off_the_path():
+    """Many vertices inside every ball (skipped by arc length), and joint 0 off its rail."""
+    rng = np.random.default_rng(11)
+    pts, d = [np.zeros(3), np.array([1.0, 0.0, 0.0])], np.array([1.0, 0.0, 0.0])
+    while len(pts) < 57:       # ~17 beyond a straight run of 1: joint 0 leaves the path
+        d = _rot(d, rng.normal(size=3), math.radians(rng.uniform(0.0, 20.0)))
+        pts.append(pts[-1] + rng.uniform(0.05, 0.6) * d)
+    path = np.array(pts)
+    motion = compute_motion(path, feed_step=0.1)
+    assert motion.continuous and motion.platform_travel > motion.straight_run + 0.5
+    feeds = np.linspace(0.0, motion.feed_end - 0.01, 9)   # the brute force ends the path
+    got = joint_positions(path, feeds)
+    run_end = ARM.num_links * ARM.link_length + motion.straight_run
+    for f, g in zip(feeds, got):
+        np.testing.assert_allclose(g, brute_joints(path, f, search_from=min(f, run_end)),
+                                   atol=1e-9)
 
 
 @st.composite
@@ -204,6 +226,16 @@ def test_yaw_pitch_round_trip_from_forward_kinematics():
     psi = deflection_angles(joints)
     np.testing.assert_allclose(np.cos(psi), np.cos(alpha) * np.cos(theta), atol=1e-12)
     assert np.all(joints[:, 0, 1:] == [2.0, 3.0])
+
+
+def test_yaw_pitch_at_theta_90_deg_round_trips():
+    """A link along the previous frame's z axis (cos theta = 0 exactly): alpha = 0 there."""
+    joints = np.array([[[0.0, 0, 0], [2.0, 0, 0], [2.0, 0, 2.0], [4.0, 0, 2.0], [4.0, 2.0, 2.0],
+                        [4.0, 2.0, 4.0], [4.0 + 2.0 ** 0.5, 2.0, 4.0 + 2.0 ** 0.5]]])
+    alpha, theta = yaw_pitch(joints)
+    assert theta[0, 1] == -math.pi / 2 and alpha[0, 1] == 0.0
+    back = forward_kinematics(joints[:, 0, 0], alpha, theta, 2.0, joints[0, 0])
+    np.testing.assert_allclose(back, joints, atol=1e-12)
 
 
 def test_motion_reports_and_trajectory_fields():
