@@ -347,16 +347,15 @@ def _hypot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _frames(joints: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return alpha, theta, psi (F, N) by Eq. 1, carrying the frame axis z as a column.
+    """Return alpha, theta, psi (F, N) by Eq. 1, carrying the frame axes as columns.
 
-    With ``u = R_{i-1}^T d_i = (cos a cos t, sin a cos t, -sin t)`` and
-    ``rho = hypot(u_x, u_y) = cos t``, the columns of ``R_i = R_{i-1} Rz(a) Ry(t)`` are
-    ``x_i = d_i``, ``z_i = sin t (cos a x + sin a y) + cos t z = (z - u_z d_i) / rho`` and
-    ``y_i = z_i x x_i`` (``x``, ``y``, ``z``: the columns of ``R_{i-1}``). Hence
-    ``u_x = d_{i-1} . d_i``, ``u_y = z_{i-1} . (d_{i-1} x d_i)`` (taken for all links at
-    once) and ``u_z = z_{i-1} . d_i``: only z is carried through the loop. At ``rho = 0``
-    (theta = +-90 deg, alpha = 0) ``z_i = -u_z x``. The angles are taken from all the
-    ``u`` at once afterwards (no trigonometric calls in the loop).
+    With ``u = R_{i-1}^T d_i``: ``cos a = u_x / rho``, ``sin a = u_y / rho``,
+    ``cos t = rho``, ``sin t = -u_z`` (``rho = hypot(u_x, u_y)``), and the columns of
+    ``R_i = R_{i-1} Rz(a) Ry(t)`` are ``x_i = d_i``, ``y_i = -sin a x + cos a y``,
+    ``z_i = sin t (cos a x + sin a y) + cos t z`` (no trigonometric calls in the loop; the
+    angles are taken from all the ``u`` at once afterwards). ``u_x = d_{i-1} . d_i`` is
+    taken for all links at once; the loop carries y and z as (3, F) arrays (components
+    first: contiguous rows, several times faster than (F, 3)).
     """
     jt = np.ascontiguousarray(joints.transpose(2, 1, 0))          # (3, N+1, F)
     d = jt[:, 1:] - jt[:, :-1]                                    # (3, N, F)
@@ -365,29 +364,33 @@ def _frames(joints: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise ValueError('two consecutive joints coincide: link axis undefined')
     d /= norm
     n, nf = norm.shape
-    prev = np.empty_like(d)                                       # x_{i-1} = d_{i-1}
-    prev[:, 0], prev[1:, 0] = 1.0, 0.0                            # x_0 = e_x
-    prev[:, 1:] = d[:, :-1]
-    cross = np.empty_like(d)                                      # d_{i-1} x d_i
-    cross[0] = prev[1] * d[2] - prev[2] * d[1]
-    cross[1] = prev[2] * d[0] - prev[0] * d[2]
-    cross[2] = prev[0] * d[1] - prev[1] * d[0]
     u = np.empty((3, n, nf))
-    u[0] = (prev[0] * d[0] + prev[1] * d[1]) + prev[2] * d[2]
+    u[0, 0] = d[0, 0]                                             # x_0 = e_x
+    u[0, 1:] = (d[0, 1:] * d[0, :-1] + d[1, 1:] * d[1, :-1]) + d[2, 1:] * d[2, :-1]
     rho = np.empty((n, nf))
+    x = np.zeros((3, nf))
+    y = np.zeros((3, nf))
     z = np.zeros((3, nf))
-    z[2] = 1.0                                                    # z_0 = e_z
+    x[0], y[1], z[2] = 1.0, 1.0, 1.0                              # R_0 = I
     for i in range(n):   # loop over the links only
         di = d[:, i]
-        uy = u[1, i] = (z[0] * cross[0, i] + z[1] * cross[1, i]) + z[2] * cross[2, i]
+        ux = u[0, i]
+        uy = u[1, i] = (y[0] * di[0] + y[1] * di[1]) + y[2] * di[2]
         uz = u[2, i] = (z[0] * di[0] + z[1] * di[1]) + z[2] * di[2]
-        r = rho[i] = _hypot(u[0, i], uy)
-        z -= uz * di
-        flat = r <= 1e-300
-        with np.errstate(divide='ignore', invalid='ignore'):
-            z /= r
+        r = rho[i] = _hypot(ux, uy)
+        with np.errstate(divide='ignore', invalid='ignore'):   # rho = 0: set below
+            inv = 1.0 / r
+            ca, sa = ux * inv, uy * inv
+        flat = ~(r > 1e-300)
         if flat.any():
-            z[:, flat] = -uz[flat] * prev[:, i, flat]
+            ca[flat], sa[flat] = 1.0, 0.0       # alpha = 0 at theta = +-90
+        xa = ca * x
+        xa += sa * y
+        y *= ca
+        y -= sa * x
+        z *= r
+        z -= uz * xa
+        x = di
     ux, uy, uz = u
     theta = np.arctan2(-uz, rho)                 # rho = hypot(u_x, u_y)
     alpha = np.arctan2(uy, ux)

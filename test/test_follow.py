@@ -238,6 +238,18 @@ def test_yaw_pitch_at_theta_90_deg_round_trips():
     np.testing.assert_allclose(back, joints, atol=1e-12)
 
 
+def test_yaw_pitch_round_trips_near_theta_90_deg():
+    """Near gimbal lock alpha is ill-conditioned, but the angles still rebuild the arm."""
+    rng = np.random.default_rng(5)
+    alpha = rng.uniform(-1.2, 1.2, (200, 8))
+    theta = rng.uniform(-1.2, 1.2, (200, 8))
+    theta[:, 3] = math.pi / 2 - 10.0 ** rng.uniform(-12.0, -4.0, 200)
+    joints = forward_kinematics(np.zeros(200), alpha, theta, 2.0)
+    a2, t2 = yaw_pitch(joints)
+    back = forward_kinematics(np.zeros(200), a2, t2, 2.0)
+    np.testing.assert_allclose(back, joints, atol=1e-12)
+
+
 def test_motion_reports_and_trajectory_fields():
     path = PAPER_PATHS[0]
     motion = compute_motion(path)
