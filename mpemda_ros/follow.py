@@ -127,65 +127,104 @@ class _ExtendedPath:
         dirs = np.vstack([self.seg_dir, self.seg_dir[-1]])
         lens = np.append(self.seg_len, far)
         cum = np.append(self.cum, self.total + far)
-        self._nv = len(verts)
-        self._vt = np.ascontiguousarray(verts.T)                              # (3, K+1)
-        self._vn2 = np.einsum('ij,ij->i', verts, verts)
-        self._idx = np.arange(self._nv)
         self._segdata = np.hstack([verts[:-1], dirs, lens[:, None], cum[:-1, None]])
+        # The vectorized chain works on contiguous 1-D coordinate arrays (a numpy call on
+        # F values costs about as much as one on F x 3, and far less than a strided one).
+        self._vx, self._vy, self._vz = np.array(verts.T)                      # (K+1,) each
+        self._sx, self._sy, self._sz, self._ux, self._uy, self._uz, self._slen, \
+            self._scum = np.array(self._segdata.T)                          # (K,) each
+        # The vertices less than L of arc length beyond a joint on the path are inside its
+        # ball (chord <= arc): the search starts at the first vertex at least ``_skip`` of
+        # arc beyond it. The margin covers rounding and joint 0's offset from the path
+        # within the ray tolerance.
+        self._cum_ext = cum                                                   # (K+1,)
+        self._skip = arm.link_length * (1.0 - 1e-6)
         # Python lists for the scalar chain of the root finder.
         self._v = verts.tolist()
         self._d = dirs.tolist()
         self._len = lens.tolist()
         self._cum = cum.tolist()
 
-    # -- joint 0 ----------------------------------------------------------------------
-    def base(self, feeds: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """Return joint 0 (F, 3) and the path parameter where the search starts (F,)."""
-        j0 = np.empty((len(feeds), 3))
-        j0[:] = self.start
-        j0[:, 0] += feeds - self.arm.arm_length
-        s0 = np.minimum(feeds, self.arm.arm_length + self.straight_run)
-        return j0, s0
-
     # -- vectorized chain -------------------------------------------------------------
-    def next_joint(self, k: np.ndarray, joint: np.ndarray) \
+    def _step(self, m: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) \
+            -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Return segment, s_next and x, y, z (F,) of the joints after the joints x, y, z.
+
+        ``m`` (F,) int is the first vertex that may end the next joint's segment: beyond
+        the current joint's segment and not beyond the first vertex at distance >= L (see
+        :meth:`_start`); it is advanced in place. The segment is the one ending at the
+        first vertex at distance >= L from ``m`` on (the sentinel always is), the joint the
+        larger root of ``|a + t u - J|^2 = L^2`` on it. Only the rows that miss are tested
+        again, one vertex further each time.
+        """
+        l2 = self.arm.link_length ** 2
+        vx, vy, vz = self._vx, self._vy, self._vz
+        dx, dy, dz = vx[m] - x, vy[m] - y, vz[m] - z
+        miss = (dx * dx + dy * dy + dz * dz < l2).nonzero()[0]
+        while miss.size:   # one or two vertex steps on a few rows (the sentinel is a hit)
+            mm = m[miss] + 1
+            m[miss] = mm
+            dx, dy, dz = vx[mm] - x[miss], vy[mm] - y[miss], vz[mm] - z[miss]
+            miss = miss[dx * dx + dy * dy + dz * dz < l2]
+        seg = m - 1
+        ax, ay, az = self._sx[seg], self._sy[seg], self._sz[seg]
+        ux, uy, uz = self._ux[seg], self._uy[seg], self._uz[seg]
+        wx, wy, wz = ax - x, ay - y, az - z
+        b = ux * wx + uy * wy + uz * wz
+        c = (wx * wx + wy * wy + wz * wz) - l2
+        c = b * b - c
+        np.maximum(c, 0.0, out=c)
+        t = np.sqrt(c, out=c)
+        t -= b
+        np.maximum(t, 0.0, out=t)
+        np.minimum(t, self._slen[seg], out=t)
+        return seg, self._scum[seg] + t, ax + t * ux, ay + t * uy, az + t * uz
+
+    def _start(self, s: np.ndarray) -> np.ndarray:
+        """Return the first vertex (F,) int at least ``_skip`` of arc beyond s (F,).
+
+        For joints on the path at the parameters s: the vertices before it are inside the
+        ball (chord <= arc), and it lies beyond the joint's segment.
+        """
+        return self._cum_ext.searchsorted(s + self._skip, side='left')
+
+    def next_joint(self, s: np.ndarray, joint: np.ndarray) \
             -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return (segment (F,), s_next (F,), joint_next (F, 3)) of the next joint.
 
-        ``k`` is the segment holding the current joint (its path parameter lies in
-        ``[cum[k], cum[k+1]]``); the next joint is where the L-sphere about ``joint`` first
-        meets the path beyond: on the segment ending at the first vertex beyond ``k`` at
-        distance >= L (one (F, 3) x (3, K+1) product gives all squared distances).
-        Beyond the goal the path is continued straight along its last segment.
+        ``joint`` (F, 3) lies on the path at the parameters ``s`` (F,); the next joint is
+        where the L-sphere about it first meets the path beyond: on the segment ending at
+        the first vertex beyond the joint's segment at distance >= L (the vertices less
+        than L of arc length beyond it are skipped: chord <= arc). Beyond the goal the path
+        is continued straight along its last segment.
         """
-        l2 = self.arm.link_length ** 2
-        jn2 = np.einsum('ij,ij->i', joint, joint)
-        d2 = (self._vn2 - 2.0 * (joint @ self._vt)) + jn2[:, None]      # (F, K+1)
-        hit = (d2 >= l2) & (self._idx > k[:, None])
-        seg = hit.argmax(axis=1) - 1                # the sentinel is always a hit
-        data = self._segdata[seg]                   # (F, 8): a, u, len, cum
-        a, u = data[:, 0:3], data[:, 3:6]
-        w = a - joint
-        b = np.einsum('ij,ij->i', u, w)
-        c = np.einsum('ij,ij->i', w, w) - l2
-        t = np.maximum(np.sqrt(np.maximum(b * b - c, 0.0)) - b, 0.0)
-        np.minimum(t, data[:, 6], out=t)
-        return seg, data[:, 7] + t, a + t[:, None] * u
+        seg, s1, x, y, z = self._step(self._start(s), joint[:, 0], joint[:, 1], joint[:, 2])
+        out = np.empty((len(s1), 3))
+        out[:, 0], out[:, 1], out[:, 2] = x, y, z
+        return seg, s1, out
 
     def chain(self, feeds: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """Return path parameters (F, N+1) and joint positions (F, N+1, 3) at the feeds.
 
         Beyond the goal the path is continued straight along its last segment.
         """
-        n = self.arm.num_links
-        joints = np.empty((len(feeds), n + 1, 3))
-        params = np.empty((len(feeds), n + 1))
-        joint, s = self.base(feeds)
-        joints[:, 0], params[:, 0] = joint, s
-        k = np.searchsorted(self.cum[1:-1], s, side='right')
-        for i in range(n):   # loop over the N links only
-            k, s, joint = self.next_joint(k, joint)
-            params[:, i + 1], joints[:, i + 1] = s, joint
+        n, nl = self.arm.num_links, self.arm.arm_length
+        nf = len(feeds)
+        joints = np.empty((nf, n + 1, 3))
+        params = np.empty((nf, n + 1))
+        x = feeds - nl
+        x += self.start[0]
+        y, z = np.full(nf, self.start[1]), np.full(nf, self.start[2])
+        s = np.minimum(feeds, nl + self.straight_run)
+        m = self._start(s)
+        off = feeds > nl + self.straight_run
+        if off.any():   # joint 0 has left the path: no arc-length skip for it
+            m[off] = np.searchsorted(self.cum[1:-1], s[off], side='right') + 1
+        params[:, 0], joints[:, 0, 0], joints[:, 0, 1], joints[:, 0, 2] = s, x, y, z
+        for i in range(1, n + 1):   # loop over the N links only
+            _, s, x, y, z = self._step(m, x, y, z)
+            params[:, i], joints[:, i, 0], joints[:, i, 1], joints[:, i, 2] = s, x, y, z
+            m = self._start(s)
         return params, joints
 
     # -- scalar chain (fast for the root finder) ---------------------------------------
@@ -203,14 +242,18 @@ class _ExtendedPath:
         """
         nl = self.arm.arm_length
         l2 = self.arm.link_length ** 2
-        v, dirs, lens, cum = self._v, self._d, self._len, self._cum
-        jx, jy, jz = self.start[0] + feed - nl, self.start[1], self.start[2]
+        v, dirs, lens, cum, skip = self._v, self._d, self._len, self._cum, self._skip
+        x0, jy, jz = self._v[1]             # the start (Python floats: faster arithmetic)
+        jx = x0 + feed - nl
         s = min(feed, nl + self.straight_run)
         k = min(bisect.bisect_right(cum, s, 0, len(cum) - 2) - 1, len(cum) - 3)
         k = max(k, 0)
         out = [s]
+        # No arc-length skip for joint 0 once it has left the path (as in :meth:`chain`).
+        on_path = feed <= nl + self.straight_run
         for _ in range(self.arm.num_links):
-            m = k + 1
+            m = bisect.bisect_left(cum, s + skip, k + 1) if on_path else k + 1
+            on_path = True
             while True:   # the sentinel ends the walk
                 p = v[m]
                 if (p[0] - jx) ** 2 + (p[1] - jy) ** 2 + (p[2] - jz) ** 2 >= l2:
@@ -290,6 +333,19 @@ def joint_rotation(alpha: np.ndarray, theta: np.ndarray) -> np.ndarray:
                      np.stack([-st, z, ct], -1)], -2)
 
 
+def _hypot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return ``hypot(a, b)`` of unit-vector components (same shape), to 1 ulp.
+
+    ``sqrt(a^2 + b^2)`` (np.hypot is several times slower); np.hypot where the squares
+    could underflow (never in practice, but alpha is taken from a / rho, b / rho).
+    """
+    out = np.sqrt(a * a + b * b)
+    tiny = np.flatnonzero(out < 1e-140)
+    if tiny.size:
+        out[tiny] = np.hypot(a[tiny], b[tiny])
+    return out
+
+
 def _frames(joints: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return alpha, theta, psi (F, N) by Eq. 1, carrying the frame axes as columns.
 
@@ -297,31 +353,51 @@ def _frames(joints: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     ``cos t = rho``, ``sin t = -u_z`` (``rho = hypot(u_x, u_y)``), and the columns of
     ``R_i = R_{i-1} Rz(a) Ry(t)`` are ``x_i = d_i``, ``y_i = -sin a x + cos a y``,
     ``z_i = sin t (cos a x + sin a y) + cos t z`` (no trigonometric calls in the loop; the
-    angles are taken from all the ``u`` at once afterwards).
+    angles are taken from all the ``u`` at once afterwards). ``u_x = d_{i-1} . d_i`` is
+    taken for all links at once; the loop carries y and z as (3, F) arrays (components
+    first: contiguous rows, several times faster than (F, 3)).
     """
-    axes = _link_axes(joints)
-    nf, n = axes.shape[:2]
-    u = np.empty((3, nf, n))
-    x = np.tile(_E_X, (nf, 1))
-    y = np.tile([0.0, 1.0, 0.0], (nf, 1))
-    z = np.tile([0.0, 0.0, 1.0], (nf, 1))
+    jt = np.ascontiguousarray(joints.transpose(2, 1, 0))          # (3, N+1, F)
+    d = jt[:, 1:] - jt[:, :-1]                                    # (3, N, F)
+    norm = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])     # (N, F)
+    if np.any(norm <= 0):
+        raise ValueError('two consecutive joints coincide: link axis undefined')
+    d /= norm
+    n, nf = norm.shape
+    u = np.empty((3, n, nf))
+    u[0, 0] = d[0, 0]                                             # x_0 = e_x
+    u[0, 1:] = (d[0, 1:] * d[0, :-1] + d[1, 1:] * d[1, :-1]) + d[2, 1:] * d[2, :-1]
+    rho = np.empty((n, nf))
+    x = np.zeros((3, nf))
+    y = np.zeros((3, nf))
+    z = np.zeros((3, nf))
+    x[0], y[1], z[2] = 1.0, 1.0, 1.0                              # R_0 = I
     for i in range(n):   # loop over the links only
-        d = axes[:, i]
-        ux, uy, uz = u[:, :, i] = np.einsum('fkj,fj->kf', np.stack([x, y, z], 1), d)
-        rho = np.hypot(ux, uy)
-        safe = rho > 1e-300
-        inv = np.where(safe, 1.0 / np.where(safe, rho, 1.0), 0.0)
-        ca = np.where(safe, ux * inv, 1.0)      # alpha = 0 at theta = +-90
-        sa = uy * inv
-        xa = ca[:, None] * x + sa[:, None] * y
-        y = ca[:, None] * y - sa[:, None] * x
-        z = (-uz)[:, None] * xa + rho[:, None] * z
-        x = d
+        di = d[:, i]
+        ux = u[0, i]
+        uy = u[1, i] = (y[0] * di[0] + y[1] * di[1]) + y[2] * di[2]
+        uz = u[2, i] = (z[0] * di[0] + z[1] * di[1]) + z[2] * di[2]
+        r = rho[i] = _hypot(ux, uy)
+        with np.errstate(divide='ignore', invalid='ignore'):   # rho = 0: set below
+            inv = 1.0 / r
+            ca, sa = ux * inv, uy * inv
+        flat = ~(r > 1e-300)
+        if flat.any():
+            ca[flat], sa[flat] = 1.0, 0.0       # alpha = 0 at theta = +-90
+        xa = ca * x
+        xa += sa * y
+        y *= ca
+        y -= sa * x
+        z *= r
+        z -= uz * xa
+        x = di
     ux, uy, uz = u
-    theta = np.arctan2(-uz, np.hypot(ux, uy))
+    theta = np.arctan2(-uz, rho)                 # rho = hypot(u_x, u_y)
     alpha = np.arctan2(uy, ux)
-    psi = np.arctan2(np.hypot(uy, uz), ux)       # cos psi = cos a cos t = u_x
-    return alpha, theta, psi
+    # cos psi = cos a cos t = u_x; the sine without the underflow guard (error < 1e-140).
+    psi = np.arctan2(np.sqrt(uy * uy + uz * uz), ux)
+    return np.ascontiguousarray(alpha.T), np.ascontiguousarray(theta.T), \
+        np.ascontiguousarray(psi.T)
 
 
 def yaw_pitch(joints: Any) -> Tuple[np.ndarray, np.ndarray]:
@@ -501,18 +577,22 @@ class Motion:
         return self.feeds / feed_speed
 
 
-def _merge(parts: List[Tuple[np.ndarray, np.ndarray, np.ndarray]], feed_end: float) \
-        -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return the samples of all parts sorted by feed, in [0, feed_end], finite, distinct."""
+def _merge(parts: List[Tuple[np.ndarray, ...]], feed_end: float) -> Tuple[np.ndarray, ...]:
+    """Return the samples of all parts sorted by feed, in [0, feed_end], finite, distinct.
+
+    Every part is ``(feeds (S,), params (S, N+1), *rows)``, the rows holding one entry per
+    sample (joints (S, N+1, 3), peak keys (S,)); returns ``(feeds, params, *rows)``. Of
+    equal feeds (within 1e-12) the first, in the order of the parts, is kept.
+    """
     feeds = np.concatenate([p[0] for p in parts])
     order = np.argsort(feeds, kind='stable')
     feeds = feeds[order]
-    params = np.concatenate([p[1] for p in parts])[order]
-    keep = np.ones(len(feeds), dtype=bool)
-    keep[1:] = np.diff(feeds) > 1e-12      # strictly increasing setpoint times
-    keep &= (feeds >= 0) & (feeds <= feed_end) & np.isfinite(params).all(axis=1)
+    keep = np.concatenate([np.isfinite(p[1]).all(axis=1) for p in parts])[order]
+    keep[1:] &= np.diff(feeds) > 1e-12     # strictly increasing setpoint times
+    keep &= (feeds >= 0) & (feeds <= feed_end)
     order = order[keep]
-    return feeds[keep], params[keep], np.concatenate([p[2] for p in parts])[order]
+    return (feeds[keep],) + tuple(np.concatenate([p[c] for p in parts])[order]
+                                  for c in range(1, len(parts[0])))
 
 
 class _Events:
@@ -692,10 +772,10 @@ def compute_motion(path: Any, arm: ArmModel = ArmModel(), straight_length: float
         ev_p, ev_j = ext.chain(ev)
         events.update(ev[:-1], ev_p[:-1])
         parts.append((ev, ev_p, ev_j))
-        feeds, params, joints = _merge(parts, feed_end)
+        # The peaks are placed on the samples so far: their keys are merged, not the joints.
+        feeds, _, key = _merge([p[:2] + (_peak_key(p[2]),) for p in parts], feed_end)
         # Call 3: the regula-falsi events and a dense fill around the largest peaks.
-        extra = np.concatenate([events.guess(),
-                                _refine_peaks(feeds, _peak_key(joints), 4, 24)])
+        extra = np.concatenate([events.guess(), _refine_peaks(feeds, key, 4, 24)])
         parts.append((extra,) + ext.chain(extra))
     else:
         end_p, end_j = ext.chain(np.array([feed_end]))
