@@ -158,8 +158,10 @@ def _serve(steps, evaluate, distance):
 
     A search generator (``*_steps``) yields requests ``(kind, points (..., 3), rows)`` and
     is sent the answer: for ``'eval'`` ``evaluate(points, rows)``, (E, d_obs) of shape
-    ``points.shape[:-1]``; for ``'dist'`` the ``distance`` of the points, of that shape.
-    Batches answer the requests of many searches with one ``scene.distance`` call
+    ``points.shape[:-1]``; for ``'dist'`` the ``distance`` of the points, of that shape;
+    for ``'search'`` (``points`` then holds the arguments of :func:`_search_caps_steps`)
+    the value of that search. Batches answer the requests of many searches with one
+    ``scene.distance`` call, and run the ``'search'`` requests of many walks as one search
     (:class:`_VariableStepBatch`).
     """
     reply = None
@@ -170,6 +172,8 @@ def _serve(steps, evaluate, distance):
             return stop.value
         if kind == 'eval':
             reply = evaluate(points, rows)
+        elif kind == 'search':
+            reply = _serve(_search_caps_steps(*points), evaluate, distance)
         else:
             reply = distance(points.reshape(-1, 3)).reshape(points.shape[:-1])
 
@@ -712,10 +716,11 @@ class _VariableStepWalk(_Walk):
                       np.array([_patch_local(half, count) for half in halves]),
                       np.array([math.cos(min(half, math.pi)) for half in halves]))
             self._stacks[halves] = stacks
-        found = yield from _search_caps_steps(
+        # One request for the whole search: a batch runs those of all its walks as one.
+        found = yield 'search', (
             self.cfg.clearance, np.tile(point, (size, 1)),
             np.array([cap.axis for cap in caps], float), np.array([cap.length for cap in caps]),
-            stacks[0], stacks[1], stacks[2], prefer, self.speculate)
+            stacks[0], stacks[1], stacks[2], prefer, self.speculate), None
         hits = np.zeros(size, bool)
         if prefer is not None:
             rows = with_pref[found[4][with_pref]]
@@ -1121,7 +1126,6 @@ class _VariableStepBatch:
         ``on_end(walks)``, when given, is called after every round with the walks
         (indices) that ended in it, before the next round.
         """
-        cfg = self.cfg
         if self.cancel is not None:
             self._cancelled = bool(self.cancel())
         pending = []                # (index, walk, generator, request)
@@ -1136,24 +1140,14 @@ class _VariableStepBatch:
         if ended and on_end is not None:
             on_end(np.array(ended))
         while pending:
-            sizes = [request[1].size // 3 for _, _, _, request in pending]
-            flat = np.concatenate([request[1].reshape(-1, 3) for _, _, _, request in pending])
-            d_all = self.scene.distance(flat)
-            evals = [k for k, (_, _, _, request) in enumerate(pending) if request[0] == 'eval']
-            offsets = np.concatenate([[0], np.cumsum(sizes)])
-            replies = [d_all[offsets[k]:offsets[k + 1]].reshape(request[1].shape[:-1])
-                       for k, (_, _, _, request) in enumerate(pending)]
-            if evals:
-                index = np.concatenate([np.arange(offsets[k], offsets[k + 1]) for k in evals])
-                targets = np.repeat(np.array([pending[k][1].target for k in evals]),
-                                    [sizes[k] for k in evals], axis=0)
-                energy, _ = _energy_of(flat[index], d_all[index], targets, cfg.aim_distance,
-                                       cfg.potential_join)
-                start = 0
-                for k in evals:
-                    part = energy[start:start + sizes[k]].reshape(replies[k].shape)
-                    replies[k] = (part, replies[k])
-                    start += sizes[k]
+            searches = [k for k, item in enumerate(pending) if item[3][0] == 'search']
+            replies = self._answer([item[3] for item in pending],
+                                   [item[1].target for item in pending])
+            if searches:
+                found = self._search_together([pending[k][1] for k in searches],
+                                              [pending[k][3][1] for k in searches])
+                for k, value in zip(searches, found):
+                    replies[k] = value
             if self.cancel is not None:
                 self._cancelled = bool(self.cancel())
             still, ended = [], []
@@ -1166,6 +1160,73 @@ class _VariableStepBatch:
             pending = still
             if ended and on_end is not None:
                 on_end(np.array(ended))
+
+    def _answer(self, requests, targets) -> list:
+        """Answer the 'eval' and 'dist' requests of a round with one distance call.
+
+        ``targets`` holds the attraction point of each request's walk. Returns one reply
+        per request (None for the 'search' ones).
+        """
+        cfg = self.cfg
+        plain = [k for k, request in enumerate(requests) if request[0] != 'search']
+        replies = [None] * len(requests)
+        if not plain:
+            return replies
+        sizes = [requests[k][1].size // 3 for k in plain]
+        flat = np.concatenate([requests[k][1].reshape(-1, 3) for k in plain])
+        d_all = self.scene.distance(flat)
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        for j, k in enumerate(plain):
+            replies[k] = d_all[offsets[j]:offsets[j + 1]].reshape(requests[k][1].shape[:-1])
+        evals = [j for j, k in enumerate(plain) if requests[k][0] == 'eval']
+        if evals:
+            index = np.concatenate([np.arange(offsets[j], offsets[j + 1]) for j in evals])
+            repeated = np.repeat(np.array([targets[plain[j]] for j in evals]),
+                                 [sizes[j] for j in evals], axis=0)
+            energy, _ = _energy_of(flat[index], d_all[index], repeated, cfg.aim_distance,
+                                   cfg.potential_join)
+            start = 0
+            for j in evals:
+                k = plain[j]
+                replies[k] = (energy[start:start + sizes[j]].reshape(replies[k].shape),
+                              replies[k])
+                start += sizes[j]
+        return replies
+
+    def _search_together(self, walks, searches) -> list:
+        """Run the :func:`_search_caps_steps` of several walks as one search.
+
+        ``searches`` holds each walk's arguments. The search is row by row (every cap's
+        choice depends on its own row only), so each walk gets the value of its own
+        search: its rows of the joint one.
+        """
+        cfg = self.cfg
+        counts = [len(args[1]) for args in searches]
+        offsets = np.concatenate([[0], np.cumsum(counts)])
+        joined = [np.concatenate([args[i] for args in searches]) for i in range(1, 7)]
+        targets = np.repeat(np.array([walk.target for walk in walks]), counts, axis=0)
+        own = [(j, args[7]) for j, args in enumerate(searches) if args[7] is not None]
+        prefer = None
+        if own:
+            def mask(rows, candidates):
+                out = np.zeros(candidates.shape[:2], bool)
+                for j, (_, walk_mask) in own:
+                    mine = (rows >= offsets[j]) & (rows < offsets[j + 1])
+                    if mine.any():
+                        out[mine] = walk_mask(rows[mine] - offsets[j], candidates[mine])
+                return out
+            prefer = (np.concatenate([offsets[j] + p[0] for j, p in own]), mask)
+
+        def evaluate(points, rows):
+            count = points.shape[1]
+            energy, d_obs = _energy(self.scene, points.reshape(-1, 3),
+                                    np.repeat(targets[rows], count, axis=0),
+                                    cfg.aim_distance, cfg.potential_join)
+            return energy.reshape(-1, count), d_obs.reshape(-1, count)
+        found = _serve(_search_caps_steps(searches[0][0], *joined, prefer, searches[0][8]),
+                       evaluate, self.scene.distance)
+        return [tuple(value[offsets[j]:offsets[j + 1]] for value in found)
+                for j in range(len(searches))]
 
 
 def _advance_search(steps, reply):
