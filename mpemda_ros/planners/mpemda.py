@@ -159,9 +159,10 @@ def _serve(steps, evaluate, distance):
     A search generator (``*_steps``) yields requests ``(kind, points (..., 3), rows)`` and
     is sent the answer: for ``'eval'`` ``evaluate(points, rows)``, (E, d_obs) of shape
     ``points.shape[:-1]``; for ``'dist'`` the ``distance`` of the points, of that shape;
-    for ``'search'`` (``points`` then holds the arguments of :func:`_search_caps_steps`)
-    the value of that search. Batches answer the requests of many searches with one
-    ``scene.distance`` call, and run the ``'search'`` requests of many walks as one search
+    for ``'search'`` and ``'ahead'`` (``points`` then holds the arguments of
+    :func:`_search_caps_steps` or :func:`_ahead_steps`) the value of that search. Batches
+    answer the requests of many searches with one ``scene.distance`` call, and run the
+    ``'search'`` and ``'ahead'`` requests of many walks as one search each
     (:class:`_VariableStepBatch`).
     """
     reply = None
@@ -174,6 +175,8 @@ def _serve(steps, evaluate, distance):
             reply = evaluate(points, rows)
         elif kind == 'search':
             reply = _serve(_search_caps_steps(*points), evaluate, distance)
+        elif kind == 'ahead':
+            reply = _serve(_ahead_steps(*points), evaluate, distance)
         else:
             reply = distance(points.reshape(-1, 3)).reshape(points.shape[:-1])
 
@@ -763,20 +766,11 @@ class _VariableStepWalk(_Walk):
             local = np.array([selection.cap_local(half, LOOKAHEAD_CANDIDATES)
                               for half in halves])
             self._stacks[('ahead',) + halves] = local
-        dirs = selection.rotate_local(local, np.array([axis for _, axis, _ in sets]))
-        lengths = np.array(lengths)
-        points = np.array([origin for origin, _, _ in sets])[:, None, :] + \
-            dirs * lengths[:, None, None]
-        energy, d_obs = yield 'eval', points, None
-        free = d_obs > self.cfg.clearance
-        owners = np.array(owners)
-        for k in np.unique(owners).tolist():
-            mine = np.flatnonzero(owners == k)
-            e, f = energy[mine].ravel(), free[mine].ravel()
-            best = int(np.argmin(np.where(f, e, np.inf) if f.any() else e))
-            aheads[k] = (float(e[best]), float(lengths[mine[best // points.shape[1]]]),
-                         bool(f[best]))
-        return aheads
+        # One request: a batch runs the look-aheads of all its walks as one.
+        return (yield 'ahead', (np.array([origin for origin, _, _ in sets]),
+                                np.array([axis for _, axis, _ in sets]), local,
+                                np.array(lengths), np.array(owners), len(choices),
+                                self.cfg.clearance), None)
 
     def _closing_preference(self, cap: _Cap):
         """Return (reach, half-angle) of the end-game preference for steps on ``cap``.
@@ -1140,14 +1134,16 @@ class _VariableStepBatch:
         if ended and on_end is not None:
             on_end(np.array(ended))
         while pending:
-            searches = [k for k, item in enumerate(pending) if item[3][0] == 'search']
             replies = self._answer([item[3] for item in pending],
                                    [item[1].target for item in pending])
-            if searches:
-                found = self._search_together([pending[k][1] for k in searches],
-                                              [pending[k][3][1] for k in searches])
-                for k, value in zip(searches, found):
-                    replies[k] = value
+            for kind, together in (('search', self._search_together),
+                                   ('ahead', self._ahead_together)):
+                mine = [k for k, item in enumerate(pending) if item[3][0] == kind]
+                if mine:
+                    values = together([pending[k][1] for k in mine],
+                                      [pending[k][3][1] for k in mine])
+                    for k, value in zip(mine, values):
+                        replies[k] = value
             if self.cancel is not None:
                 self._cancelled = bool(self.cancel())
             still, ended = [], []
@@ -1165,10 +1161,10 @@ class _VariableStepBatch:
         """Answer the 'eval' and 'dist' requests of a round with one distance call.
 
         ``targets`` holds the attraction point of each request's walk. Returns one reply
-        per request (None for the 'search' ones).
+        per request (None for the 'search' and 'ahead' ones).
         """
         cfg = self.cfg
-        plain = [k for k, request in enumerate(requests) if request[0] != 'search']
+        plain = [k for k, request in enumerate(requests) if request[0] in ('eval', 'dist')]
         replies = [None] * len(requests)
         if not plain:
             return replies
@@ -1193,6 +1189,18 @@ class _VariableStepBatch:
                 start += sizes[j]
         return replies
 
+    def _row_evaluator(self, targets: np.ndarray):
+        """Return ``evaluate(points (R, M, 3), rows (R,))`` with the target ``targets[row]``."""
+        cfg = self.cfg
+
+        def evaluate(points, rows):
+            count = points.shape[1]
+            energy, d_obs = _energy(self.scene, points.reshape(-1, 3),
+                                    np.repeat(targets[rows], count, axis=0),
+                                    cfg.aim_distance, cfg.potential_join)
+            return energy.reshape(-1, count), d_obs.reshape(-1, count)
+        return evaluate
+
     def _search_together(self, walks, searches) -> list:
         """Run the :func:`_search_caps_steps` of several walks as one search.
 
@@ -1200,7 +1208,6 @@ class _VariableStepBatch:
         choice depends on its own row only), so each walk gets the value of its own
         search: its rows of the joint one.
         """
-        cfg = self.cfg
         counts = [len(args[1]) for args in searches]
         offsets = np.concatenate([[0], np.cumsum(counts)])
         joined = [np.concatenate([args[i] for args in searches]) for i in range(1, 7)]
@@ -1217,16 +1224,48 @@ class _VariableStepBatch:
                 return out
             prefer = (np.concatenate([offsets[j] + p[0] for j, p in own]), mask)
 
-        def evaluate(points, rows):
-            count = points.shape[1]
-            energy, d_obs = _energy(self.scene, points.reshape(-1, 3),
-                                    np.repeat(targets[rows], count, axis=0),
-                                    cfg.aim_distance, cfg.potential_join)
-            return energy.reshape(-1, count), d_obs.reshape(-1, count)
+        evaluate = self._row_evaluator(targets)
         found = _serve(_search_caps_steps(searches[0][0], *joined, prefer, searches[0][8]),
                        evaluate, self.scene.distance)
         return [tuple(value[offsets[j]:offsets[j + 1]] for value in found)
                 for j in range(len(searches))]
+
+    def _ahead_together(self, walks, aheads) -> list:
+        """Run the :func:`_ahead_steps` of several walks as one (each group is its own)."""
+        counts = [len(args[0]) for args in aheads]
+        firsts = np.concatenate([[0], np.cumsum([args[5] for args in aheads])])
+        joined = [np.concatenate([args[i] for args in aheads]) for i in range(4)]
+        groups = np.concatenate([firsts[j] + args[4] for j, args in enumerate(aheads)])
+        targets = np.repeat(np.array([walk.target for walk in walks]), counts, axis=0)
+
+        evaluate = self._row_evaluator(targets)
+        found = _serve(_ahead_steps(*joined, groups, int(firsts[-1]), aheads[0][6]),
+                       evaluate, self.scene.distance)
+        return [found[firsts[j]:firsts[j + 1]] for j in range(len(aheads))]
+
+
+def _ahead_steps(origins: np.ndarray, axes: np.ndarray, local: np.ndarray,
+                 lengths: np.ndarray, groups: np.ndarray, count: int, clearance: float):
+    """Return the best step (E, length, free) of each group of caps, or None (``count``,).
+
+    The caps are ``origins[s] + lengths[s] v``, v in ``local[s]`` turned onto ``axes[s]``
+    (shapes (S, 3), (S, 3), (S, M, 3), (S,)); ``groups`` (S,) says which of the ``count``
+    groups each belongs to. The best point of a group is its free point of least E (its
+    point of least E when none is free). A search generator (:func:`_serve`); its
+    ``'eval'`` request carries the rows (caps) of its points.
+    """
+    dirs = selection.rotate_local(local, axes)
+    points = origins[:, None, :] + dirs * lengths[:, None, None]
+    energy, d_obs = yield 'eval', points, np.arange(len(points))
+    free = d_obs > clearance
+    out = [None] * count
+    for k in np.unique(groups).tolist():
+        mine = np.flatnonzero(groups == k)
+        e, f = energy[mine].ravel(), free[mine].ravel()
+        best = int(np.argmin(np.where(f, e, np.inf) if f.any() else e))
+        out[k] = (float(e[best]), float(lengths[mine[best // points.shape[1]]]),
+                  bool(f[best]))
+    return out
 
 
 def _advance_search(steps, reply):
