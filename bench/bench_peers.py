@@ -17,7 +17,10 @@ whole path is evaluated with OUR follow-the-leader metrics
 (``evaluate_path(problem, path, body=True)``: P_long, max psi over the motion, min d_obs
 along all segments, J of Eq. 8). The OMPL RNG is seeded once (``RNG.setSeed``) so that a run
 of the whole benchmark repeats the same sample sequence (BIT* stops on a time budget, so its
-iteration count still depends on the machine's load). Writes ``bench/results/peers.json``.
+iteration count still depends on the machine's load). Our time is ``plan()``'s with the
+node's configuration (the path with its Eq. 8 metrics; ``common.NODE_CONFIG``), like the
+peers' solve + simplify time without our evaluation; the whole-body clearance of every path,
+ours included, is computed outside the timing. Writes ``bench/results/peers.json``.
 """
 
 import os
@@ -147,6 +150,7 @@ def run_peer(modules, scene, problem, planner: str, clearance: float, budget_s: 
 
 def run_ours(scene, repeats: int) -> dict:
     """Time AUTO (and AUTO+refine when available) on the same scene."""
+    from mpemda_ros.evaluation import evaluate_path
     from mpemda_ros.planners import plan
     cases = [('AUTO', {'variant': 'AUTO'})]
     if common.refine_available():
@@ -159,9 +163,14 @@ def run_ours(scene, repeats: int) -> dict:
         for _ in range(repeats):
             result = plan(problem)
             times.append(result.planning_ms)
+        metrics = result.metrics
+        if metrics is not None and len(result.path) >= 2:
+            # The whole-body clearance, as for the peers' paths (not timed: the node
+            # computes it after publishing the path).
+            metrics = evaluate_path(problem, result.path, body=True)
         out[label] = {'planning_ms': common.stats(times), 'status': result.status.value,
                       'variant': result.variant, 'n': result.n,
-                      'metrics': None if result.metrics is None else result.metrics.as_dict()}
+                      'metrics': None if metrics is None else metrics.as_dict()}
         print('%-12s median %.0f ms J x 100 %.2f' % (
             label, out[label]['planning_ms']['median'],
             result.metrics.J100 if result.metrics else float('nan')), flush=True)

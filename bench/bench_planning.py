@@ -31,10 +31,10 @@ GOAL_AUTO_MS = 100.0
 def cases():
     """Return the (label, config dict) of every benchmarked planner."""
     from mpemda_ros.planners import VARIANTS
-    node = {'body_clearance': False}        # the node's PlannerConfig (module docstring)
-    out = [(v, dict(node, variant=v, n=1.5)) for v in VARIANTS]
+    # common.problem_for starts from the node's configuration (module docstring).
+    out = [(v, {'variant': v, 'n': 1.5}) for v in VARIANTS]
     if common.refine_available():
-        out.append(('AUTO+refine', dict(node, variant='AUTO', refine=True)))
+        out.append(('AUTO+refine', {'variant': 'AUTO', 'refine': True}))
     return out
 
 

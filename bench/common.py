@@ -190,13 +190,23 @@ def paper_scene():
     return load_scene(PAPER_SCENE)
 
 
+#: The node's planner configuration, which every timed plan uses unless a bench says
+#: otherwise: the path and its Eq. 8 metrics; the whole-body clearance (beyond Eq. 8, not
+#: part of feasibility) is computed by the node after the path is published, and by the
+#: benches that report it separately (``evaluate_path(..., body=True)``).
+NODE_CONFIG = {'body_clearance': False}
+
+
 def problem_for(scene, **config):
-    """Return the PlanningProblem of a scene (its start, goal, straight feed) and config."""
+    """Return the PlanningProblem of a scene (its start, goal, straight feed) and config.
+
+    The config starts from :data:`NODE_CONFIG`.
+    """
     from mpemda_ros.planners import PlannerConfig, PlanningProblem
     return PlanningProblem(scene=scene, start=np.asarray(scene.start, float),
                            goal=np.asarray(scene.goal, float),
                            straight_length=float(scene.straight_length),
-                           config=PlannerConfig(**config))
+                           config=PlannerConfig(**dict(NODE_CONFIG, **config)))
 
 
 # ---------------------------------------------------------------------------------------
