@@ -38,19 +38,40 @@ def cases():
     return out
 
 
-def run_case(scene, config: dict, repeats: int) -> dict:
-    """Plan one case ``repeats`` times (after one warm-up); return timings and metrics."""
-    from mpemda_ros.evaluation import evaluate_path
+#: Rounds of the timed runs: each round runs a block of every case in turn.
+ROUNDS = 4
+
+
+def time_cases(problems: dict, repeats: int) -> dict:
+    """Plan every case ``repeats`` times in rounds; return {label: (results, walls)}.
+
+    Each of :data:`ROUNDS` rounds plans every case ``repeats / ROUNDS`` times in a row
+    (after one untimed plan, so that each block starts warm), so that the minutes-long slow
+    and fast phases of this shared VM fall on every case alike (measured: the same AUTO took
+    84 ms and 127 ms in two windows a minute apart when each case ran all its repeats at
+    once).
+    """
     from mpemda_ros.planners import plan
-    problem = common.problem_for(scene, **config)
-    result = plan(problem)  # warm-up (imports, caches)
-    planning, wall, search = [], [], []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        result = plan(problem)
-        wall.append((time.perf_counter() - t0) * 1e3)
-        planning.append(result.planning_ms)
-        search.append(result.info.get('search_ms'))
+    out = {label: ([], []) for label in problems}
+    rounds = max(1, min(ROUNDS, repeats))
+    for index in range(rounds):
+        block = repeats // rounds + (1 if index < repeats % rounds else 0)
+        for label, problem in problems.items():
+            plan(problem)  # warm-up (imports, caches)
+            for _ in range(block):
+                t0 = time.perf_counter()
+                result = plan(problem)
+                out[label][1].append((time.perf_counter() - t0) * 1e3)
+                out[label][0].append(result)
+    return out
+
+
+def case_row(problem, config: dict, results: list, wall: list, repeats: int) -> dict:
+    """Return the row of one case from its timed results (and time its evaluation)."""
+    from mpemda_ros.evaluation import evaluate_path
+    result = results[-1]
+    planning = [r.planning_ms for r in results]
+    search = [r.info.get('search_ms') for r in results]
     evals, bodies = [], []
     reached = result.status.value in ('SUCCEEDED', 'LIMIT_VIOLATED', 'COLLISION')
     if len(result.path) >= 2 and reached:
@@ -80,10 +101,12 @@ def run_case(scene, config: dict, repeats: int) -> dict:
 def run(repeats: int) -> dict:
     """Run every case; return {label: row}."""
     scene = common.paper_scene()
+    configs = dict(cases())
+    problems = {label: common.problem_for(scene, **config) for label, config in configs.items()}
+    timed = time_cases(problems, repeats)
     rows = {}
-    for label, config in cases():
-        # AUTO takes seconds: fewer repeats would break the >= 20 rule, so keep them.
-        rows[label] = run_case(scene, config, repeats)
+    for label, (results, wall) in timed.items():
+        rows[label] = case_row(problems[label], configs[label], results, wall, repeats)
         r = rows[label]
         print('%-12s %-15s median %8.1f ms  p95 %8.1f ms' % (
             label, r['status'], r['planning_ms']['median'], r['planning_ms']['p95']),
@@ -161,11 +184,12 @@ def main() -> None:
         print('AUTO+refine: not available (mpemda_ros.refine does not exist)')
     rows = run(repeats)
     text = markdown(rows, repeats)
-    notes = ('%d timed runs per planner after one warm-up; planning_ms as plan() reports it '
+    notes = ('%d timed runs per planner in %d rounds (each round: every planner in turn, '
+             'one warm-up then its block of runs); planning_ms as plan() reports it '
              'with the node configuration (request to the Eq. 8-evaluated path; the '
              'whole-body clearance, which the node computes after publishing the path, is '
              'the separate "body ms" column); paper scene, n = 1.5 for the single ES/VS '
-             'variants.\n\n' % repeats) + goals(rows, refine)
+             'variants.\n\n' % (repeats, min(ROUNDS, repeats))) + goals(rows, refine)
     common.report('planning', '1. Planning time per variant (paper scene)', text,
                   {'repeats': repeats, 'refine_available': refine, 'rows': rows}, notes)
 
