@@ -34,6 +34,7 @@ Usage (from the repository root, venv active, package installed by scripts/boots
 import argparse
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -447,10 +448,17 @@ class Probe:
 
 
 STATE_ARGS = {
-    'planning': ['-p', 'variant:=AUTO', '-p', 'n_sweep:=[1.0, 3.0, 0.002]'],
+    # AUTO over 3003 ES walks with a clearance no path can keep: with no feasible candidate
+    # the early stop never fires (it needs a best J > 0), so the sweep runs ~12 s.
+    'planning': ['-p', 'variant:=AUTO', '-p', 'n_sweep:=[1.0, 3.0, 0.002]',
+                 '-p', 'clearance:=3.0'],
     'streaming': ['-p', 'setpoint_rate:=50.0'],
     'idle': ['-p', 'stream_setpoints:=false'],
 }
+
+
+#: The node's log line of a finished plan ('plan SUCCEEDED: ...', 'plan NO_PATH: ...').
+_PLAN_OUTCOME = re.compile(r'plan [A-Z_]+: ')
 
 
 def shutdown_once(ctx, index, state, signum, domain_id, timeout=30.0):
@@ -463,7 +471,7 @@ def shutdown_once(ctx, index, state, signum, domain_id, timeout=30.0):
     try:
         if state == 'planning':
             # The worker starts planning in the node's constructor: once its subscription
-            # is discovered the AUTO sweep (hundreds of plans) is running.
+            # is discovered the AUTO sweep (thousands of walks) is running.
             reached = probe.wait(lambda: probe.goal_pub.get_subscription_count() > 0, timeout)
             time.sleep(0.1)
         elif state == 'streaming':
@@ -474,7 +482,8 @@ def shutdown_once(ctx, index, state, signum, domain_id, timeout=30.0):
         code, seconds = process.stop(signum)
         output = process.output()
         if state == 'planning':
-            reached = reached and 'plan SUCCEEDED' not in output
+            # Still planning at the signal: no outcome of the plan was logged.
+            reached = reached and _PLAN_OUTCOME.search(output) is None
         elif state == 'streaming':
             reached = reached and time.monotonic() - probe.setpoint_at < 1.0 + seconds
         record.update(state_reached=bool(reached), exit_code=code, seconds=round(seconds, 3),

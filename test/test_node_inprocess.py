@@ -491,6 +491,13 @@ def test_full_garbage_collection_runs_when_idle_after_a_plan(fresh):
     def spy(phase, info):
         if phase == 'stop' and info.get('generation') == 2:
             threads.append(threading.current_thread())
+    # Quiescent first: the idle collection of an earlier plan must not be counted here
+    # (it may still be running, its callback before the spy, its count after).
+    deadline = time.monotonic() + node_mod.IDLE_GC_AFTER + TIMEOUT
+    while planner._gc_due and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(2 * node_mod.IDLE_GC_AFTER)
+    assert not planner._gc_due
     before = planner._full_collections
     gc.callbacks.append(spy)
     try:
