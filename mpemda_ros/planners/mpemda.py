@@ -943,7 +943,9 @@ class _EqualStepBatch:
         ``on_end(walks)``, when given, is called after every lockstep step with the walks
         (indices) that ended in it, before the next step (it may raise ``bound.best_J``).
         """
-        while self.active.any():
+        # The masks of a step are tested with np.count_nonzero, one C call (ndarray.any()
+        # goes through a Python wrapper, a few times slower on these small arrays).
+        while np.count_nonzero(self.active):
             walks = np.flatnonzero(self.active)
             self._lockstep(walks)
             if on_end is not None:
@@ -960,7 +962,7 @@ class _EqualStepBatch:
         delta = self.target[walks] - self.point[walks]
         remaining = _norms(delta)
         in_reach = remaining <= self.length[walks] + 1e-12
-        if in_reach.any():
+        if np.count_nonzero(in_reach):
             close = remaining < 1e-12
             safe = np.where(close, 1.0, remaining)
             cos_half = np.where(self.started[walks], self.cos_gamma[walks],
@@ -971,19 +973,19 @@ class _EqualStepBatch:
                 (-delta[:, 0] / safe >= self.cos_junction[walks] - 1e-9)
             closing_ok = final_in & junction_in
             done = in_reach & ((cfg.final_connection == 'paper') | closing_ok)
-            if done.any():
+            if np.count_nonzero(done):
                 ended = walks[done]
                 self.final_ok[ended] = closing_ok[done]
                 self._append(ended, self.target[ended])
                 self._stop(ended, PlanStatus.SUCCEEDED, [''] * len(ended))
         capped = self.active[walks] & (self.steps[walks] >= cfg.max_steps)
-        if capped.any():
+        if np.count_nonzero(capped):
             self._stop(walks[capped], PlanStatus.NO_PATH, [
                 'step cap of %d reached %.2f from the target' % (cfg.max_steps, r)
                 for r in remaining[capped]])
         over = self.active[walks] & (self.travelled[walks] + remaining >
                                      self.budget[walks])
-        if over.any():
+        if np.count_nonzero(over):
             self._stop(walks[over], PlanStatus.NO_PATH, [
                 'path longer than %.1f (%.2f planned, %.2f still to go): no admissible '
                 'path within the length budget' % (b, t, r) for b, t, r in zip(
@@ -992,7 +994,7 @@ class _EqualStepBatch:
             live = self.active[walks]
             hopeless = live & self.bound.hopeless(self.travelled[walks], remaining,
                                                   self.min_d_obs[walks])
-            if hopeless.any():
+            if np.count_nonzero(hopeless):
                 ended = walks[hopeless]
                 self.pruned[ended] = True
                 upper = self.bound.upper(self.travelled[ended], remaining[hopeless],
@@ -1002,7 +1004,7 @@ class _EqualStepBatch:
                     'below the best J %.4f found' % (s, u, self.bound.best_J)
                     for s, u in zip(self.steps[ended], upper)])
         keep = self.active[walks]
-        if keep.any():
+        if np.count_nonzero(keep):
             self._step(walks[keep], remaining[keep])
 
     def _step(self, walks: np.ndarray, remaining: np.ndarray) -> None:
@@ -1029,7 +1031,7 @@ class _EqualStepBatch:
         self.chosen[walks] += 1
         self.min_d_obs[walks] = np.minimum(self.min_d_obs[walks], new_dobs)
         hit = new_dobs <= 0.0
-        if hit.any():
+        if np.count_nonzero(hit):
             self._append(walks[hit], new_point[hit])
             self._stop(walks[hit], PlanStatus.COLLISION, [
                 'step %d enters an obstacle: every candidate of the selection range is '
@@ -1045,14 +1047,14 @@ class _EqualStepBatch:
         heading = step_vector / np.maximum(step_length, 1e-12)[:, None]
         distance = _norms(self.target[walks] - new_point)
         turning = self.has_heading[walks] & (distance < self.near_radius)
-        if turning.any():
+        if np.count_nonzero(turning):
             cosine = np.einsum('jk,jk->j', heading[turning], self.heading[walks[turning]])
             self.turned[walks[turning]] += np.arccos(np.clip(cosine, -1.0, 1.0))
         self.heading[walks], self.has_heading[walks] = heading, True
         self.point[walks], self.axis[walks], self.started[walks] = new_point, new_dir, True
         self._append(walks, new_point)
         orbit = self.turned[walks] > 2.0 * math.pi
-        if orbit.any():
+        if np.count_nonzero(orbit):
             self._stop(walks[orbit], PlanStatus.ORBITING, [
                 'circling the target: turned a full circle within %.2f of it without coming '
                 'within one step (%.2f away)' % (self.near_radius, d) for d in distance[orbit]])
@@ -1060,14 +1062,14 @@ class _EqualStepBatch:
         self.best_distance[walks[progress]] = distance[progress]
         self.since[walks] = np.where(progress, 0, self.since[walks] + 1)
         stall = self.active[walks] & (self.since[walks] > self.patience[walks])
-        if stall.any():
+        if np.count_nonzero(stall):
             near = self.best_distance[walks] < self.near_radius
             for status, mask, text in (
                     (PlanStatus.ORBITING, stall & near, 'circling the target: no progress for '
                      '%d steps at %.2f from it'),
                     (PlanStatus.LOCAL_MINIMUM, stall & ~near, 'no progress toward the target '
                      'for %d steps at %.2f from it')):
-                if mask.any():
+                if np.count_nonzero(mask):
                     self._stop(walks[mask], status, [
                         text % (s, d) for s, d in zip(self.since[walks[mask]], distance[mask])])
 
