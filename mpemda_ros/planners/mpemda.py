@@ -52,8 +52,14 @@ patches in one and the segment checks in one, with the same tests and results as
 run alone. A VS step searches all its caps at once the same way (:func:`_search_caps`),
 then all their look-ahead steps in one evaluation; the VS walks of a batch run in
 lockstep too (:class:`_VariableStepBatch`): each walk runs its own code as a search
-generator (:func:`_serve`), and every round answers the pending request of every walk with
-one ``scene.distance`` call.
+generator (:func:`_serve`), and every round answers the pending requests of all walks
+together: their point requests with one ``scene.distance`` call, their cap searches as one
+:func:`_search_caps_steps` and their look-aheads as one :func:`_ahead_steps` (both row by
+row, so every walk gets the value of its own search).
+
+AUTO's early stop: given a bound (:class:`mpemda_ros.evaluation.CompletionBound`), both
+batches end a walk before its next step once no completion of it can score a J above the
+best J found so far; the candidates are judged as their walks end (``on_end``).
 """
 
 import functools
@@ -1092,8 +1098,11 @@ class _VariableStepBatch:
     (:meth:`_Walk.walk_steps`): its code is the single walk's, so the statuses, reasons,
     steps, chosen n and points are those of the walk run alone. A round answers the
     pending request of every unfinished walk (a phase of its step: the potential here, the
-    grid, refinement, segment checks of its caps, the look-ahead) with one
-    ``scene.distance`` call over all their points and one potential evaluation.
+    grid, refinement, segment checks of its caps, the look-ahead) together: the point
+    requests with one ``scene.distance`` call over all their points and one potential
+    evaluation, the ``'search'`` requests as one :func:`_search_caps_steps` over all their
+    caps (:meth:`_search_together`) and the ``'ahead'`` ones as one :func:`_ahead_steps`
+    (:meth:`_ahead_together`).
     ``cancel`` is called once before the first round and once per round; every walk
     checks the last answer at the start of each of its steps, as a walk run alone does.
     """
