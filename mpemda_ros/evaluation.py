@@ -260,6 +260,12 @@ class CompletionBound:
         bound = np.where(over <= 0.0, np.inf, bound)
         return np.where((excess <= 0.0) | (p_long >= self._high), 0.0, bound)
 
+    def reason(self, steps: int, travelled: float, remaining: float, min_d_obs: float) -> str:
+        """Return the reason recorded for a walk abandoned after ``steps`` steps."""
+        return 'abandoned after step %d: no completion can score J above %.4f, below the ' \
+            'best J %.4f found' % (steps, float(self.upper(travelled, remaining, min_d_obs)),
+                                   self.best_J)
+
     def hopeless(self, travelled: np.ndarray, remaining: np.ndarray,
                  min_d_obs: np.ndarray) -> np.ndarray:
         """Return which walks (W,) cannot beat :attr:`best_J` (none while it is 0)."""

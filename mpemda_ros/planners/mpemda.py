@@ -122,6 +122,17 @@ def _energy(scene, points: np.ndarray, targets: np.ndarray, aim_form: str,
     return _energy_of(points, scene.distance(points), targets, aim_form, join)
 
 
+def _energy_rows(scene, points: np.ndarray, row_targets: np.ndarray, aim_form: str,
+                 join: str) -> Tuple[np.ndarray, np.ndarray]:
+    """Return (E, d_obs), shape (R, M), of points (R, M, 3) with one target (R, 3) per row."""
+    count = points.shape[1]
+    # One row: its target broadcasts (the same values as repeating it per point).
+    targets = row_targets[0] if len(row_targets) == 1 else \
+        np.repeat(row_targets, count, axis=0)
+    energy, d_obs = _energy(scene, points.reshape(-1, 3), targets, aim_form, join)
+    return energy.reshape(-1, count), d_obs.reshape(-1, count)
+
+
 def _energy_of(points: np.ndarray, d_obs: np.ndarray, targets: np.ndarray, aim_form: str,
                join: str) -> Tuple[np.ndarray, np.ndarray]:
     """Return :func:`_energy` of points (M, 3) whose distances d_obs (M,) are known."""
@@ -412,11 +423,8 @@ class _Walk:
             if self.bound is not None and self.bound.hopeless_one(
                     travelled, float(remaining), self.min_d_obs):
                 self.status, self.pruned = PlanStatus.NO_PATH, True
-                self.reason = 'abandoned after step %d: no completion can score J above ' \
-                    '%.4f, below the best J %.4f found' % (
-                        self.steps, float(self.bound.upper(travelled, remaining,
-                                                           self.min_d_obs)),
-                        self.bound.best_J)
+                self.reason = self.bound.reason(self.steps, travelled, remaining,
+                                                self.min_d_obs)
                 return
             choice, state = yield from self.step(point, state)
             if choice is None:
@@ -928,14 +936,8 @@ class _EqualStepBatch:
 
     def _evaluate(self, points: np.ndarray, walks: np.ndarray):
         """Return (E, d_obs), shape (J, M), for points (J, M, 3) of ``walks`` (one call)."""
-        count = points.shape[1]
-        flat = points.reshape(-1, 3)
-        # One walk: its target broadcasts (the same values as repeating it per point).
-        targets = self.target[walks[0]] if len(walks) == 1 else \
-            np.repeat(self.target[walks], count, axis=0)
-        energy, d_obs = _energy(self.scene, flat, targets, self.cfg.aim_distance,
-                                self.cfg.potential_join)
-        return energy.reshape(-1, count), d_obs.reshape(-1, count)
+        return _energy_rows(self.scene, points, self.target[walks], self.cfg.aim_distance,
+                            self.cfg.potential_join)
 
     def _closing_mask(self, walks, point, candidates):
         """Return :meth:`_Walk.closing_mask` for candidates (J, M, 3) after an ES step."""
@@ -1003,12 +1005,10 @@ class _EqualStepBatch:
             if np.count_nonzero(hopeless):
                 ended = walks[hopeless]
                 self.pruned[ended] = True
-                upper = self.bound.upper(self.travelled[ended], remaining[hopeless],
-                                         self.min_d_obs[ended])
                 self._stop(ended, PlanStatus.NO_PATH, [
-                    'abandoned after step %d: no completion can score J above %.4f, '
-                    'below the best J %.4f found' % (s, u, self.bound.best_J)
-                    for s, u in zip(self.steps[ended], upper)])
+                    self.bound.reason(*walk) for walk in zip(
+                        self.steps[ended], self.travelled[ended], remaining[hopeless],
+                        self.min_d_obs[ended])])
         keep = self.active[walks]
         if np.count_nonzero(keep):
             self._step(walks[keep], remaining[keep])
@@ -1203,14 +1203,8 @@ class _VariableStepBatch:
     def _row_evaluator(self, targets: np.ndarray):
         """Return ``evaluate(points (R, M, 3), rows (R,))`` with the target ``targets[row]``."""
         cfg = self.cfg
-
-        def evaluate(points, rows):
-            count = points.shape[1]
-            energy, d_obs = _energy(self.scene, points.reshape(-1, 3),
-                                    np.repeat(targets[rows], count, axis=0),
-                                    cfg.aim_distance, cfg.potential_join)
-            return energy.reshape(-1, count), d_obs.reshape(-1, count)
-        return evaluate
+        return lambda points, rows: _energy_rows(self.scene, points, targets[rows],
+                                                 cfg.aim_distance, cfg.potential_join)
 
     def _search_together(self, walks, searches) -> list:
         """Run the :func:`_search_caps_steps` of several walks as one search.
