@@ -252,16 +252,31 @@ def marker_to_obstacle(marker: Marker, frame_id: str) -> Tuple[object, List[str]
         raise ConversionError('%s: scale must be finite and positive, got %s'
                               % (what, scale.tolist()))
     warnings: List[str] = []
+    try:
+        return _marker_solid(marker, name, what, scale, position, quat, warnings), warnings
+    except ConversionError:
+        raise
+    except ValueError as error:
+        # A solid the scene rejects although the scale passed (half a subnormal scale is
+        # 0, a degenerate mesh): the scene's reason, named by the marker.
+        raise ConversionError('%s: %s' % (what, error)) from None
+
+
+def _marker_solid(marker: Marker, name: str, what: str, scale: np.ndarray,
+                  position: np.ndarray, quat: np.ndarray, warnings: List[str]):
+    """Return the obstacle of a checked marker (:func:`marker_to_obstacle`).
+
+    Notes go to ``warnings``; the scene's constructors raise ValueError for a degenerate
+    solid.
+    """
     pose = scene_mod.Pose.from_xyz_quat(position, quat)
     if marker.type == Marker.CUBE:
-        return scene_mod.Cuboid(size=tuple(float(v) for v in scale), pose=pose,
-                                name=name), warnings
+        return scene_mod.Cuboid(size=tuple(float(v) for v in scale), pose=pose, name=name)
     if marker.type == Marker.SPHERE:
         if np.ptp(scale) > 1e-9 * max(1.0, scale.max()):
             warnings.append('%s: non-uniform scale %s, using the bounding sphere of radius %g'
                             % (what, scale.tolist(), scale.max() / 2.0))
-        return scene_mod.Sphere(radius=float(scale.max() / 2.0), pose=pose,
-                                name=name), warnings
+        return scene_mod.Sphere(radius=float(scale.max() / 2.0), pose=pose, name=name)
     if marker.type == Marker.CYLINDER:
         if abs(scale[0] - scale[1]) > 1e-9 * max(1.0, scale[0]):
             warnings.append('%s: elliptic cylinder %s, using the bounding circular one of '
@@ -272,7 +287,7 @@ def marker_to_obstacle(marker: Marker, frame_id: str) -> Tuple[object, List[str]
         bottom = position - rotation[:, 2] * height / 2.0
         return scene_mod.Cylinder(radius=float(max(scale[0], scale[1]) / 2.0), height=height,
                                   pose=scene_mod.Pose.from_xyz_quat(bottom, quat),
-                                  name=name), warnings
+                                  name=name)
     points = np.array([[p.x, p.y, p.z] for p in marker.points], dtype=float).reshape(-1, 3)
     if len(points) == 0 or len(points) % 3:
         raise ConversionError('%s: needs a positive multiple of 3 points, got %d'
@@ -283,11 +298,7 @@ def marker_to_obstacle(marker: Marker, frame_id: str) -> Tuple[object, List[str]
     # Shared corners become one vertex, so that the mesh is closed for the inside test.
     vertices, inverse = np.unique(np.round(points, 9), axis=0, return_inverse=True)
     faces = np.asarray(inverse, dtype=int).reshape(-1, 3)
-    try:
-        mesh = scene_mod.TriangleMesh(vertices=vertices, faces=faces, pose=pose, name=name)
-    except ValueError as error:
-        raise ConversionError('%s: %s' % (what, error)) from None
-    return mesh, warnings
+    return scene_mod.TriangleMesh(vertices=vertices, faces=faces, pose=pose, name=name)
 
 
 def apply_marker_array(current: Dict[MarkerKey, object], msg: MarkerArray, frame_id: str

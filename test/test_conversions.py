@@ -140,6 +140,15 @@ def test_marker_bad_values_rejected():
         conv.marker_to_obstacle(_marker(Marker.CUBE, frame='odom'), 'world')
 
 
+@pytest.mark.parametrize('kind', [Marker.SPHERE, Marker.CYLINDER])
+def test_marker_whose_radius_underflows_is_rejected_by_name(kind):
+    # A positive subnormal scale passes the scale check, but its half is 0: the scene's
+    # reason must come back as a ConversionError naming the marker (found by test_fuzz).
+    tiny = 5e-324
+    with pytest.raises(conv.ConversionError, match='marker obs/0 .*radius'):
+        conv.marker_to_obstacle(_marker(kind, scale=(tiny, tiny, tiny)), 'world')
+
+
 def test_marker_array_add_modify_delete_deleteall():
     state, warnings = conv.apply_marker_array({}, MarkerArray(markers=[
         _marker(Marker.CUBE, mid=0), _marker(Marker.SPHERE, mid=1),
