@@ -2,7 +2,7 @@
 
 Run: ``python bench/bench_scaling.py [--quick] [--repeats R]``.
 
-1. Obstacles: K = 1..100 random spheres and cuboids (half-size 0.15-0.35, fixed seed) in the
+1. Obstacles: K = 1..400 random spheres and cuboids (half-size 0.15-0.35, fixed seed) in the
    paper's free box (x 8.5-18.5), at least 1.5 m plus their size from the end of the
    straight feed (7, 0, 0) and the goal (20, 0, 0); the paper's walls.
 2. Path length: goal (D, 0, 0) for D = 10..80 with the same straight feed (7) and walls, the
@@ -25,7 +25,7 @@ import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
 
 import numpy as np  # noqa: E402
 
-COUNTS = (1, 2, 5, 10, 20, 50, 100)
+COUNTS = (1, 2, 5, 10, 20, 50, 100, 200, 400)
 LENGTHS = (10, 20, 30, 40, 60, 80)
 KNEE = np.array([7.0, 0.0, 0.0])
 

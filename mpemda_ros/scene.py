@@ -57,6 +57,17 @@ CHUNK_ROWS = 8192
 #: call (measured: 9000 points 10.5 ms instead of 0.55).
 BLAS_SERIAL_WORK = 240000
 
+#: Broad phase of :meth:`Scene.distance`: a primitive is left out of a chunk of points when
+#: its lower bound exceeds the upper bound of the nearest by more than this (rounding).
+CULL_MARGIN = 1e-9
+#: Row and parameter sets (one per set of kept primitives) cached per scene.
+CULL_CACHE = 256
+#: The broad phase runs for scenes of at least this many primitives: with fewer, its dozen
+#: small array operations a chunk cost about what the kernels it saves do (ES3, callgrind
+#: instructions with / without it: 5 primitives +5%, 10 +4%, 20 -1%, 50 -7%, 100 -13%;
+#: 400 primitives 2.2x faster).
+CULL_MIN_PRIMITIVES = 16
+
 #: Bound on point x triangle pairs held in memory at once by :class:`TriangleMesh`.
 MESH_PAIR_CHUNK = 1 << 18
 
@@ -416,6 +427,10 @@ class _Primitive:
     def _params(self) -> Tuple[float, ...]:
         raise NotImplementedError
 
+    def _body_box(self) -> Tuple[Tuple[float, ...], Tuple[float, ...], Tuple[float, ...]]:
+        """Return (lo, hi, inside): a body-frame box holding the solid, a point of the solid."""
+        raise NotImplementedError
+
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Return the exact distance of world points to the solid, 0 inside: (M, 3) -> (M,)."""
         return _eval_kernel(type(self)._kernel, self._squared, self._params(), self.pose,
@@ -448,6 +463,10 @@ class Sphere(_Primitive):
     def _params(self) -> Tuple[float, ...]:
         return (self.radius,)
 
+    def _body_box(self):
+        r = self.radius
+        return (-r, -r, -r), (r, r, r), (0.0, 0.0, 0.0)
+
     def bounding_radius(self) -> float:
         """Return the radius of a sphere about the body origin holding the solid."""
         return self.radius
@@ -477,6 +496,10 @@ class Cuboid(_Primitive):
     def _params(self) -> Tuple[float, ...]:
         return tuple(0.5 * v for v in self.size)
 
+    def _body_box(self):
+        half = tuple(0.5 * v for v in self.size)
+        return tuple(-v for v in half), half, (0.0, 0.0, 0.0)
+
     def bounding_radius(self) -> float:
         """Return the radius of a sphere about the body origin holding the solid."""
         return 0.5 * math.sqrt(sum(v * v for v in self.size))
@@ -503,6 +526,11 @@ class _RoundSolid(_Primitive):
     def bounding_radius(self) -> float:
         """Return the radius of a sphere about the body origin holding the solid."""
         return math.hypot(self.radius, self.height)
+
+    def _body_box(self):
+        # The axis point at mid height lies in the cylinder and in the cone.
+        r, h = self.radius, self.height
+        return (-r, -r, 0.0), (r, r, h), (0.0, 0.0, 0.5 * h)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -596,6 +624,11 @@ class IncompleteCylinder(_Primitive):
     def _params(self) -> Tuple[float, ...]:
         r, a = self.radius, self.cut
         return (r, a, math.sqrt(r * r - a * a), 0.5 * self.height)
+
+    def _body_box(self):
+        # x >= -a, and the axis (x = 0 >= -a) lies in the solid.
+        r, h = self.radius, self.height
+        return (-self.cut, -r, 0.0), (r, r, h), (0.0, 0.0, 0.5 * h)
 
     def bounding_radius(self) -> float:
         """Return the radius of a sphere about the body origin holding the solid."""
@@ -1103,30 +1136,81 @@ _KINDS = (
 )
 
 
-class _Evaluator:
-    """Precomputed stacked transforms of a scene (see :meth:`Scene.distance`)."""
+def _cull_table(primitives: Sequence[Any]) -> np.ndarray:
+    """Return the broad-phase table (2, K, 6) of :class:`_Evaluator`.
 
-    def __init__(self, obstacles: Sequence[Any], walls: Sequence[HalfSpace]) -> None:
+    Row k of the first half is ``[lo_k, -hi_k]`` of the world box A_k holding primitive k
+    (its body box's eight corners taken to the world), of the second ``[c_k, -c_k]`` with
+    c_k a point of the solid.
+    """
+    table = np.empty((2, len(primitives), 6))
+    signs = np.array([[(i >> b) & 1 for b in range(3)] for i in range(8)], dtype=bool)
+    for k, o in enumerate(primitives):
+        lo, hi, inside = (np.asarray(v, dtype=np.float64) for v in o._body_box())
+        corners = np.where(signs, hi, lo)                     # (8, 3) body corners
+        world = corners @ o.pose.rotation.T + o.pose.translation
+        c = o.pose.rotation @ inside + o.pose.translation
+        table[0, k, :3], table[0, k, 3:] = world.min(axis=0), -world.max(axis=0)
+        table[1, k, :3], table[1, k, 3:] = c, -c
+    return table
+
+
+class _Evaluator:
+    """Precomputed stacked transforms of a scene (see :meth:`Scene.distance`).
+
+    Broad phase.  With ``cull`` and at least :data:`CULL_MIN_PRIMITIVES` primitives, each
+    chunk of query points first leaves out the primitives that cannot be nearest to any of
+    its points.  With B the chunk's axis-aligned box and, per primitive k, a world box A_k
+    holding the solid and a point c_k of the solid:
+
+    * ``lb_k = dist(B, A_k) <= d_k(p)`` for every p in B, and
+    * ``ub = min_k max_{p in B} |p - c_k| >= d_obs(p)`` for every p in B (and ub is at most
+      the largest wall distance of the chunk's points, known before the kernels run),
+
+    so a primitive with ``lb_k > ub`` lies above the nearest of the others at every point of
+    the chunk, and leaving it out gives the same minimum, bit for bit (min rounds nothing;
+    the margin :data:`CULL_MARGIN` covers the rounding of the bounds).  The primitive that
+    attains ``ub`` is always kept.  The chunk's world coordinates come with the body
+    coordinates out of the one matrix product (rows x, y, z, -x, -y, -z), and the kernels run on
+    the kept rows only; the row and parameter sets are cached per set of kept primitives
+    (at most :data:`CULL_CACHE`).  Meshes and clouds are not culled.
+    """
+
+    def __init__(self, obstacles: Sequence[Any], walls: Sequence[HalfSpace],
+                 cull: bool = True) -> None:
         rows: List[np.ndarray] = []
-        self.groups: List[Tuple[Any, bool, int, int, Tuple[np.ndarray, ...]]] = []
+        self.groups: List[Tuple[Any, bool, Any, int, Tuple[np.ndarray, ...]]] = []
+        self._tables: List[np.ndarray] = []       # per group: its (n, k) parameter table
+        primitives: List[Any] = []
         for cls, kernel, squared in _KINDS:
             objs = [o for o in obstacles if type(o) is cls]
             if not objs:
                 continue
+            primitives += objs
             start = len(rows)
             for k in range(3):
                 for o in objs:
                     col = o.pose.rotation[:, k]
                     rows.append(np.append(col, -col @ o.pose.translation))
-            params = _kernel_params([o._params() for o in objs])
-            self.groups.append((kernel, squared, start, len(objs), params))
+            table = np.array([o._params() for o in objs], dtype=np.float64)
+            self._tables.append(table)
+            self.groups.append((kernel, squared, slice(start, start + 3 * len(objs)),
+                                len(objs), _kernel_params(table)))
         self.wall_start = len(rows)
         self.n_walls = len(walls)
         for w in walls:
             rows.append(np.append(w.normal, -w.offset))
         self.extras = tuple(o for o in obstacles if type(o) not in [k[0] for k in _KINDS])
+        self.count = len(primitives)
+        self.bounds = None
+        if self.count >= CULL_MIN_PRIMITIVES:
+            # (cull=False keeps the same rows: the same products, for comparisons.)
+            self.bounds = _cull_table(primitives) if cull else None
+            self.xyz_start = len(rows)
+            # x, y, z, -x, -y, -z of the points: their box by two row reductions.
+            rows += [np.eye(4)[k] for k in range(3)] + [-np.eye(4)[k] for k in range(3)]
+            self._plans: dict = {}
         self.wt = np.array(rows, dtype=np.float64).reshape(-1, 4)
-        self.any_squared = any(g[1] for g in self.groups)
 
     def distance(self, p: np.ndarray) -> np.ndarray:
         m_all = p.shape[0]
@@ -1150,13 +1234,60 @@ class _Evaluator:
         np.maximum(out, 0.0, out=out)
         return out
 
+    def _kept_groups(self, loc: np.ndarray, walls: Optional[np.ndarray]) -> list:
+        """Return the groups to evaluate for a chunk whose product is ``loc`` (class doc).
+
+        ``walls`` (m,), the chunk's distances to the nearest wall (None without walls),
+        tightens the upper bound: ``ub <= max_p walls``.
+        """
+        if self.bounds is None:
+            return self.groups
+        xyz = loc[self.xyz_start:]
+        # [hi_B, -lo_B] and [lo_B, -hi_B]; the rows of bounds, [lo_k, -hi_k] and
+        # [c_k, -c_k], minus them give the per-axis gaps between B and A_k and the
+        # per-axis reach of B from c_k, each the larger of two columns.
+        box = np.concatenate((xyz.max(axis=1), xyz.min(axis=1))).reshape(2, 1, 6)
+        gap = (self.bounds - box).reshape(2 * self.count, 2, 3).max(axis=1)
+        np.maximum(gap, 0.0, out=gap)
+        gap *= gap
+        reach = gap.sum(axis=1)                   # squared
+        upper = math.sqrt(reach[self.count:].min())
+        if walls is not None:
+            upper = min(upper, float(walls.max()))
+        upper = max(upper, 0.0) + CULL_MARGIN
+        drop = reach[:self.count] > upper * upper
+        if not np.count_nonzero(drop):
+            return self.groups
+        key = drop.tobytes()
+        kept = self._plans.get(key)
+        if kept is None:
+            if len(self._plans) >= CULL_CACHE:
+                self._plans.clear()
+            kept = self._plans[key] = self._subset(drop)
+        return kept
+
+    def _subset(self, drop: np.ndarray) -> list:
+        """Return the groups of the primitives not in ``drop`` (K,), their rows and params."""
+        out, first = [], 0
+        for (kernel, squared, rows, n, params), table in zip(self.groups, self._tables):
+            keep = np.flatnonzero(~drop[first:first + n])
+            first += n
+            if len(keep) == n:
+                out.append((kernel, squared, rows, n, params))
+            elif len(keep):
+                index = rows.start + np.concatenate([keep, keep + n, keep + 2 * n])
+                out.append((kernel, squared, index, len(keep), _kernel_params(table[keep])))
+        return out
+
     def _chunk(self, hp: np.ndarray, m: int) -> np.ndarray:
         loc = self.wt @ hp.T                      # (R, m), C-contiguous rows
         sq = None
         direct = None
-        for kernel, squared, start, n, params in self.groups:
-            blk = loc[start:start + 3 * n]
-            res = kernel(blk, n, params)
+        if self.n_walls:
+            wl = loc[self.wall_start:self.wall_start + self.n_walls]
+            direct = wl[0].copy() if self.n_walls == 1 else wl.min(axis=0)
+        for kernel, squared, rows, n, params in self._kept_groups(loc, direct):
+            res = kernel(loc[rows], n, params)    # a view (all kept) or a copy (scratch)
             red = res[0] if n == 1 else res.min(axis=0)
             if squared:
                 if sq is None:
@@ -1167,10 +1298,6 @@ class _Evaluator:
                 direct = red
             else:
                 np.minimum(direct, red, out=direct)
-        if self.n_walls:
-            wl = loc[self.wall_start:self.wall_start + self.n_walls]
-            red = wl[0] if self.n_walls == 1 else wl.min(axis=0)
-            direct = red if direct is None else np.minimum(direct, red, out=direct)
         if sq is not None:
             np.sqrt(sq, out=sq)
             if direct is None:
@@ -1266,8 +1393,10 @@ class Scene:
         Section II.C: ``d_obs = min_i d_obsi``.  All primitives and walls are evaluated for a
         chunk of :data:`CHUNK_ROWS` points by one (R, 4) x (4, m) matrix product that takes
         the points into every body frame (inverse of Eq. 2) and onto every wall normal, then
-        by one vectorized kernel per kind of primitive.  Meshes and clouds are added by
-        their own ``distance``.  An empty scene gives +inf.
+        by one vectorized kernel per kind of primitive (in scenes of many primitives, only
+        those that may be nearest to some point of the chunk: the broad phase of
+        ``_Evaluator``, exact).  Meshes and clouds are added by their own ``distance``.  An
+        empty scene gives +inf.
         """
         p = np.asarray(points, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] != 3:

@@ -235,6 +235,81 @@ def test_fused_distance_matches_per_obstacle():
         s.distance(np.zeros((4, 2)))
 
 
+def _random_primitive(rng, kind, pose):
+    """Return a primitive of ``kind`` with random sizes (0.2 to 3) at ``pose``."""
+    size = rng.uniform(0.2, 3.0, 3)
+    if kind == 'sphere':
+        return Sphere(radius=size[0], pose=pose)
+    if kind == 'cuboid':
+        return Cuboid(size=tuple(size), pose=pose)
+    if kind == 'cylinder':
+        return Cylinder(radius=size[0], height=size[1], pose=pose)
+    if kind == 'cone':
+        return Cone(radius=size[0], height=size[1], pose=pose)
+    return IncompleteCylinder(radius=size[0], height=size[1], cut=size[0] * rng.uniform(0, 0.95),
+                              pose=pose)
+
+
+def test_body_boxes_hold_the_solids():
+    """Each primitive's broad-phase box holds its surface samples and its inside point."""
+    from mpemda_ros.scene import _cull_table
+    rng = np.random.default_rng(11)
+    for kind in sorted(CASES):
+        for _ in range(5):
+            obstacle = CASES[kind][0](random_pose(rng))
+            table = _cull_table([obstacle])
+            lo, hi, inside = table[0, 0, :3], -table[0, 0, 3:], table[1, 0, :3]
+            world = obstacle.pose.to_world(CASES[kind][1]())
+            assert np.all(world >= lo - 1e-9) and np.all(world <= hi + 1e-9), kind
+            assert obstacle.distance(inside[None])[0] <= 1e-12, kind      # on or in it
+
+
+def test_broad_phase_is_bit_identical_and_culls(monkeypatch):
+    """Scene.distance with the broad phase equals it without, bit for bit.
+
+    Random scenes of 2 to 40 primitives of every kind (so that groups are culled whole and
+    in part), with and without walls; clusters of points of every width, inside and
+    outside the obstacles; the truth is the evaluator without the broad phase and the
+    minimum of each obstacle's own distance.  The broad phase must actually leave
+    primitives out, some groups only in part.  (It runs from 2 primitives here; scenes
+    turn it on from CULL_MIN_PRIMITIVES.)
+    """
+    from mpemda_ros import scene as scene_module
+    from mpemda_ros.scene import _Evaluator
+    monkeypatch.setattr(scene_module, 'CULL_MIN_PRIMITIVES', 2)
+    rng = np.random.default_rng(5)
+    kinds = sorted({'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder'})
+    dropped = partial = 0
+    for trial in range(40):
+        count = int(rng.integers(2, 41))
+        obs = [_random_primitive(rng, kinds[int(rng.integers(len(kinds)))],
+                                 Pose.from_xyz_rpy(rng.uniform(-15, 15, 3),
+                                                   rng.uniform(-math.pi, math.pi, 3)))
+               for _ in range(count)]
+        walls = () if trial % 3 == 0 else (HalfSpace([0, 0, -9], [0, 0, 1]),
+                                           HalfSpace([0, 11, 0], [0, -1, 0]))
+        s = Scene(obstacles=tuple(obs), walls=walls, start=[0, 0, 0], straight_length=1.0,
+                  goal=[1, 0, 0])
+        plain = _Evaluator(obs, walls, cull=False)
+        assert plain.bounds is None and s._ev.bounds is not None
+        for width in (0.05, 0.5, 2.0, 8.0, 40.0):
+            centre = rng.uniform(-16, 16, 3) if width < 40 else np.zeros(3)
+            pts = centre + rng.uniform(-width, width, (int(rng.integers(1, 600)), 3))
+            got = s.distance(pts)
+            np.testing.assert_array_equal(got, plain.distance(pts))
+            np.testing.assert_allclose(got, s.distances_by_obstacle(pts).min(axis=1),
+                                       atol=1e-12)
+            hp = np.concatenate([pts, np.ones((len(pts), 1))], axis=1)
+            loc = s._ev.wt @ hp.T
+            walls_min = loc[s._ev.wall_start:s._ev.wall_start + len(walls)].min(axis=0) \
+                if walls else None
+            kept = s._ev._kept_groups(loc, walls_min)
+            evaluated = sum(group[3] for group in kept)
+            dropped += evaluated < count
+            partial += any(not isinstance(group[2], slice) for group in kept)
+    assert dropped > 20 and partial > 5, (dropped, partial)
+
+
 # ---------------------------------------------------------------------------------------
 # Lipschitz property (hypothesis)
 # ---------------------------------------------------------------------------------------
