@@ -270,6 +270,48 @@ class _ExtendedPath:
             jx, jy, jz = a[0] + t * u[0], a[1] + t * u[1], a[2] + t * u[2]
         return out
 
+    def rail_feed_at_goal(self) -> Optional[float]:
+        """Return the feed at which the tip reaches the goal, by the chain run backward.
+
+        While joint 0 rides its rail (the straight run behind and beyond the start, where
+        its path parameter is the feed), joint i is ``n(s_{i-1})`` and the tip ``n^N(feed)``
+        (see :mod:`mpemda_ros.sweep`). Backward from the goal, each joint's parameter is
+        the last crossing of the sphere of radius L about the next joint before it: the
+        first vertex behind at distance >= L, then the smaller root of the quadratic on
+        the segment from it. N such steps give the feed in closed form; it is returned
+        only when joint 0 lands on its rail and the forward chain from it (:meth:`params_at`)
+        reaches the goal to 1e-12 (a hairpin, where the crossing behind is not the joint
+        whose sphere is met first, fails that test). None otherwise: the caller then uses
+        the root finder.
+        """
+        l2 = self.arm.link_length ** 2
+        v, dirs, cum = self._v, self._d, self._cum
+        t = self.total
+        k = len(cum) - 3                    # the goal ends the last real segment
+        for _ in range(self.arm.num_links):
+            q = v[k + 1] if t == cum[k + 1] else [v[k][i] + (t - cum[k]) * dirs[k][i]
+                                                  for i in range(3)]
+            j = k
+            while True:
+                p = v[j]
+                if (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2 >= l2:
+                    break
+                j -= 1
+                if j < 0:
+                    return None             # the chain does not fit behind the goal
+            u = dirs[j]
+            wx, wy, wz = p[0] - q[0], p[1] - q[1], p[2] - q[2]
+            b = u[0] * wx + u[1] * wy + u[2] * wz
+            c = wx * wx + wy * wy + wz * wz - l2
+            tau = max(-b - math.sqrt(max(b * b - c, 0.0)), 0.0)
+            t, k = cum[j] + tau, j
+        feed = t
+        if not 0.0 <= feed <= self.arm.arm_length + self.straight_run:
+            return None
+        if abs(self.params_at(feed)[-1] - self.total) > 1e-12 * max(1.0, self.total):
+            return None
+        return feed
+
 
 def _as_feeds(feeds: Any) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(feeds, dtype=float))

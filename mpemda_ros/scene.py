@@ -1182,8 +1182,14 @@ class _Evaluator:
         self.groups: List[Tuple[Any, bool, Any, int, Tuple[np.ndarray, ...]]] = []
         self._tables: List[np.ndarray] = []       # per group: its (n, k) parameter table
         primitives: List[Any] = []
+        by_kind = {cls: [o for o in obstacles if type(o) is cls] for cls, _, _ in _KINDS}
+        if by_kind[Cylinder] and by_kind[IncompleteCylinder]:
+            # A cylinder is an incomplete cylinder cut at its radius (half chord 0: no point
+            # lies behind the flat face, so the kernel takes the arc branch, the same
+            # operations as the cylinder kernel): one kernel call for both kinds.
+            by_kind[IncompleteCylinder] += by_kind.pop(Cylinder)
         for cls, kernel, squared in _KINDS:
-            objs = [o for o in obstacles if type(o) is cls]
+            objs = by_kind.get(cls)
             if not objs:
                 continue
             primitives += objs
@@ -1192,7 +1198,9 @@ class _Evaluator:
                 for o in objs:
                     col = o.pose.rotation[:, k]
                     rows.append(np.append(col, -col @ o.pose.translation))
-            table = np.array([o._params() for o in objs], dtype=np.float64)
+            table = np.array([(o.radius, o.radius, 0.0, 0.5 * o.height)
+                              if type(o) is Cylinder and cls is IncompleteCylinder
+                              else o._params() for o in objs], dtype=np.float64)
             self._tables.append(table)
             self.groups.append((kernel, squared, slice(start, start + 3 * len(objs)),
                                 len(objs), _kernel_params(table)))

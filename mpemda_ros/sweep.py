@@ -223,10 +223,16 @@ def _deflections(chords: _Chords, s: np.ndarray, psi_parts: List[Tuple[float, fl
 def _goal_feed(ext: _ExtendedPath) -> float:
     """Return the feed at which the tip reaches the goal (nan when it never does).
 
-    The tip parameter is continuous and increasing in the feed, below the goal at feed 0
-    (the arm lies behind the start) and at or beyond it at feed P_long while joint 0 stays
-    on the path (arc >= chord), so [0, P_long] brackets the root (Illinois, 1e-13).
+    In closed form by the chain run backward from the goal
+    (:meth:`mpemda_ros.follow._ExtendedPath.rail_feed_at_goal`) when joint 0 ends on its
+    rail, else by the root finder: the tip parameter is continuous and increasing in the
+    feed, below the goal at feed 0 (the arm lies behind the start) and at or beyond it at
+    feed P_long while joint 0 stays on the path (arc >= chord), so [0, P_long] brackets the
+    root (Illinois, 1e-13).
     """
+    feed = ext.rail_feed_at_goal()
+    if feed is not None:
+        return feed
     hi = ext.path_length
     f_hi = ext.tip_param(hi) - ext.total
     if not f_hi >= 0.0:

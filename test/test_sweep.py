@@ -199,3 +199,35 @@ def test_subsample_is_a_lower_bound_of_the_full_sweep(paper_scene):
     assert coarse.max_psi_deg <= dense + 0.01     # exact poses: below the true maximum
     with pytest.raises(ValueError, match='subsample'):
         sweep.sweep_limits(bent, ARM, 7.0, subsample=0)
+
+
+def test_goal_feed_backward_chain_equals_the_root_finder(paper_scene):
+    # The closed-form feed (the chain run backward from the goal) against Illinois on the
+    # forward chain: planner paths, random paths of sharp and mild turns, and paths where
+    # it must decline (hairpins, joint 0 off its rail, an arm longer than the path).
+    rng = np.random.default_rng(21)
+    paths = _planner_paths(paper_scene) + [_random_path(rng, turn_deg=t) for t in
+                                           (5.0, 30.0, 60.0, 90.0) for _ in range(15)]
+    closed = 0
+    for path in paths:
+        ext = follow._ExtendedPath(path, ARM)
+        feed = ext.rail_feed_at_goal()
+        hi = ext.path_length
+        f_hi = ext.tip_param(hi) - ext.total
+        assert f_hi >= 0.0
+        reference = follow._feed_end(ext, 0.0, hi, -hi, f_hi)
+        if feed is None:
+            continue
+        closed += 1
+        assert abs(feed - reference) <= 1e-9, (feed, reference)
+        assert abs(ext.tip_param(feed) - ext.total) <= 1e-12 * ext.total
+    assert closed >= 0.9 * len(paths)
+    hairpin = np.array([[0, 0, 0], [7, 0, 0], [12, 0, 0], [12, 1.0, 0], [9, 1.0, 0]], float)
+    off_rail = np.array([[0.0, 0, 0], [3.0, 0, 0], [12.0, 5.0, 0], [18.5, 5.0, 0]])
+    short = np.array([[0.0, 0, 0], [7.0, 0, 0], [8.0, 0.5, 0]])
+    for path in (hairpin, off_rail, short):
+        ext = follow._ExtendedPath(path, ARM)
+        feed = ext.rail_feed_at_goal()
+        if feed is not None:      # then it must be the root
+            assert abs(ext.tip_param(feed) - ext.total) <= 1e-12 * max(1.0, ext.total)
+    assert follow._ExtendedPath(off_rail, ARM).rail_feed_at_goal() is None
