@@ -736,7 +736,9 @@ def _reach_goal(ext: _ExtendedPath, feed_step: float) \
     """Sample the chain on a uniform feed grid up to the goal and find ``feed_end``.
 
     Returns the grid (G,), its params (G, N+1) and joints (G, N+1, 3), the index j of the
-    first sample whose tip is at or beyond the goal, and ``feed_end`` (Illinois, 1e-13).
+    first sample whose tip is at or beyond the goal, and ``feed_end`` (in closed form,
+    :meth:`_ExtendedPath.rail_feed_at_goal`, when it lies in that grid step, else Illinois
+    to 1e-13).
     Raises ValueError when the tip never reaches the goal.
     """
     grid = np.linspace(0.0, ext.path_length,
@@ -758,10 +760,11 @@ def _reach_goal(ext: _ExtendedPath, feed_step: float) \
     reached = np.flatnonzero(~(params[:, -1] < ext.total))
     j = int(reached[0])
     if j == 0:
-        feed_end = 0.0
-    else:
-        feed_end = _feed_end(ext, float(grid[j - 1]), float(grid[j]),
-                             float(params[j - 1, -1] - ext.total),
+        return grid, params, joints, j, 0.0
+    lo, hi = float(grid[j - 1]), float(grid[j])
+    feed_end = ext.rail_feed_at_goal()       # closed form while joint 0 rides its rail
+    if feed_end is None or not lo <= feed_end <= hi:
+        feed_end = _feed_end(ext, lo, hi, float(params[j - 1, -1] - ext.total),
                              float(params[j, -1] - ext.total))
     return grid, params, joints, j, feed_end
 
