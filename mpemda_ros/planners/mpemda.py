@@ -333,6 +333,18 @@ def _refine_steps(origin: np.ndarray, choice: _Choice, clearance: float, count: 
                    choice.free)
 
 
+#: Reasons of a walk's end (the walks alone and the ES batch word them alike).
+_STEP_CAP = 'step cap of %d reached %.2f from the target'
+_OVER_BUDGET = 'path longer than %.1f (%.2f planned, %.2f still to go): no admissible path ' \
+    'within the length budget'
+_COLLIDING = 'step %d enters an obstacle: every candidate of the selection range is inside one'
+_CIRCLED = 'circling the target: turned a full circle within %.2f of it without coming ' \
+    'within one step (%.2f away)'
+_STALLED = {PlanStatus.ORBITING: 'circling the target: no progress for %d steps at %.2f from it',
+            PlanStatus.LOCAL_MINIMUM: 'no progress toward the target for %d steps at %.2f '
+            'from it'}
+
+
 class _Walk:
     """Point-by-point greedy search from an origin toward an attraction point."""
 
@@ -376,7 +388,7 @@ class _Walk:
         cfg = self.cfg
         point = self.origin
         state = self.initial_state(first_axis)
-        best_distance = np.linalg.norm(self.target - point)
+        best_distance = _norm(self.target - point)
         since_progress = 0
         patience = self.patience()
         # Heading change accumulated while near the target: a full turn there is an orbit.
@@ -400,7 +412,7 @@ class _Walk:
             if self.cancel is not None and self.cancel():
                 self.status, self.reason = PlanStatus.CANCELLED, 'cancelled by the caller'
                 return
-            remaining = np.linalg.norm(self.target - point)
+            remaining = _norm(self.target - point)
             in_reach = remaining <= self.reach(state) + 1e-12
             if in_reach or (cfg.final_connection == 'endgame' and
                             remaining <= self.closing_reach(state) + 1e-12):
@@ -411,14 +423,11 @@ class _Walk:
                     return
             if self.steps >= cfg.max_steps:
                 self.status = PlanStatus.NO_PATH
-                self.reason = 'step cap of %d reached %.2f from the target' % (
-                    cfg.max_steps, remaining)
+                self.reason = _STEP_CAP % (cfg.max_steps, remaining)
                 return
             if travelled + remaining > budget:
                 self.status = PlanStatus.NO_PATH
-                self.reason = ('path longer than %.1f (%.2f planned, %.2f still to go): no '
-                               'admissible path within the length budget'
-                               % (budget, travelled, remaining))
+                self.reason = _OVER_BUDGET % (budget, travelled, remaining)
                 return
             if self.bound is not None and self.bound.hopeless_one(
                     travelled, float(remaining), self.min_d_obs):
@@ -436,23 +445,21 @@ class _Walk:
             if choice.d_obs <= 0.0:
                 self.points.append(choice.point)
                 self.status = PlanStatus.COLLISION
-                self.reason = 'step %d enters an obstacle: every candidate of the ' \
-                    'selection range is inside one' % self.steps
+                self.reason = _COLLIDING % self.steps
                 return
             step_vector = choice.point - point
-            step_length = float(np.linalg.norm(step_vector))
+            step_length = _norm(step_vector)
             travelled += step_length
             new_heading = step_vector / max(step_length, 1e-12)
-            distance = np.linalg.norm(self.target - choice.point)
+            distance = _norm(self.target - choice.point)
             if heading is not None and distance < near_radius:
-                turned_near += math.acos(float(np.clip(new_heading @ heading, -1.0, 1.0)))
+                turned_near += math.acos(min(max(float(new_heading @ heading), -1.0), 1.0))
             heading = new_heading
             point = choice.point
             self.points.append(point)
             if turned_near > 2.0 * math.pi:
                 self.status = PlanStatus.ORBITING
-                self.reason = 'circling the target: turned a full circle within %.2f of it ' \
-                    'without coming within one step (%.2f away)' % (near_radius, distance)
+                self.reason = _CIRCLED % (near_radius, distance)
                 return
             if distance < best_distance - 1e-9:
                 best_distance = distance
@@ -460,14 +467,9 @@ class _Walk:
             else:
                 since_progress += 1
             if since_progress > patience:
-                if best_distance < near_radius:
-                    self.status = PlanStatus.ORBITING
-                    self.reason = 'circling the target: no progress for %d steps at %.2f ' \
-                        'from it' % (since_progress, distance)
-                else:
-                    self.status = PlanStatus.LOCAL_MINIMUM
-                    self.reason = 'no progress toward the target for %d steps at %.2f ' \
-                        'from it' % (since_progress, distance)
+                self.status = PlanStatus.ORBITING if best_distance < near_radius else \
+                    PlanStatus.LOCAL_MINIMUM
+                self.reason = _STALLED[self.status] % (since_progress, distance)
                 return
 
     def length_budget(self) -> float:
@@ -549,6 +551,86 @@ class _Walk:
         if norm < 1e-12:
             return True
         return float(np.dot(delta / norm, axis)) >= math.cos(half_angle) - 1e-9
+
+
+class _EqualStepWalk(_Walk):
+    """MPE-MDA-ES (Eq. 10-14) walked alone: :meth:`_Walk.walk_steps` with the ES step.
+
+    Constant step l_n and turn gamma_n = psi_max / n; the first selection surface is the
+    cap of 2 psi_max / (n + 1) about the first axis (ES1, ES2), the whole sphere (ES3), or
+    ES2's exact first step. A step is one row of :class:`_EqualStepBatch`'s search
+    (:func:`_search_caps_steps` on the walk's cap, refined, segments checked), so a walk
+    alone chooses the points a batch does; its end tests run on plain numbers, where the
+    batch spends a numpy call per test on one-element arrays. The batch tests check the
+    two against each other.
+    """
+
+    def __init__(self, problem, origin, target, cancel, n: float,
+                 first_axis: Optional[np.ndarray]) -> None:
+        super().__init__(problem, origin, target, cancel)
+        cfg = self.cfg
+        count = int(cfg.candidates)
+        self.n = float(n)
+        self.length = float(selection.small_link_length(n, self.psi_max, cfg.link_length))
+        self.gamma = float(selection.small_link_angle(n, self.psi_max))
+        if first_axis is None:
+            self.first_axis, self.first_half = np.array([0.0, 0.0, 1.0]), math.pi
+        else:
+            self.first_axis = np.asarray(first_axis, float)
+            self.first_half = float(selection.first_point_angle(n, self.psi_max))
+        # The first surface's and the later surfaces' (candidates, patches, cos limit), as
+        # the batch's rows of shape (1, ...).
+        self._surfaces = [(selection.cap_local(half, count)[None],
+                           _patch_local(half, count)[None],
+                           np.array([math.cos(min(half, math.pi))]))
+                          for half in (self.first_half, self.gamma)]
+        self._length = np.array([self.length])
+        self.speculate = self._surfaces[0][1].shape[1] <= SPECULATE_PATCHES
+
+    def initial_state(self, first_axis):
+        """Return the state (cap axis, past the first surface) before the first point."""
+        return (self.first_axis, False)
+
+    def after_exact_first(self, axis):
+        """Return the state after ES2's exact first step along ``axis``."""
+        return (axis, True)
+
+    def first_length(self) -> float:
+        """Return the first step's length l_n."""
+        return self.length
+
+    def min_length(self) -> float:
+        """Return the step length l_n."""
+        return self.length
+
+    def reach(self, state) -> float:
+        """Return the termination distance: one step."""
+        return self.length
+
+    def final_cap(self, state):
+        """Return the cap the closing segment must lie in: the next step's."""
+        return state[0], self.gamma if state[1] else self.first_half
+
+    def step(self, point, state):
+        """Take one ES step; a search generator (:func:`_serve`) returning (choice, state)."""
+        axis, started = state
+        local, patch, cos_limit = self._surfaces[started]
+        prefer = None
+        if self.cfg.final_connection == 'endgame' and \
+                _norm(self.target - point) <= 2.0 * self.length:
+            cos_junction = 1.0 if self.junction_angle is None else \
+                math.cos(self.junction_angle)
+            prefer = (np.zeros(1, int), lambda rows, candidates: _closing_masks(
+                point[None], candidates, self.target[None], self._length,
+                np.array([math.cos(self.gamma)]), np.array([self.junction_angle is not None]),
+                np.array([cos_junction])))
+        found = yield from _search_caps_steps(self.cfg.clearance, point[None], axis[None],
+                                              self._length, local, patch, cos_limit, prefer,
+                                              self.speculate)
+        self.chosen_n.append(self.n)
+        choice = _Choice(found[0][0], found[1][0], float(found[2][0]), float(found[3][0]),
+                         None, bool(found[4][0]))
+        return choice, (choice.direction, True)
 
 
 class _VariableStepWalk(_Walk):
@@ -815,6 +897,11 @@ class _WalkOutcome:
         self.psi_max = psi_max
 
 
+def _norm(vector: np.ndarray) -> float:
+    """Return |vector| of a (3,) array: ``np.linalg.norm``'s value (sqrt of the dot), sooner."""
+    return math.sqrt(vector.dot(vector))
+
+
 def _norms(vectors: np.ndarray) -> np.ndarray:
     """Return the Euclidean norms of the last axis, shape vectors.shape[:-1]."""
     return np.sqrt(np.add.reduce(vectors * vectors, axis=-1))
@@ -989,14 +1076,12 @@ class _EqualStepBatch:
         capped = self.active[walks] & (self.steps[walks] >= cfg.max_steps)
         if np.count_nonzero(capped):
             self._stop(walks[capped], PlanStatus.NO_PATH, [
-                'step cap of %d reached %.2f from the target' % (cfg.max_steps, r)
-                for r in remaining[capped]])
+                _STEP_CAP % (cfg.max_steps, r) for r in remaining[capped]])
         over = self.active[walks] & (self.travelled[walks] + remaining >
                                      self.budget[walks])
         if np.count_nonzero(over):
             self._stop(walks[over], PlanStatus.NO_PATH, [
-                'path longer than %.1f (%.2f planned, %.2f still to go): no admissible '
-                'path within the length budget' % (b, t, r) for b, t, r in zip(
+                _OVER_BUDGET % (b, t, r) for b, t, r in zip(
                     self.budget[walks[over]], self.travelled[walks[over]], remaining[over])])
         if self.bound is not None:
             live = self.active[walks]
@@ -1040,8 +1125,7 @@ class _EqualStepBatch:
         if np.count_nonzero(hit):
             self._append(walks[hit], new_point[hit])
             self._stop(walks[hit], PlanStatus.COLLISION, [
-                'step %d enters an obstacle: every candidate of the selection range is '
-                'inside one' % s for s in self.steps[walks[hit]]])
+                _COLLIDING % s for s in self.steps[walks[hit]]])
             keep = ~hit
             walks, point = walks[keep], point[keep]
             new_point, new_dir = new_point[keep], new_dir[keep]
@@ -1062,19 +1146,16 @@ class _EqualStepBatch:
         orbit = self.turned[walks] > 2.0 * math.pi
         if np.count_nonzero(orbit):
             self._stop(walks[orbit], PlanStatus.ORBITING, [
-                'circling the target: turned a full circle within %.2f of it without coming '
-                'within one step (%.2f away)' % (self.near_radius, d) for d in distance[orbit]])
+                _CIRCLED % (self.near_radius, d) for d in distance[orbit]])
         progress = distance < self.best_distance[walks] - 1e-9
         self.best_distance[walks[progress]] = distance[progress]
         self.since[walks] = np.where(progress, 0, self.since[walks] + 1)
         stall = self.active[walks] & (self.since[walks] > self.patience[walks])
         if np.count_nonzero(stall):
             near = self.best_distance[walks] < self.near_radius
-            for status, mask, text in (
-                    (PlanStatus.ORBITING, stall & near, 'circling the target: no progress for '
-                     '%d steps at %.2f from it'),
-                    (PlanStatus.LOCAL_MINIMUM, stall & ~near, 'no progress toward the target '
-                     'for %d steps at %.2f from it')):
+            for status, mask in ((PlanStatus.ORBITING, stall & near),
+                                 (PlanStatus.LOCAL_MINIMUM, stall & ~near)):
+                text = _STALLED[status]
                 if np.count_nonzero(mask):
                     self._stop(walks[mask], status, [
                         text % (s, d) for s, d in zip(self.since[walks[mask]], distance[mask])])
@@ -1524,11 +1605,15 @@ def _walk_setup(problem: PlanningProblem, variant: str, n: float):
 
 
 def _walk_for(problem: PlanningProblem, variant: str, n: Optional[float],
-              cancel: Optional[CancelCallback]) -> Tuple[_Walk, bool]:
-    """Run one VS walk alone (the reference of :class:`_VariableStepBatch`)."""
+              cancel: Optional[CancelCallback], bound=None) -> Tuple[_Walk, bool]:
+    """Run one walk alone (ES: :class:`_EqualStepWalk`; VS: the reference of the VS batch)."""
     origin, target, first_axis, exact, junction, forward = _walk_setup(problem, variant, n)
-    walk = _VariableStepWalk(problem, origin, target, cancel, n)
+    if variant.startswith('ES'):
+        walk = _EqualStepWalk(problem, origin, target, cancel, n, first_axis)
+    else:
+        walk = _VariableStepWalk(problem, origin, target, cancel, n)
     walk.junction_angle = junction
+    walk.bound = bound
     walk.run(first_axis, exact_first=exact)
     return walk, forward
 
@@ -1629,7 +1714,13 @@ def plan_mpemda_batch(problem: PlanningProblem, specs: Sequence[Tuple[str, Optio
             spent[0] += time.perf_counter() - entered
 
     equal = [k for k, (variant, _) in enumerate(specs) if variant.startswith('ES')]
-    if equal:
+    if len(equal) == 1:
+        # A walk alone (the same points, its end tests on plain numbers).
+        started = time.perf_counter()
+        k = equal[0]
+        walk, forward = _walk_for(problem, specs[k][0], specs[k][1], cancel, bound)
+        report(np.zeros(1, int), lambda w: (k, walk, forward))
+    elif equal:
         started = time.perf_counter()
         es_batch = _EqualStepBatch(problem, [specs[k] for k in equal], cancel, bound)
         es_batch.run(lambda ended: report(ended, lambda w: (
