@@ -323,6 +323,15 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
     chords = _Chords(ext)
     grids = [np.linspace(lo, hi, max(int(math.ceil((hi - lo) / param_step)), 1) + 1)
              for lo, hi in link_parts]
+    if scene is None:
+        # Up to 2 L before the end of the straight run (the rail and the path's own feed
+        # along +X) both chords of a sample lie on it: psi is 0 there (the samples would
+        # give rounding noise, ~1e-8 rad), so they are left out of the maximum. (The
+        # clearance needs every chord: not with a scene.)
+        straight = nl + ext.straight_run - 2.0 * length
+        kept = [grid[grid >= straight] for grid in grids]
+        if any(len(grid) for grid in kept):
+            grids = kept
     if subsample > 1:
         s = np.unique(np.concatenate([grid[::subsample] for grid in grids]))
         key, at_h, tails, _, heads = _deflections(chords, s, psi_parts, first_end)

@@ -231,3 +231,23 @@ def test_goal_feed_backward_chain_equals_the_root_finder(paper_scene):
         if feed is not None:      # then it must be the root
             assert abs(ext.tip_param(feed) - ext.total) <= 1e-12 * max(1.0, ext.total)
     assert follow._ExtendedPath(off_rail, ARM).rail_feed_at_goal() is None
+
+
+def test_straight_run_samples_do_not_change_max_psi(paper_scene):
+    # Without a scene the sweep leaves out the samples whose chords lie on the straight run
+    # (psi 0 there); with one (the clearance needs every chord) it keeps them: the max psi
+    # of both must be the same, to the bit, on planner paths and random paths.
+    rng = np.random.default_rng(4)
+    paths = _planner_paths(paper_scene) + [_random_path(rng, turn_deg=t) for t in
+                                           (5.0, 30.0, 60.0) for _ in range(10)]
+    paths.append(np.array([[0.0, 0, 0], [7.0, 0, 0], [20.0, 0, 0]]))      # straight
+    for path in paths:
+        start = path[0]
+        empty = Scene(obstacles=(), walls=(), start=start, straight_length=7.0,
+                      goal=path[-1])
+        lean = sweep.sweep_limits(path, ARM, 7.0)
+        full = sweep.sweep_limits(path, ARM, 7.0, scene=empty)
+        assert lean.max_psi_deg == full.max_psi_deg
+        if full.max_psi_deg > 0.0:      # (a straight path has its 0 everywhere)
+            assert np.array_equal(lean.max_psi_joint, full.max_psi_joint)
+        assert lean.samples < full.samples or not lean.exact
