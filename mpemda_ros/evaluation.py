@@ -22,7 +22,7 @@
 """
 
 import math
-from typing import Optional, Sequence, Tuple
+from typing import Any, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -225,10 +225,13 @@ class CompletionBound:
       to the goal, in either planning direction);
     * min d_obs <= the smallest d_obs at the chosen points (the lower bound of
       :func:`path_min_distance` cannot exceed any sampled distance);
-    * max psi >= 0.
+    * max psi >= ``max_psi_low``, 0 or the largest deflection at the vertex events that the
+      walk has fixed already (``_EqualStepBatch``: the chord pair from a chosen point
+      toward the goal, once it lies within the planned part; the sweep of the evaluation
+      samples every vertex event, :func:`mpemda_ros.sweep.sweep_limits`).
 
     J of Eq. 8 grows with min d_obs and falls with P_long (above P_min), and is 0 when a
-    constraint fails, so ``psi_limit (d - clearance)^3 / (P - P_min)^3`` with those bounds
+    constraint fails, so ``(psi_limit - psi) (d - clearance)^3 / (P - P_min)^3`` with those bounds
     is at least the J of any completion (0 when ``d <= clearance`` or ``P >= P_max``, inf
     when ``P <= P_min``). A walk whose bound lies below :attr:`best_J`, the best J of the
     candidates already evaluated, cannot win and is abandoned.
@@ -243,7 +246,7 @@ class CompletionBound:
         self._clearance = float(cfg.clearance)
 
     def upper(self, travelled: np.ndarray, remaining: np.ndarray,
-              min_d_obs: np.ndarray) -> np.ndarray:
+              min_d_obs: np.ndarray, max_psi_low: Any = 0.0) -> np.ndarray:
         """Return the bound of J for walks (W,) from their travelled, remaining and min d_obs.
 
         Parameters
@@ -251,40 +254,48 @@ class CompletionBound:
         travelled, remaining, min_d_obs : ndarray, shape (W,)
             Planned length so far, straight distance to the target and the smallest d_obs
             at the chosen points (inf while none is chosen).
+        max_psi_low : float or ndarray, shape (W,)
+            A lower bound of each completion's max psi (degrees, class docstring).
         """
         p_long = self._feed + np.asarray(travelled, float) + np.asarray(remaining, float)
         excess = np.asarray(min_d_obs, float) - self._clearance
         over = p_long - self._low
+        margin = self._psi_limit - np.asarray(max_psi_low, float)
         with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
-            bound = self._psi_limit * excess ** 3 / over ** 3
+            bound = margin * excess ** 3 / over ** 3
         bound = np.where(over <= 0.0, np.inf, bound)
-        return np.where((excess <= 0.0) | (p_long >= self._high), 0.0, bound)
+        return np.where((excess <= 0.0) | (p_long >= self._high) | (margin <= 0.0), 0.0,
+                        bound)
 
-    def reason(self, steps: int, travelled: float, remaining: float, min_d_obs: float) -> str:
+    def reason(self, steps: int, travelled: float, remaining: float, min_d_obs: float,
+               max_psi_low: float = 0.0) -> str:
         """Return the reason recorded for a walk abandoned after ``steps`` steps."""
+        upper = float(self.upper(travelled, remaining, min_d_obs, max_psi_low))
         return 'abandoned after step %d: no completion can score J above %.4f, below the ' \
-            'best J %.4f found' % (steps, float(self.upper(travelled, remaining, min_d_obs)),
-                                   self.best_J)
+            'best J %.4f found' % (steps, upper, self.best_J) + \
+            (' (max psi >= %.2f deg)' % max_psi_low if max_psi_low > 0.0 else '')
 
     def hopeless(self, travelled: np.ndarray, remaining: np.ndarray,
-                 min_d_obs: np.ndarray) -> np.ndarray:
+                 min_d_obs: np.ndarray, max_psi_low: Any = 0.0) -> np.ndarray:
         """Return which walks (W,) cannot beat :attr:`best_J` (none while it is 0)."""
         if self.best_J <= 0.0:
             return np.zeros(np.shape(travelled), bool)
-        return self.upper(travelled, remaining, min_d_obs) < self.best_J
+        return self.upper(travelled, remaining, min_d_obs, max_psi_low) < self.best_J
 
-    def hopeless_one(self, travelled: float, remaining: float, min_d_obs: float) -> bool:
+    def hopeless_one(self, travelled: float, remaining: float, min_d_obs: float,
+                     max_psi_low: float = 0.0) -> bool:
         """Return :meth:`hopeless` of one walk, in plain floats (a VS walk asks every step)."""
         if self.best_J <= 0.0:
             return False
         p_long = self._feed + travelled + remaining
         excess = min_d_obs - self._clearance
-        if excess <= 0.0 or p_long >= self._high:
+        margin = self._psi_limit - max_psi_low
+        if excess <= 0.0 or p_long >= self._high or margin <= 0.0:
             return True                       # every completion fails: J = 0
         over = p_long - self._low
         if over <= 0.0 or math.isinf(excess):
             return False
-        return self._psi_limit * excess ** 3 / over ** 3 < self.best_J
+        return margin * excess ** 3 / over ** 3 < self.best_J
 
 
 def max_psi_lower_bound(problem: PlanningProblem, path: np.ndarray,

@@ -134,3 +134,89 @@ def test_auto_without_body_clearance_reports_the_metrics_of_its_path(problem):
     for key, value in again.as_dict().items():
         if key != 'min_body_clearance':
             assert getattr(result.metrics, key) == value, key
+
+
+def test_vertex_deflections_are_the_sweeps_event_samples(problem, finished):
+    """vertex_deflections equals the sweep's chord deflection at every vertex event.
+
+    On every finished walk of the grid: the deflection of the chord pair from each vertex of
+    the whole path (walked toward the goal) against the sweep's own chords at that vertex's
+    path parameter, and the same pair from the walk's points (reversed for backward walks,
+    walked with direction -1) to the bit; every such event lies at or below the evaluated
+    max psi, so the bound's psi_low never exceeds it.
+    """
+    from mpemda_ros import follow, sweep
+    from mpemda_ros.evaluation import arm_model
+    from mpemda_ros.planners.mpemda import PSI_LOW_MARGIN_DEG, vertex_deflections
+    arm = arm_model(problem)
+    compared = 0
+    for raw, metrics in finished:
+        path = raw.path
+        count = len(path)
+        vertices = np.arange(1, count - 1)
+        ours = vertex_deflections(np.broadcast_to(path, (len(vertices),) + path.shape),
+                                  vertices, np.ones(len(vertices), int),
+                                  np.full(len(vertices), count - 1), arm.link_length)
+        ext = follow._ExtendedPath(path, arm)
+        chords = sweep._Chords(ext)
+        s = ext.cum[1:-1][vertices]          # path vertex v is extended vertex v + 1
+        p = chords.point(s)[1]
+        s1, p1, _ = chords.follow(s, p)
+        s2, p2, _ = chords.follow(s1, p1)
+        theirs = np.degrees(sweep._angle(p1 - p, p2 - p1))
+        fits = ~np.isnan(ours)
+        # Ours fits where the sweep's pair ends before the goal; at the goal itself (an
+        # exit at distance L by rounding) it may decline: a lower bound loses nothing.
+        assert np.all(s2[fits] <= ext.total + 1e-12), (raw.variant, raw.n)
+        assert np.all(s2[~fits] >= ext.total - 1e-6), (raw.variant, raw.n)
+        np.testing.assert_allclose(ours[fits], theirs[fits], rtol=0.0, atol=1e-9)
+        if metrics.max_psi_deg == metrics.max_psi_deg:          # not nan
+            assert np.all(ours[fits] - PSI_LOW_MARGIN_DEG <= metrics.max_psi_deg)
+        # The walk's own order: backward walks run goal -> knee, toward the goal is -1.
+        points = planned_points(problem, raw)
+        if not raw.info['forward']:
+            k = len(points)
+            rev = vertex_deflections(np.broadcast_to(points, (k - 2,) + points.shape),
+                                     np.arange(k - 2, 0, -1), -np.ones(k - 2, int),
+                                     np.zeros(k - 2, int), arm.link_length)
+            direct = vertex_deflections(np.broadcast_to(points[::-1], (k - 2,) + points.shape),
+                                        np.arange(1, k - 1), np.ones(k - 2, int),
+                                        np.full(k - 2, k - 1), arm.link_length)
+            assert np.array_equal(np.isnan(rev), np.isnan(direct))
+            np.testing.assert_allclose(rev, direct, rtol=0.0, atol=1e-12)
+        compared += int(fits.sum())
+    assert compared > 500
+
+
+def test_psi_low_prunes_more_and_keeps_the_winner(problem):
+    """With the vertex events, AUTO abandons walks earlier and still picks the winner."""
+    import mpemda_ros.planners.mpemda as mpemda
+    auto_config = PlannerConfig(variant='AUTO')
+    with_events = plan(dataclasses.replace(problem, config=auto_config))
+    original = mpemda._EqualStepBatch._raise_psi_low
+    try:
+        mpemda._EqualStepBatch._raise_psi_low = lambda self, walks: None
+        without = plan(dataclasses.replace(problem, config=auto_config))
+    finally:
+        mpemda._EqualStepBatch._raise_psi_low = original
+    assert (with_events.variant, with_events.n) == (without.variant, without.n)
+    assert np.array_equal(with_events.path, without.path)
+    assert with_events.metrics.J == without.metrics.J
+    steps = [sum(r.steps for r in result.sweep) for result in (with_events, without)]
+    assert steps[0] < steps[1], steps
+    # The psi_low a walk was abandoned with lies below the max psi that walk ends with when
+    # run to its end (ES and VS batches, forward and backward walks).
+    cfg = problem.config
+    full = _run_grid(problem, ['ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3'], None, None,
+                     prune=False, vs_values=sorted(set(cfg.vs_n_set)))
+    by_spec = {(r.variant, r.n): r for r in full}
+    checked = set()
+    for r in with_events.sweep:
+        if 'max psi >=' not in r.reason:
+            continue
+        low = float(r.reason.split('max psi >= ')[1].split(' deg')[0])
+        twin = by_spec[(r.variant, r.n)]
+        if twin.status is PlanStatus.SUCCEEDED or twin.status is PlanStatus.LIMIT_VIOLATED:
+            assert twin.metrics.max_psi_deg >= low - 0.01, (r.variant, r.n, low)
+            checked.add(r.variant[:2])
+    assert checked == {'ES', 'VS'}, checked

@@ -90,6 +90,9 @@ SEGMENT_SAMPLES = 8
 #: Up to this many patch points in one search, the segment checks ride along with the
 #: patch evaluation (one distance call fewer per step; :func:`_search_caps_steps`).
 SPECULATE_PATCHES = 160
+#: The vertex-event deflection a walk has fixed, minus this, bounds its max psi from below
+#: (degrees; covers the rounding between it and the evaluation's sweep).
+PSI_LOW_MARGIN_DEG = 1e-6
 
 
 def _length_budget(problem: PlanningProblem, offset: np.ndarray) -> float:
@@ -372,6 +375,12 @@ class _Walk:
         self.bound = None
         self.pruned = False
         self.min_d_obs = math.inf        # smallest d_obs at the chosen points
+        # A lower bound of max psi (deg) from the vertex events fixed so far (set by a
+        # batch, see _VariableStepBatch._raise_psi_low), the points it has looked at and,
+        # for forward walks, the next vertex to try.
+        self.psi_low = 0.0
+        self.events_seen = 0
+        self.next_event = 0
 
     def run(self, first_axis: Optional[np.ndarray], exact_first: bool = False) -> None:
         """Walk until the target is within one step, or fail with a status."""
@@ -430,10 +439,10 @@ class _Walk:
                 self.reason = _OVER_BUDGET % (budget, travelled, remaining)
                 return
             if self.bound is not None and self.bound.hopeless_one(
-                    travelled, float(remaining), self.min_d_obs):
+                    travelled, float(remaining), self.min_d_obs, self.psi_low):
                 self.status, self.pruned = PlanStatus.NO_PATH, True
                 self.reason = self.bound.reason(self.steps, travelled, remaining,
-                                                self.min_d_obs)
+                                                self.min_d_obs, self.psi_low)
                 return
             choice, state = yield from self.step(point, state)
             if choice is None:
@@ -897,6 +906,67 @@ class _WalkOutcome:
         self.psi_max = psi_max
 
 
+def vertex_deflections(polylines: np.ndarray, vertex: np.ndarray, direction: np.ndarray,
+                       last: np.ndarray, link_length: float) -> np.ndarray:
+    """Return the deflection of the chord pair from a vertex of each polyline (degrees).
+
+    The chords are those of the follow-the-leader motion (:mod:`mpemda_ros.sweep`): from
+    the vertex p, C1 = [p, n1] with n1 where the polyline, walked in ``direction``, first
+    leaves the ball of radius L about p, and C2 = [n1, n2] likewise from n1; the result is
+    the angle between them, the deflection of the joint at n1 when a joint is at p. The
+    sweep of the evaluation samples it at every vertex of the path (an event), so for a
+    walk it is a lower bound of the max psi of every completion once the pair lies within
+    the planned part (:class:`mpemda_ros.evaluation.CompletionBound`).
+
+    Parameters
+    ----------
+    polylines : ndarray, shape (R, K, 3)
+        One polyline per row (its points in walk order).
+    vertex, direction, last : ndarray of int, shape (R,)
+        The vertex index, +1 or -1 (the goal's side), and the last index the pair may
+        reach (inclusive).
+    link_length : float
+        L.
+
+    Returns
+    -------
+    ndarray, shape (R,)
+        The deflection in degrees; nan where the pair does not fit before ``last``.
+    """
+    rows = np.arange(len(polylines))
+    l2 = link_length * link_length
+    start = polylines[rows, vertex]
+    center = start
+    fits = np.ones(len(rows), bool)
+    m = vertex + direction
+    exits = []
+    for _ in range(2):
+        # The first vertex at distance >= L from the centre; the exit is on the segment
+        # that ends there (its start is inside the ball), at the larger root.
+        while True:
+            fits &= (m - last) * direction <= 0
+            probe = polylines[rows, np.where(fits, m, vertex)] - center
+            inside = fits & (np.einsum('rk,rk->r', probe, probe) < l2)
+            if not np.count_nonzero(inside):
+                break
+            m = m + direction * inside
+        a = polylines[rows, np.where(fits, m - direction, vertex)]
+        segment = polylines[rows, np.where(fits, m, vertex)] - a
+        length = np.sqrt(np.einsum('rk,rk->r', segment, segment))
+        unit = segment / np.where(length > 0.0, length, 1.0)[:, None]
+        w = a - center
+        b = np.einsum('rk,rk->r', unit, w)
+        c = np.einsum('rk,rk->r', w, w) - l2
+        t = np.clip(np.sqrt(np.maximum(b * b - c, 0.0)) - b, 0.0, length)
+        center = a + t[:, None] * unit
+        exits.append(center)
+    c1, c2 = exits[0] - start, exits[1] - exits[0]
+    dot = np.einsum('rk,rk->r', c1, c2)
+    cross = np.cross(c1, c2)
+    angle = np.degrees(np.arctan2(np.sqrt(np.einsum('rk,rk->r', cross, cross)), dot))
+    return np.where(fits, angle, np.nan)
+
+
 def _norm(vector: np.ndarray) -> float:
     """Return |vector| of a (3,) array: ``np.linalg.norm``'s value (sqrt of the dot), sooner."""
     return math.sqrt(vector.dot(vector))
@@ -945,9 +1015,10 @@ class _EqualStepBatch:
         self.n = np.zeros(size)
         exact_axes = {}
         # Setup: the scalar per-walk constants, computed exactly as the single walk does.
+        self.forward = np.zeros(size, bool)
         for w, (variant, n) in enumerate(specs):
-            o, t, first_axis, exact, junction, _ = _walk_setup(problem, variant, n)
-            origin[w], target[w] = o, t
+            o, t, first_axis, exact, junction, forward = _walk_setup(problem, variant, n)
+            origin[w], target[w], self.forward[w] = o, t, forward
             length = float(selection.small_link_length(n, psi_max, cfg.link_length))
             gamma = float(selection.small_link_angle(n, psi_max))
             if first_axis is None:
@@ -991,6 +1062,12 @@ class _EqualStepBatch:
         self.final_ok = np.ones(size, bool)
         self.min_d_obs = np.full(size, np.inf)       # smallest d_obs at the chosen points
         self.pruned = np.zeros(size, bool)
+        # For the bound: a lower bound of max psi (deg) from the vertex events fixed so far,
+        # the goal's side along each walk's points (-1 backward) and, for forward walks,
+        # the next vertex to try (vertex_deflections).
+        self.psi_low = np.zeros(size)
+        self.toward_goal = np.where(self.forward, 1, -1)
+        self.next_event = np.zeros(size, int)
         self.active = np.ones(size, bool)
         self.status = [PlanStatus.SUCCEEDED] * size
         self.reason = [''] * size
@@ -1086,14 +1163,14 @@ class _EqualStepBatch:
         if self.bound is not None:
             live = self.active[walks]
             hopeless = live & self.bound.hopeless(self.travelled[walks], remaining,
-                                                  self.min_d_obs[walks])
+                                                  self.min_d_obs[walks], self.psi_low[walks])
             if np.count_nonzero(hopeless):
                 ended = walks[hopeless]
                 self.pruned[ended] = True
                 self._stop(ended, PlanStatus.NO_PATH, [
                     self.bound.reason(*walk) for walk in zip(
                         self.steps[ended], self.travelled[ended], remaining[hopeless],
-                        self.min_d_obs[ended])])
+                        self.min_d_obs[ended], self.psi_low[ended])])
         keep = self.active[walks]
         if np.count_nonzero(keep):
             self._step(walks[keep], remaining[keep])
@@ -1147,6 +1224,8 @@ class _EqualStepBatch:
         if np.count_nonzero(orbit):
             self._stop(walks[orbit], PlanStatus.ORBITING, [
                 _CIRCLED % (self.near_radius, d) for d in distance[orbit]])
+        if self.bound is not None:
+            self._raise_psi_low(walks)
         progress = distance < self.best_distance[walks] - 1e-9
         self.best_distance[walks[progress]] = distance[progress]
         self.since[walks] = np.where(progress, 0, self.since[walks] + 1)
@@ -1159,6 +1238,33 @@ class _EqualStepBatch:
                 if np.count_nonzero(mask):
                     self._stop(walks[mask], status, [
                         text % (s, d) for s, d in zip(self.since[walks[mask]], distance[mask])])
+
+    def _raise_psi_low(self, walks: np.ndarray) -> None:
+        """Raise psi_low of ``walks`` by the vertex event their last step fixed.
+
+        Backward walks: the pair from the point just chosen toward the goal (all planned).
+        Forward walks: the pair from the next untried vertex, once it ends before the
+        point just chosen (then the vertex after it is next).
+        """
+        last = self._count[walks] - 1
+        forward = self.forward[walks]
+        vertex = np.where(forward, self.next_event[walks], last)
+        try_it = np.where(forward, vertex < last, vertex >= 1)
+        if not np.count_nonzero(try_it):
+            return
+        walks, vertex, last = walks[try_it], vertex[try_it], last[try_it]
+        toward = self.toward_goal[walks]
+        psi = vertex_deflections(self._buffer[walks], vertex, toward,
+                                 np.where(toward > 0, last, 0), self.cfg.link_length)
+        found = ~np.isnan(psi)
+        if np.count_nonzero(found):
+            walks_found = walks[found]
+            # The evaluation's sweep computes the same deflection on the whole path: a
+            # rounding margin keeps this a lower bound of it.
+            self.psi_low[walks_found] = np.maximum(self.psi_low[walks_found],
+                                                   psi[found] - PSI_LOW_MARGIN_DEG)
+            ahead = walks_found[self.forward[walks_found]]
+            self.next_event[ahead] += 1
 
     def outcome(self, w: int) -> _WalkOutcome:
         """Return the :class:`_WalkOutcome` of walk ``w`` (so far, while it is active)."""
@@ -1246,8 +1352,42 @@ class _VariableStepBatch:
                 else:
                     ended.append(number)
             pending = still
+            if self.walks and self.walks[0].bound is not None:
+                self._raise_psi_low([item[0] for item in pending])
             if ended and on_end is not None:
                 on_end(np.array(ended))
+
+    def _raise_psi_low(self, numbers) -> None:
+        """Raise ``psi_low`` of the walks ``numbers`` by the vertex event their step fixed.
+
+        As :meth:`_EqualStepBatch._raise_psi_low`, for the walks that chose a point since
+        the last round, all in one :func:`vertex_deflections` call; the walk's bound test
+        uses it from its next step on.
+        """
+        rows = []
+        for number in numbers:
+            walk = self.walks[number]
+            count = len(walk.points)
+            if count == walk.events_seen:
+                continue
+            walk.events_seen = count
+            forward = self.forward[number]
+            vertex = walk.next_event if forward else count - 1
+            if (vertex < count - 1) if forward else (vertex >= 1):
+                rows.append((walk, forward, vertex, count))
+        if not rows:
+            return
+        polylines = np.zeros((len(rows), max(row[3] for row in rows), 3))
+        for k, (walk, _, _, count) in enumerate(rows):
+            polylines[k, :count] = walk.points
+        toward = np.array([1 if row[1] else -1 for row in rows])
+        last = np.array([row[3] - 1 if row[1] else 0 for row in rows])
+        psi = vertex_deflections(polylines, np.array([row[2] for row in rows]), toward, last,
+                                 self.cfg.link_length)
+        for (walk, forward, _, _), value in zip(rows, psi.tolist()):
+            if value == value:                  # not nan: the pair fits
+                walk.psi_low = max(walk.psi_low, value - PSI_LOW_MARGIN_DEG)
+                walk.next_event += forward
 
     def _answer(self, requests, targets) -> list:
         """Answer the 'eval' and 'dist' requests of a round with one distance call.
