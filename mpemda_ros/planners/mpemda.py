@@ -656,6 +656,7 @@ class _VariableStepWalk(_Walk):
         self.first_n = first_n
         self.n = first_n
         self._lengths = {}
+        self._min_length = None
         self._admissible = {}
         self._stacks = {}
         # (point, E there) of the last choice: the next step starts from it and need not
@@ -688,8 +689,10 @@ class _VariableStepWalk(_Walk):
                               float(self.n_set[0]))
 
     def min_length(self) -> float:
-        """Return the shortest step length of the set."""
-        return min(self.length_of(float(n)) for n in self.n_set)
+        """Return the shortest step length of the set (cached)."""
+        if self._min_length is None:
+            self._min_length = min(self.length_of(float(n)) for n in self.n_set)
+        return self._min_length
 
     def caps(self, state) -> List[_Cap]:
         """Return the admissible selection surfaces after ``state`` (Eq. 17)."""
@@ -718,12 +721,7 @@ class _VariableStepWalk(_Walk):
         (The shortest one would make the walk overshoot a target that lies between the two.)
         """
         caps = self.caps(state)
-        return max((c.length for c in caps), default=self.min_length())
-
-    def closing_reach(self, state) -> float:
-        """Return the longest admissible step: an in-range closing may be that long."""
-        caps = self.caps(state)
-        return max((c.length for c in caps), default=self.min_length())
+        return max(c.length for c in caps) if caps else self.min_length()
 
     def final_cap(self, state):
         """Return the widest admissible cap for the closing segment."""
@@ -1869,7 +1867,15 @@ def plan_mpemda_batch(problem: PlanningProblem, specs: Sequence[Tuple[str, Optio
         for k in equal:
             results[k].planning_ms = share
     variable = [k for k, result in enumerate(results) if result is None]
-    if variable:
+    if len(variable) == 1 and bound is None:
+        # A walk alone, its requests answered directly (the batch tests compare the two).
+        spent[0] = 0.0
+        started = time.perf_counter()
+        k = variable[0]
+        walk, forward = _walk_for(problem, specs[k][0], specs[k][1], cancel)
+        report(np.zeros(1, int), lambda w: (k, walk, forward))
+        results[k].planning_ms = ((time.perf_counter() - started) - spent[0]) * 1e3
+    elif variable:
         spent[0] = 0.0
         started = time.perf_counter()
         vs_batch = _VariableStepBatch(problem, [specs[k] for k in variable], cancel, bound)
