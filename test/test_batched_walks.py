@@ -84,7 +84,10 @@ def test_mixed_batch_keeps_the_order_and_runs_vs_alone():
     specs = [('VS1', 1.0), ('ES3', 1.5), ('ES1', 2.0), ('VS3', None)]
     results = plan_mpemda_batch(problem, specs)
     for (variant, n), result in zip(specs, results):
-        assert_same(plan_mpemda(problem, variant, n), result)
+        alone = plan_mpemda(problem, variant, n)
+        assert_same(alone, result)
+        # A walk alone reports its own time, as a batch reports each walk's share.
+        assert alone.planning_ms > 0.0 and result.planning_ms > 0.0
 
 
 def test_cancel_stops_every_unfinished_walk_of_a_batch():

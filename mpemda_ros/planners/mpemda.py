@@ -1743,7 +1743,7 @@ def _walk_setup(problem: PlanningProblem, variant: str, n: float):
 
 
 def _walk_for(problem: PlanningProblem, variant: str, n: Optional[float],
-              cancel: Optional[CancelCallback], bound=None) -> Tuple[_Walk, bool]:
+              cancel: Optional[CancelCallback]) -> Tuple[_Walk, bool]:
     """Run one walk alone (ES: :class:`_EqualStepWalk`; VS: the reference of the VS batch)."""
     origin, target, first_axis, exact, junction, forward = _walk_setup(problem, variant, n)
     if variant.startswith('ES'):
@@ -1751,7 +1751,6 @@ def _walk_for(problem: PlanningProblem, variant: str, n: Optional[float],
     else:
         walk = _VariableStepWalk(problem, origin, target, cancel, n)
     walk.junction_angle = junction
-    walk.bound = bound
     walk.run(first_axis, exact_first=exact)
     return walk, forward
 
@@ -1851,13 +1850,19 @@ def plan_mpemda_batch(problem: PlanningProblem, specs: Sequence[Tuple[str, Optio
             on_end(ready)
             spent[0] += time.perf_counter() - entered
 
-    equal = [k for k, (variant, _) in enumerate(specs) if variant.startswith('ES')]
-    if len(equal) == 1:
-        # A walk alone (the same points, its end tests on plain numbers).
+    def alone(k) -> None:
+        # A walk alone: its end tests on plain numbers and its requests answered directly
+        # (the same results as in a batch: the batch tests compare the two). With a bound
+        # a batch runs it, since the batches raise the walks' psi_low.
+        spent[0] = 0.0
         started = time.perf_counter()
-        k = equal[0]
-        walk, forward = _walk_for(problem, specs[k][0], specs[k][1], cancel, bound)
+        walk, forward = _walk_for(problem, specs[k][0], specs[k][1], cancel)
         report(np.zeros(1, int), lambda w: (k, walk, forward))
+        results[k].planning_ms = ((time.perf_counter() - started) - spent[0]) * 1e3
+
+    equal = [k for k, (variant, _) in enumerate(specs) if variant.startswith('ES')]
+    if len(equal) == 1 and bound is None:
+        alone(equal[0])
     elif equal:
         started = time.perf_counter()
         es_batch = _EqualStepBatch(problem, [specs[k] for k in equal], cancel, bound)
@@ -1868,13 +1873,7 @@ def plan_mpemda_batch(problem: PlanningProblem, specs: Sequence[Tuple[str, Optio
             results[k].planning_ms = share
     variable = [k for k, result in enumerate(results) if result is None]
     if len(variable) == 1 and bound is None:
-        # A walk alone, its requests answered directly (the batch tests compare the two).
-        spent[0] = 0.0
-        started = time.perf_counter()
-        k = variable[0]
-        walk, forward = _walk_for(problem, specs[k][0], specs[k][1], cancel)
-        report(np.zeros(1, int), lambda w: (k, walk, forward))
-        results[k].planning_ms = ((time.perf_counter() - started) - spent[0]) * 1e3
+        alone(variable[0])
     elif variable:
         spent[0] = 0.0
         started = time.perf_counter()
