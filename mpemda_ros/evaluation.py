@@ -226,9 +226,10 @@ class CompletionBound:
     * min d_obs <= the smallest d_obs at the chosen points (the lower bound of
       :func:`path_min_distance` cannot exceed any sampled distance);
     * max psi >= ``max_psi_low``, 0 or the largest deflection at the vertex events that the
-      walk has fixed already (``_EqualStepBatch``: the chord pair from a chosen point
-      toward the goal, once it lies within the planned part; the sweep of the evaluation
-      samples every vertex event, :func:`mpemda_ros.sweep.sweep_limits`).
+      walk has fixed already (both batches of :mod:`mpemda_ros.planners.mpemda`: the chord
+      pair from a chosen point toward the goal, once it lies within the planned part,
+      ``vertex_deflections``; the sweep of the evaluation samples every vertex event,
+      :func:`mpemda_ros.sweep.sweep_limits`).
 
     J of Eq. 8 grows with min d_obs and falls with P_long (above P_min), and is 0 when a
     constraint fails, so ``(psi_limit - psi) (d - clearance)^3 / (P - P_min)^3`` with those bounds

@@ -69,7 +69,7 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from mpemda_ros import selection
+from mpemda_ros import selection, sweep
 from mpemda_ros.planners.base import (
     CancelCallback, PlanningProblem, PlanResult, PlanStatus)
 from mpemda_ros.potential import aim_distance, distance_potential
@@ -958,11 +958,46 @@ def vertex_deflections(polylines: np.ndarray, vertex: np.ndarray, direction: np.
         t = np.clip(np.sqrt(np.maximum(b * b - c, 0.0)) - b, 0.0, length)
         center = a + t[:, None] * unit
         exits.append(center)
-    c1, c2 = exits[0] - start, exits[1] - exits[0]
-    dot = np.einsum('rk,rk->r', c1, c2)
-    cross = np.cross(c1, c2)
-    angle = np.degrees(np.arctan2(np.sqrt(np.einsum('rk,rk->r', cross, cross)), dot))
+    # The sweep's own angle of two chords (its columns are the chords' components).
+    angle = np.degrees(sweep._angle((exits[0] - start).T, (exits[1] - exits[0]).T))
     return np.where(fits, angle, np.nan)
+
+
+def _fixed_vertex_events(polylines: np.ndarray, counts: np.ndarray, forward: np.ndarray,
+                         next_event: np.ndarray, link_length: float) -> np.ndarray:
+    """Return the vertex event each walk's last step fixed, as a psi lower bound (deg).
+
+    Backward walks: the pair from the point just chosen toward the goal (all of it is
+    planned). Forward walks: the pair from the vertex ``next_event``, once it ends before
+    the point just chosen (the caller then moves on to the next vertex).
+
+    Parameters
+    ----------
+    polylines : ndarray, shape (R, K, 3)
+        Each walk's points in walk order (``counts`` (R,) of them).
+    forward, next_event : ndarray, shape (R,)
+        Planning direction and, for forward walks, the next vertex to try.
+    link_length : float
+        L.
+
+    Returns
+    -------
+    ndarray, shape (R,)
+        :func:`vertex_deflections` minus :data:`PSI_LOW_MARGIN_DEG` (the evaluation's sweep
+        computes the same deflection on the whole path: the margin covers the rounding);
+        nan where no pair was fixed.
+    """
+    last = counts - 1
+    vertex = np.where(forward, next_event, last)
+    tried = np.where(forward, vertex < last, vertex >= 1)
+    psi = np.full(len(counts), np.nan)
+    if np.count_nonzero(tried):
+        ahead = forward[tried]
+        psi[tried] = vertex_deflections(polylines[tried], vertex[tried],
+                                        np.where(ahead, 1, -1),
+                                        np.where(ahead, last[tried], 0),
+                                        link_length) - PSI_LOW_MARGIN_DEG
+    return psi
 
 
 def _norm(vector: np.ndarray) -> float:
@@ -1060,11 +1095,9 @@ class _EqualStepBatch:
         self.final_ok = np.ones(size, bool)
         self.min_d_obs = np.full(size, np.inf)       # smallest d_obs at the chosen points
         self.pruned = np.zeros(size, bool)
-        # For the bound: a lower bound of max psi (deg) from the vertex events fixed so far,
-        # the goal's side along each walk's points (-1 backward) and, for forward walks,
-        # the next vertex to try (vertex_deflections).
+        # For the bound: a lower bound of max psi (deg) from the vertex events fixed so far
+        # and, for forward walks, the next vertex to try (_fixed_vertex_events).
         self.psi_low = np.zeros(size)
-        self.toward_goal = np.where(self.forward, 1, -1)
         self.next_event = np.zeros(size, int)
         self.active = np.ones(size, bool)
         self.status = [PlanStatus.SUCCEEDED] * size
@@ -1238,31 +1271,14 @@ class _EqualStepBatch:
                         text % (s, d) for s, d in zip(self.since[walks[mask]], distance[mask])])
 
     def _raise_psi_low(self, walks: np.ndarray) -> None:
-        """Raise psi_low of ``walks`` by the vertex event their last step fixed.
-
-        Backward walks: the pair from the point just chosen toward the goal (all planned).
-        Forward walks: the pair from the next untried vertex, once it ends before the
-        point just chosen (then the vertex after it is next).
-        """
-        last = self._count[walks] - 1
+        """Raise psi_low of ``walks`` by the vertex event their last step fixed."""
         forward = self.forward[walks]
-        vertex = np.where(forward, self.next_event[walks], last)
-        try_it = np.where(forward, vertex < last, vertex >= 1)
-        if not np.count_nonzero(try_it):
-            return
-        walks, vertex, last = walks[try_it], vertex[try_it], last[try_it]
-        toward = self.toward_goal[walks]
-        psi = vertex_deflections(self._buffer[walks], vertex, toward,
-                                 np.where(toward > 0, last, 0), self.cfg.link_length)
+        psi = _fixed_vertex_events(self._buffer[walks], self._count[walks], forward,
+                                   self.next_event[walks], self.cfg.link_length)
         found = ~np.isnan(psi)
         if np.count_nonzero(found):
-            walks_found = walks[found]
-            # The evaluation's sweep computes the same deflection on the whole path: a
-            # rounding margin keeps this a lower bound of it.
-            self.psi_low[walks_found] = np.maximum(self.psi_low[walks_found],
-                                                   psi[found] - PSI_LOW_MARGIN_DEG)
-            ahead = walks_found[self.forward[walks_found]]
-            self.next_event[ahead] += 1
+            self.psi_low[walks[found]] = np.maximum(self.psi_low[walks[found]], psi[found])
+            self.next_event[walks[found & forward]] += 1
 
     def outcome(self, w: int) -> _WalkOutcome:
         """Return the :class:`_WalkOutcome` of walk ``w`` (so far, while it is active)."""
@@ -1359,32 +1375,27 @@ class _VariableStepBatch:
         """Raise ``psi_low`` of the walks ``numbers`` by the vertex event their step fixed.
 
         As :meth:`_EqualStepBatch._raise_psi_low`, for the walks that chose a point since
-        the last round, all in one :func:`vertex_deflections` call; the walk's bound test
+        the last round, all in one :func:`_fixed_vertex_events` call; the walk's bound test
         uses it from its next step on.
         """
         rows = []
         for number in numbers:
             walk = self.walks[number]
-            count = len(walk.points)
-            if count == walk.events_seen:
-                continue
-            walk.events_seen = count
-            forward = self.forward[number]
-            vertex = walk.next_event if forward else count - 1
-            if (vertex < count - 1) if forward else (vertex >= 1):
-                rows.append((walk, forward, vertex, count))
+            if len(walk.points) != walk.events_seen:
+                walk.events_seen = len(walk.points)
+                rows.append((walk, self.forward[number]))
         if not rows:
             return
-        polylines = np.zeros((len(rows), max(row[3] for row in rows), 3))
-        for k, (walk, _, _, count) in enumerate(rows):
-            polylines[k, :count] = walk.points
-        toward = np.array([1 if row[1] else -1 for row in rows])
-        last = np.array([row[3] - 1 if row[1] else 0 for row in rows])
-        psi = vertex_deflections(polylines, np.array([row[2] for row in rows]), toward, last,
-                                 self.cfg.link_length)
-        for (walk, forward, _, _), value in zip(rows, psi.tolist()):
-            if value == value:                  # not nan: the pair fits
-                walk.psi_low = max(walk.psi_low, value - PSI_LOW_MARGIN_DEG)
+        counts = np.array([len(walk.points) for walk, _ in rows])
+        polylines = np.zeros((len(rows), int(counts.max()), 3))
+        for k, (walk, _) in enumerate(rows):
+            polylines[k, :counts[k]] = walk.points
+        psi = _fixed_vertex_events(polylines, counts, np.array([f for _, f in rows]),
+                                   np.array([walk.next_event for walk, _ in rows]),
+                                   self.cfg.link_length)
+        for (walk, forward), value in zip(rows, psi.tolist()):
+            if value == value:                  # not nan: a pair was fixed
+                walk.psi_low = max(walk.psi_low, value)
                 walk.next_event += forward
 
     def _answer(self, requests, targets) -> list:
