@@ -126,9 +126,10 @@ def no_full_collections():
     Measured: a few 20-45 ms full collections of the client per 200 updates, which were
     timed as the node's latency. The node does the same (docs/interface.md, Timers).
     """
+    from mpemda_ros.node import GC_NO_AUTOMATIC_FULL
     thresholds = gc.get_threshold()
     gc.collect()
-    gc.set_threshold(thresholds[0], thresholds[1], 1 << 30)
+    gc.set_threshold(thresholds[0], thresholds[1], GC_NO_AUTOMATIC_FULL)
     try:
         yield
     finally:
