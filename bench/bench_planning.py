@@ -116,7 +116,7 @@ def run(repeats: int) -> dict:
 
 def markdown(rows: dict, repeats: int) -> str:
     """Return the markdown table of the rows."""
-    from mpemda_ros.planners.base import PathMetrics
+    from mpemda_ros.problem import PathMetrics
     headers = ['planner', 'n', 'median ms', 'p95 ms', 'search ms', 'eval ms', 'body ms',
                'status', 'P_long', 'max psi (deg)', 'min d_obs', 'J x 100', 'feasible',
                'body clearance']

@@ -27,7 +27,7 @@ from typing import Any, Optional, Sequence, Tuple
 import numpy as np
 
 from mpemda_ros import follow, sweep
-from mpemda_ros.planners.base import PathMetrics, PlanningProblem
+from mpemda_ros.problem import PathMetrics, PlanningProblem
 
 #: Sampling spacing along the path for min d_obs.
 PATH_SPACING = 0.01

@@ -49,7 +49,7 @@ from visualization_msgs.msg import MarkerArray
 from mpemda_ros import (cables, conversions, evaluation, follow, invariants, planners,
                         resources, sweep)
 from mpemda_ros import scene as scene_mod
-from mpemda_ros.planners.base import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
+from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
 
 NODE_NAME = 'mpemda_planner'
 REPLAN_POLICIES = ('on_invalid', 'always')

@@ -65,7 +65,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from mpemda_ros.evaluation import evaluate_path, path_length
-from mpemda_ros.planners.base import PathMetrics, PlanningProblem
+from mpemda_ros.problem import PathMetrics, PlanningProblem
 
 #: Segments per link length L of the resampled path (h ~ L / m).
 STEPS_PER_LINK = 4

@@ -8,7 +8,7 @@ import pytest
 
 from mpemda_ros.planners import apf
 from mpemda_ros.planners import plan
-from mpemda_ros.planners.base import PlannerConfig, PlanningProblem, PlanStatus
+from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.scene import Cuboid, load_scene, Pose, Scene, Sphere
 
 PAPER_SCENE = os.path.join(os.path.dirname(__file__), '..', 'config', 'paper_scene.yaml')

@@ -8,7 +8,7 @@ import pytest
 
 from mpemda_ros import follow, invariants, planners
 from mpemda_ros.node import FEED_STEP
-from mpemda_ros.planners.base import PlannerConfig, PlanningProblem, PlanStatus
+from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.resources import default_scene_path
 from mpemda_ros.scene import load_scene
 

@@ -24,7 +24,7 @@ import yaml
 
 from mpemda_ros import conversions as conv, follow, invariants, node as node_mod, planners
 from mpemda_ros import resources, scene as scene_mod
-from mpemda_ros.planners.base import PlannerConfig, PlanningProblem, PlanStatus
+from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from ros_helpers import planner_in_process, status_values, wait_idle, wait_status, wait_until
 import soak
 from test_node_inprocess import paper_scene, path_of, point_at_x, sphere_marker

@@ -7,7 +7,7 @@ import pytest
 
 from mpemda_ros import follow, sweep
 from mpemda_ros.planners import plan
-from mpemda_ros.planners.base import PlannerConfig, PlanningProblem
+from mpemda_ros.problem import PlannerConfig, PlanningProblem
 from mpemda_ros.scene import load_scene, Scene, Sphere
 
 ARM = follow.ArmModel()

@@ -13,9 +13,10 @@ from typing import List, Optional
 
 import numpy as np
 
-from mpemda_ros.planners.base import (  # noqa: F401  (re-exported)
+from mpemda_ros.planners.base import register, registry  # noqa: F401  (re-exported)
+from mpemda_ros.problem import (  # noqa: F401  (re-exported)
     CancelCallback, PathMetrics, PlannerConfig, PlanningProblem, PlanResult, PlanStatus,
-    register, registry, VARIANTS, VARIANTS_APF, VARIANTS_MPE_MDA)
+    VARIANTS, VARIANTS_APF, VARIANTS_MPE_MDA)
 from mpemda_ros.planners.mpemda import plan_mpemda
 
 

@@ -76,9 +76,9 @@ from typing import Callable, List, Optional, Tuple
 
 import numpy as np
 
-from mpemda_ros.planners.base import (
-    CancelCallback, PlanningProblem, PlanResult, PlanStatus, register)
-from mpemda_ros.planners.mpemda import assemble_path
+from mpemda_ros.planners.base import register
+from mpemda_ros.problem import (
+    assemble_path, CancelCallback, PlanningProblem, PlanResult, PlanStatus)
 
 #: The 6 central-difference offsets (unit), shape (6, 3).
 _FD_DIRECTIONS = np.vstack([np.eye(3), -np.eye(3)])

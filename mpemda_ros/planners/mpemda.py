@@ -70,8 +70,8 @@ from typing import List, Optional, Sequence, Tuple
 import numpy as np
 
 from mpemda_ros import selection, sweep
-from mpemda_ros.planners.base import (
-    CancelCallback, PlanningProblem, PlanResult, PlanStatus)
+from mpemda_ros.problem import (
+    assemble_path, CancelCallback, PlanningProblem, PlanResult, PlanStatus)
 from mpemda_ros.potential import aim_distance, distance_potential
 
 #: Distances above this count as this far in the potential (an empty scene gives inf).
@@ -1764,29 +1764,6 @@ def _walk_for(problem: PlanningProblem, variant: str, n: Optional[float],
     walk.junction_angle = junction
     walk.run(first_axis, exact_first=exact)
     return walk, forward
-
-
-def assemble_path(problem: PlanningProblem, planned: np.ndarray, forward: bool) -> np.ndarray:
-    """Return the whole path start -> knee -> planned points -> goal, shape (K, 3).
-
-    Parameters
-    ----------
-    problem : PlanningProblem
-        Gives start, knee and goal.
-    planned : ndarray, shape (P, 3)
-        The discrete points in planning order (forward: knee first; backward: goal first).
-    forward : bool
-        Planning direction; backward points are reversed.
-    """
-    pts = np.asarray(planned, float)
-    if not forward:
-        pts = pts[::-1]
-    start = np.asarray(problem.start, float)[None, :]
-    parts = [start, problem.knee[None, :], pts]
-    path = np.vstack(parts)
-    keep = np.ones(len(path), bool)
-    keep[1:] = np.linalg.norm(np.diff(path, axis=0), axis=1) > 1e-12
-    return path[keep]
 
 
 def plan_mpemda(problem: PlanningProblem, variant: str, n: Optional[float] = None,

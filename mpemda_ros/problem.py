@@ -1,0 +1,389 @@
+"""The problem types: configuration, problem, path metrics, result and status.
+
+They depend only on the scene. Every planner is a function
+``plan(problem, cancel) -> PlanResult``. Failure is a value: a planner returns a result
+whose ``status`` says what happened and whose ``reason`` says why; it never raises for a
+bad problem and never hangs (step cap, cancel callback checked at every step).
+"""
+
+import dataclasses
+import enum
+import math
+from typing import Callable, Optional, Tuple
+
+import numpy as np
+
+from mpemda_ros.scene import Scene
+
+#: A callable that returns True when the caller wants the planner to stop.
+CancelCallback = Callable[[], bool]
+
+VARIANTS_MPE_MDA = ('ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3')
+VARIANTS_APF = ('APF1', 'APF2', 'APF3', 'APF4')
+VARIANTS = VARIANTS_MPE_MDA + VARIANTS_APF + ('AUTO',)
+AIM_DISTANCES = ('squared', 'euclidean')
+
+
+class PlanStatus(enum.Enum):
+    """Outcome of a planning request."""
+
+    SUCCEEDED = 'SUCCEEDED'          # path found and all constraints of Eq. 8 hold
+    NO_PATH = 'NO_PATH'              # no candidate left (all inside the clearance, ...)
+    LOCAL_MINIMUM = 'LOCAL_MINIMUM'  # stalled: no progress toward the goal
+    ORBITING = 'ORBITING'            # circling the goal without reaching it
+    COLLISION = 'COLLISION'          # the path crosses an obstacle
+    LIMIT_VIOLATED = 'LIMIT_VIOLATED'  # path found but a constraint of Eq. 8 fails
+    CANCELLED = 'CANCELLED'          # the cancel callback asked to stop
+    INVALID_INPUT = 'INVALID_INPUT'  # the problem or the configuration is invalid
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Parameters of every planner (defaults: the paper's values).
+
+    Attributes
+    ----------
+    variant : str
+        One of :data:`VARIANTS`.
+    n : float
+        Number of virtual small links per link (real, >= 1), Eq. 10-14.
+    n_sweep : tuple of float
+        ``(start, stop, step)`` of the n grid that AUTO and ``--sweep`` run (stop included).
+    vs_n_set : tuple of float
+        The values of n_{w+1} that the variable-step planners choose from (Eq. 15-17).
+    psi_max_deg : float
+        psi_max of Eq. 9-17 in degrees: the design angle of the selection ranges.
+    psi_limit_deg : float
+        The hard limit on every joint deflection psi_i (42.5 in the paper), degrees.
+    link_length : float
+        L, the length of one link.
+    num_links : int
+        N, the number of links.
+    clearance : float
+        The required minimum distance to the obstacles (0.6 in the paper).
+    aim_distance : str
+        ``'squared'`` (d_aim as printed in Section II.C) or ``'euclidean'``.
+    max_steps : int
+        Step cap of the point-by-point planners.
+    candidates : int
+        Candidates spread evenly over one selection surface before the refinement.
+    first_direction : tuple of float
+        The fixed first direction of ES2/VS2 (the paper's (0, 0, 1)).
+    first_direction_mode : str
+        ``'cap'``: the first selection cap is centred on ``first_direction``;
+        ``'exact'``: the first step is taken exactly along it (paper_notes.md, point 7).
+    backward_target : str
+        Where the backward planners (ES2, ES3, VS2, VS3) are attracted to: ``'knee'``
+        (the end of the straight feed, (7, 0, 0) in the paper) or ``'start'``.
+    refine : bool
+        Apply the J-optimal refinement to the planned path.
+    body_clearance : bool
+        Compute the whole-body clearance in the evaluation of :func:`plan`
+        (``PathMetrics.min_body_clearance``, beyond Eq. 8; nan when False). The node plans
+        without it and computes it once the path is published.
+    potential_join : str
+        ``'paper'`` keeps the jump of Eq. 7 at d = 0.8, ``'continuous'`` removes it
+        (:mod:`mpemda_ros.potential`).
+    final_connection : str
+        ``'paper'``: stop when the target is within one step and join it straight
+        (Section III); ``'in_range'``: join only when that closing segment lies inside the
+        selection range (and, for backward plans, meets the straight feed within the
+        first point's range), else keep stepping (paper_notes.md, point 5);
+        ``'endgame'``: near the target, prefer the candidates from which that in-range
+        closing is possible at the next step, then join as ``'paper'`` does.
+    vs_rule : str
+        How VS picks n_{w+1} (paper_notes.md, point 6): ``'greedy'`` (minimum E over the
+        union of the caps: collapses to n = 1), ``'rate'`` (largest potential decrease per
+        unit step length) or ``'lookahead'`` (the same over two steps).
+    """
+
+    variant: str = 'ES3'
+    n: float = 1.5
+    n_sweep: Tuple[float, float, float] = (1.0, 3.0, 0.1)
+    vs_n_set: Tuple[float, ...] = (1.0, 2.0, 3.0)
+    psi_max_deg: float = 40.0
+    psi_limit_deg: float = 42.5
+    link_length: float = 2.0
+    num_links: int = 8
+    clearance: float = 0.6
+    aim_distance: str = 'squared'
+    max_steps: int = 400
+    candidates: int = 240
+    first_direction: Tuple[float, float, float] = (0.0, 0.0, 1.0)
+    first_direction_mode: str = 'cap'
+    backward_target: str = 'knee'
+    refine: bool = False
+    body_clearance: bool = True
+    potential_join: str = 'paper'
+    final_connection: str = 'paper'
+    vs_rule: str = 'lookahead'
+
+    def validate(self) -> Optional[str]:
+        """Return None when the configuration is valid, else the reason it is not."""
+        if self.variant not in VARIANTS:
+            return 'unknown variant %r (expected one of %s)' % (self.variant, ' '.join(VARIANTS))
+        numbers = {
+            'n': self.n, 'psi_max_deg': self.psi_max_deg, 'psi_limit_deg': self.psi_limit_deg,
+            'link_length': self.link_length, 'clearance': self.clearance}
+        for name, value in numbers.items():
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                return '%s must be a finite number, got %r' % (name, value)
+        if self.n < 1.0:
+            return 'n must be >= 1, got %g' % self.n
+        if len(self.n_sweep) != 3 or not all(math.isfinite(v) for v in self.n_sweep):
+            return 'n_sweep must be [start, stop, step] with finite values'
+        start, stop, step = self.n_sweep
+        if start < 1.0 or stop < start or step <= 0.0:
+            return 'n_sweep needs 1 <= start <= stop and step > 0, got %s' % (self.n_sweep,)
+        if (stop - start) / step > 1000:
+            return 'n_sweep has more than 1000 values'
+        if not self.vs_n_set or min(self.vs_n_set) < 1.0:
+            return 'vs_n_set must hold values >= 1'
+        if not 0.0 < self.psi_max_deg < 90.0:
+            return 'psi_max_deg must be in (0, 90), got %g' % self.psi_max_deg
+        if self.psi_max_deg >= self.psi_limit_deg:
+            return 'psi_max_deg (%g) must be below psi_limit_deg (%g)' % (
+                self.psi_max_deg, self.psi_limit_deg)
+        if self.psi_limit_deg >= 180.0:
+            return 'psi_limit_deg must be below 180, got %g' % self.psi_limit_deg
+        if self.link_length <= 0.0:
+            return 'link_length must be positive, got %g' % self.link_length
+        if not isinstance(self.num_links, int) or self.num_links < 1:
+            return 'num_links must be an integer >= 1, got %r' % (self.num_links,)
+        if self.clearance < 0.0:
+            return 'clearance must be >= 0, got %g' % self.clearance
+        if self.aim_distance not in AIM_DISTANCES:
+            return 'aim_distance must be squared or euclidean, got %r' % (self.aim_distance,)
+        if self.max_steps < 1:
+            return 'max_steps must be >= 1'
+        if not isinstance(self.candidates, int) or not 8 <= self.candidates <= 100000:
+            return 'candidates must be an integer in [8, 100000]'
+        direction = np.asarray(self.first_direction, dtype=float)
+        if direction.shape != (3,) or not np.all(np.isfinite(direction)) or \
+                np.linalg.norm(direction) < 1e-9:
+            return 'first_direction must be a non-zero finite 3-vector'
+        if self.first_direction_mode not in ('cap', 'exact'):
+            return 'first_direction_mode must be cap or exact'
+        if self.backward_target not in ('knee', 'start'):
+            return 'backward_target must be knee or start'
+        if self.potential_join not in ('paper', 'continuous'):
+            return 'potential_join must be paper or continuous'
+        if self.vs_rule not in ('greedy', 'rate', 'lookahead'):
+            return 'vs_rule must be greedy, rate or lookahead'
+        if self.final_connection not in ('paper', 'in_range', 'endgame'):
+            return 'final_connection must be paper, in_range or endgame'
+        return None
+
+    def n_grid(self) -> np.ndarray:
+        """Return the n values of ``n_sweep``, stop included, shape (K,)."""
+        start, stop, step = self.n_sweep
+        count = int(math.floor((stop - start) / step + 1e-9)) + 1
+        return np.round(start + step * np.arange(count), 10)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanningProblem:
+    """One planning request.
+
+    Attributes
+    ----------
+    scene : Scene
+        Obstacles and walls; ``scene.distance`` is d_obs.
+    start : ndarray, shape (3,)
+        The start point: the tip's position with the arm straight along +X behind it.
+    goal : ndarray, shape (3,)
+        The target point of the tip.
+    straight_length : float
+        Length of the straight feed along +X from ``start`` before the planned part.
+    config : PlannerConfig
+        Planner parameters.
+    goal_direction : ndarray, shape (3,), optional
+        Approach direction at the goal (the goal pose's x axis) for ES2/VS2; None uses
+        ``config.first_direction``.
+    """
+
+    scene: Scene
+    start: np.ndarray
+    goal: np.ndarray
+    straight_length: float
+    config: PlannerConfig = PlannerConfig()
+    goal_direction: Optional[np.ndarray] = None
+
+    @classmethod
+    def from_scene(cls, scene: Scene, config: Optional[PlannerConfig] = None,
+                   **changes) -> 'PlanningProblem':
+        """Return the problem of a scene: its start, goal and straight feed.
+
+        Parameters
+        ----------
+        scene : Scene
+            The scene (its ``start``, ``goal`` and ``straight_length`` are used).
+        config : PlannerConfig, optional
+            Base configuration (default ``PlannerConfig()``).
+        **changes
+            PlannerConfig fields to override, e.g. ``variant='AUTO'``.
+        """
+        config = dataclasses.replace(config or PlannerConfig(), **changes)
+        return cls(scene=scene, start=np.asarray(scene.start, float),
+                   goal=np.asarray(scene.goal, float),
+                   straight_length=float(scene.straight_length), config=config)
+
+    @property
+    def knee(self) -> np.ndarray:
+        """End of the straight feed, where the planned part begins, shape (3,)."""
+        return np.asarray(self.start, float) + np.array([self.straight_length, 0.0, 0.0])
+
+    @property
+    def length_bounds(self) -> Tuple[float, float]:
+        """Bounds of P_long in Eq. 8: the straight distance start-goal and the feed reach.
+
+        In the paper these are 20 and 23 = straight_length + N L: a longer path pushes the
+        platform past its straight feed before the tip reaches the goal.
+        """
+        lower = float(np.linalg.norm(np.asarray(self.goal, float) - np.asarray(self.start, float)))
+        upper = self.straight_length + self.config.num_links * self.config.link_length
+        return lower, upper
+
+    def validate(self) -> Optional[str]:
+        """Return None when the problem is valid, else the reason it is not."""
+        reason = self.config.validate()
+        if reason:
+            return reason
+        for name in ('start', 'goal'):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape != (3,) or not np.all(np.isfinite(value)):
+                return '%s must be a finite 3-vector, got %r' % (name, getattr(self, name))
+        if not math.isfinite(self.straight_length) or self.straight_length < 0.0:
+            return 'straight_length must be finite and >= 0, got %r' % (self.straight_length,)
+        if self.goal_direction is not None:
+            direction = np.asarray(self.goal_direction, dtype=float)
+            if direction.shape != (3,) or not np.all(np.isfinite(direction)) or \
+                    np.linalg.norm(direction) < 1e-9:
+                return 'goal_direction must be a non-zero finite 3-vector'
+        if np.linalg.norm(np.asarray(self.goal, float) - self.knee) < 1e-9:
+            return 'the goal coincides with the end of the straight feed'
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class PathMetrics:
+    """The honest evaluation of a path (see :mod:`mpemda_ros.evaluation`).
+
+    Attributes
+    ----------
+    P_long : float
+        Path length from the start point through the straight feed to the goal.
+    max_psi_deg : float
+        Largest joint deflection over the whole follow-the-leader motion, degrees.
+    min_d_obs : float
+        Smallest obstacle distance along the whole path (all segments, not only vertices).
+    J : float
+        Eq. 8 (0 when a constraint fails); ``J100`` = 100 J as Table 4 prints it.
+    psi_ok, clearance_ok, length_ok : bool
+        The three constraints of Eq. 8.
+    feasible : bool
+        All three constraints hold.
+    min_body_clearance : float
+        Smallest distance from any link to the obstacles over the motion (beyond the paper).
+    platform_ok : bool
+        The platform stays on its straight feed for the whole motion.
+    """
+
+    P_long: float
+    max_psi_deg: float
+    min_d_obs: float
+    J: float
+    J100: float
+    psi_ok: bool
+    clearance_ok: bool
+    length_ok: bool
+    feasible: bool
+    min_body_clearance: float = float('nan')
+    platform_ok: bool = True
+
+    def as_dict(self) -> dict:
+        """Return the metrics as a JSON-ready dict."""
+        return {key: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
+                for key, v in dataclasses.asdict(self).items()}
+
+
+@dataclasses.dataclass
+class PlanResult:
+    """Result of one planning request.
+
+    Attributes
+    ----------
+    status : PlanStatus
+        What happened.
+    reason : str
+        Why, in words (empty on plain success).
+    variant : str
+        The planner that produced ``path`` (for AUTO: the winning variant).
+    n : float or None
+        The n of that planner (None for VS and APF, whose step varies).
+    path : ndarray, shape (K, 3)
+        The whole path from the start point through the straight feed to the goal (may be
+        partial on failure; empty (0, 3) when nothing was planned).
+    metrics : PathMetrics or None
+        The honest evaluation of ``path`` (None when there is no path to evaluate).
+    planning_ms : float
+        Wall time from the request to the evaluated result.
+    sweep : tuple of PlanResult
+        Every candidate that AUTO or a sweep evaluated (as in Fig. 10).
+    steps : int
+        Planner steps taken.
+    info : dict
+        Planner-specific extras (e.g. J before refinement).
+    """
+
+    status: PlanStatus
+    reason: str = ''
+    variant: str = ''
+    n: Optional[float] = None
+    path: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    metrics: Optional[PathMetrics] = None
+    planning_ms: float = 0.0
+    sweep: Tuple['PlanResult', ...] = ()
+    steps: int = 0
+    info: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def succeeded(self) -> bool:
+        """True when the status is SUCCEEDED."""
+        return self.status is PlanStatus.SUCCEEDED
+
+    def as_dict(self) -> dict:
+        """Return the result as a JSON-ready dict (the CLI's ``--json`` object)."""
+        return {
+            'status': self.status.value,
+            'reason': self.reason,
+            'variant': self.variant,
+            'n': None if self.n is None else float(self.n),
+            'path': np.asarray(self.path, float).tolist(),
+            'metrics': None if self.metrics is None else self.metrics.as_dict(),
+            'planning_ms': float(self.planning_ms),
+            'steps': int(self.steps),
+        }
+
+
+def assemble_path(problem: PlanningProblem, planned: np.ndarray, forward: bool) -> np.ndarray:
+    """Return the whole path start -> knee -> planned points -> goal, shape (K, 3).
+
+    Parameters
+    ----------
+    problem : PlanningProblem
+        Gives start, knee and goal.
+    planned : ndarray, shape (P, 3)
+        The discrete points in planning order (forward: knee first; backward: goal first).
+    forward : bool
+        Planning direction; backward points are reversed.
+    """
+    pts = np.asarray(planned, float)
+    if not forward:
+        pts = pts[::-1]
+    start = np.asarray(problem.start, float)[None, :]
+    parts = [start, problem.knee[None, :], pts]
+    path = np.vstack(parts)
+    keep = np.ones(len(path), bool)
+    keep[1:] = np.linalg.norm(np.diff(path, axis=0), axis=1) > 1e-12
+    return path[keep]
