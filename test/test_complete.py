@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from mpemda_ros import evaluation, follow, invariants, selection, sweep
-from mpemda_ros.planners import plan, PlanningProblem, PlanStatus
+from mpemda_ros.planners import complete, plan, PlanningProblem, PlanStatus
 from mpemda_ros.planners.complete import (
     build_lattice, CLEARANCE_MARGIN, plan_complete, PSI_MARGIN_DEG, segments_clear,
     turn_limit)
@@ -292,17 +292,28 @@ def test_the_hand_path_is_a_lattice_path_of_the_planar_scene():
     assert h == L / 4
 
 
-def test_the_search_finds_the_one_passage_at_its_resolution():
-    """The lattice holds the hand path, so A* must return a path, no longer than it."""
+@pytest.mark.parametrize('weight', [None, 1.0])
+def test_the_search_finds_the_one_passage_at_its_resolution(monkeypatch, weight):
+    """The lattice holds the hand path, so the search must return a path through the gap.
+
+    A* (weight 1) returns one no longer than the hand path; weighted A* one whose planned
+    part is at most ``FIRST_WEIGHT`` times as long.
+    """
     problem = problem_of(planar_scene())
     hand, _ = _hand_path(problem)
-    for variant in WALKS:
-        assert plan(problem_of(problem.scene, variant=variant)).status is not \
-            PlanStatus.SUCCEEDED
+    if weight is None:
+        for variant in WALKS:
+            assert plan(problem_of(problem.scene, variant=variant)).status is not \
+                PlanStatus.SUCCEEDED
+        weight = complete.FIRST_WEIGHT
+    else:
+        monkeypatch.setattr(complete, 'FIRST_WEIGHT', weight)
     result = plan_complete(problem, deadline=time.perf_counter() + BUDGET_S, anytime=False)
     assert_honest(problem, result)
     assert result.info['level'] == 0
-    assert result.metrics.P_long <= evaluation.path_length(hand) + 1e-9
+    feed = problem.straight_length
+    assert result.metrics.P_long - feed <= weight * (evaluation.path_length(hand) - feed) + \
+        1e-9
     cross = _crossing(result.path, 13.0)
     assert 1.5 + 0.6 < cross[1] < 3.5 - 0.6
     assert np.all(np.abs(result.path[:, 2]) < 1e-12)      # the plane z = 0

@@ -17,7 +17,7 @@ Every step is a chord of length l in [L, 1.25 L] whose direction turns by at mos
 against the previous one; the first step turns by at most theta against +X, the straight
 feed (the junction at the knee obeys the rule), and the last step, onto the goal, obeys it
 too. theta is the largest angle below psi_max whose Eq. 9 bound,
-2 [theta - asin(sin(theta) / 2)], stays :data:`PSI_MARGIN_DEG` below psi_limit (39.83 deg
+2 [theta - asin(sin(theta) / 2)], stays :data:`PSI_MARGIN_DEG` below psi_limit (39.79 deg
 for the paper's 40 / 42.5: Eq. 9 at 40 deg gives 42.506, above the limit). With n = 1
 (l_1 = L, gamma_1 = psi_max, Eq. 14) Eq. 9 is exact and tight (paper_notes.md, point 4);
 a longer chord is an n = 1 step followed by a straight run, and while the path keeps every
@@ -34,43 +34,54 @@ Positions are ``knee + h (i, j, k)`` with integer i, j, k and h = L / 4 (level 0
 (level 1); the steps are the integer vectors u with 4 <= |u| <= 5 (level 0: 264 of them, no
 direction farther than 10.3 deg from one of them) or 8 <= |u| <= 10 (level 1: 2066, 4.4 deg),
 times h. A state is (position, last step) - a finite set within the reach - and a step's
-segment is a function of the state it leads to, so duplicates are exact: each state is
-expanded at most once (Euclidean h is consistent) and its parent is the one of least
-length. Children of a state: every step within theta of its last step (26-32 at level 0)
-whose segment keeps the clearance.
+segment is a function of the state it leads to, so duplicates are exact: a state keeps
+the parent of least length found. Children of a state: every step within theta of its
+last step (26-32 at level 0) whose segment keeps the clearance.
 
 Search: cost g = planned length from the knee, heuristic = straight distance to the goal
-(admissible and consistent), a state is pruned when ``|start - knee| + g + heuristic``
-reaches P_max of Eq. 8. At every expanded state the straight connection to the goal is
-tried (length >= L, within theta, clear) and queued with its exact cost, so the first
-complete path popped is the shortest one of the lattice. A segment is clear by sphere
-tracing on the exact d_obs of ``problem.scene`` (1-Lipschitz: from a point at distance d
-the ball of radius d - c' is free, so the trace steps by d - c' until the free balls of the
-two end points meet), with c' = clearance + :data:`CLEARANCE_MARGIN` (the evaluation's
-min d_obs is a lower bound within half its sampling spacing). A trace gives up after
-:data:`TRACE_STEPS` steps, rejecting the segment (conservative).
+(admissible and consistent), f = g + w heuristic with w = :data:`FIRST_WEIGHT` for the first
+feasible path (weighted A*, Pohl 1970: its planned length is at most w times the shortest
+of the lattice) and w = 1 in the anytime runs (A*: the shortest). A state is pruned when
+``|start - knee| + g + heuristic`` reaches P_max of Eq. 8; a state reached again with a
+shorter g is queued again, even after its expansion (so the pruning never loses a path).
+At every expanded state the straight connection to the goal is tried (length >= L, within
+theta, clear) and queued with its exact cost (an analytic expansion). A segment is clear
+when the free balls of d_obs cover it (:func:`segments_clear`, exact: d_obs of
+``problem.scene`` is exact and 1-Lipschitz), at c' = clearance + :data:`CLEARANCE_MARGIN`
+(the evaluation's min d_obs is a lower bound within half its sampling spacing).
 
 Completeness (precisely): every segment accepted keeps d_obs > c' along its whole length,
-and every segment of true clearance at least c' + 1.25 L / TRACE_STEPS (0.02 for L = 2) is
-accepted. Hence, with respect to one lattice level: if there is a sequence of lattice steps
-from the knee whose turns are at most theta, whose segments have that clearance, whose
-last state connects to the goal by the rule above and whose length is below the reach, the
-search returns a path (the shortest such one that passes the honest evaluation, given
-the time); when it exhausts the level, no such sequence exists at that level (the reason
-says 'exhausted'). Paths that exist only between lattice points, or need a turn above
-theta, or a step shorter than L, are not covered: resolution completeness, not
-completeness.
+and every segment of true clearance above c' + length 2^-(CLEAR_ROUNDS + 1) (7.6e-5 for a
+connection of 10, 1.9e-5 for a step of 2.5) is accepted. Hence, with respect to one
+lattice level: if there is a sequence of lattice steps from the knee whose turns are at
+most theta (the first against +X), whose segments have that clearance, whose last state
+connects to the goal by the rule above and whose length is below the reach, the search
+returns a path (given the time: the states are finitely many), unless every such path
+fails the honest evaluation; when it exhausts the level, no such sequence exists at that
+level (the reason says 'exhausted'; then level 1 is searched). Paths that exist only
+between lattice points, or need a turn above theta, or a step shorter than L, are not
+covered: this is resolution completeness, not completeness.
 
 Anytime
 -------
-The first feasible path is the shortest at clearance c' (its J of Eq. 8 is small: the
-path grazes the obstacles). Until the deadline the search is run again with a larger
-clearance or a smaller turn limit (:data:`ANYTIME_RUNS`); each run is cut where no
-completion can beat the best J so far (:class:`mpemda_ros.evaluation.CompletionBound`) and
-ends at its first feasible path. The best J is returned.
+The first feasible path is nearly the shortest at clearance c' (its J of Eq. 8 is small:
+the path grazes the obstacles). Until the deadline the search is run again with a larger
+clearance, a smaller turn limit or the finer level (:data:`ANYTIME_RUNS`); each run prunes
+the states from which no completion can beat the best J so far
+(:class:`mpemda_ros.evaluation.CompletionBound`, with the smallest d_obs at the points of
+the state's own branch) and ends at its first feasible path of a higher J. The best J is
+returned: which runs finish depends on the time left, so on the machine's load. (The
+J-optimal refinement of :mod:`mpemda_ros.refine` can follow, as for any planner.)
 
-Budget: :func:`plan_complete` checks the deadline and ``cancel`` at every expansion; a
-candidate is evaluated only while :data:`EVALUATION_RESERVE_S` of the budget is left.
+Known limits: a path whose first step must turn by more than theta (up to psi_max) at the
+knee is not on the lattice; the first feasible path of a hard scene may take most of a
+second (the heuristic ignores the turn limit).
+
+Budget: :func:`plan_complete` checks ``cancel`` before every batch of expansions and the
+deadline too, less the duration of the last batch (a batch expands at most :data:`BATCH`
+states with at most :data:`BATCH_CHILDREN` children); the search stops
+:data:`EVALUATION_RESERVE_S` (plus :data:`BODY_RESERVE_S` when the whole-body clearance is
+asked for) before the deadline, and a candidate is evaluated only while that much is left.
 """
 
 import dataclasses
@@ -96,8 +107,14 @@ PSI_MARGIN_DEG = 0.25
 CLEARANCE_MARGIN = 0.01
 #: Lattice levels: steps are integer vectors of norm in [4, 5] * 2^level, times L / 4 / 2^level.
 LEVELS = 2
-#: States expanded together (their distances in shared calls).
+#: The weight of the heuristic in the first run (weighted A*): on 30 random paper-like
+#: scenes 1.3 finds the first feasible path in 25 ms (median; 48 ms p95) instead of 82 ms
+#: (423 ms) with 1.0, as many of them, 0.1 longer on average.
+FIRST_WEIGHT = 1.3
+#: States expanded together (their distances in shared calls), while their children number
+#: at most :data:`BATCH_CHILDREN` (one state at least).
 BATCH = 8
+BATCH_CHILDREN = 320
 #: The clearance test of a segment gives up (rejects it) after this many rounds.
 CLEAR_ROUNDS = 16
 #: A free radius d - c' below this (m) counts as touching the clearance shell.
@@ -304,7 +321,8 @@ class _Search:
                 cache[(level, int(index[row]))] = value
         return out
 
-    def run(self, lattice: Lattice, level: int, clearance: float) -> _Outcome:
+    def run(self, lattice: Lattice, level: int, clearance: float,
+            weight: float = 1.0) -> _Outcome:
         """Run A* once on ``lattice`` at clearance c'.
 
         It ends at its first feasible path whose J beats ``bound.best_J`` (0 before the first
@@ -333,10 +351,12 @@ class _Search:
         low_d = {root: float(self.distance_at(level, np.array([root // count]), knee[None])[0])}
         tie = itertools.count()
         start_h = float(np.linalg.norm(goal - knee))
-        heap = [(start_h, start_h, next(tie), root, 0.0, False)]
+        heap = [(weight * start_h, start_h, next(tie), root, 0.0, False)]
         outcome = _Outcome('exhausted')
+        last = 0.0                            # the duration of the last batch
         while heap:
-            if time.perf_counter() > self.stop:
+            now = time.perf_counter()
+            if now + last > self.stop:
                 outcome.status = 'time'
                 break
             if self.cancel is not None and self.cancel():
@@ -358,12 +378,17 @@ class _Search:
                     outcome.status, outcome.path, outcome.metrics = 'found', path, metrics
                     break
                 continue
-            batch, batch_g = [], []
+            batch, batch_g, children = [], [], 0
             while heap and len(batch) < BATCH and not heap[0][5]:
+                key = heap[0][3]
+                more = len(successors[key % count])
+                if batch and children + more > BATCH_CHILDREN:
+                    break
                 _, _, _, key, g, _ = heapq.heappop(heap)
                 if g <= best_g[key]:          # else stale: the state has a shorter g now
                     batch.append(key)
                     batch_g.append(g)
+                    children += more
             if not batch:
                 continue
             self.expanded += len(batch)
@@ -423,8 +448,9 @@ class _Search:
                 parent[child] = batch[owner[row]]
                 low_d[child] = float(child_mind[row])
                 h_child = float(rest[row])
-                heapq.heappush(heap, (g_child + h_child, h_child, next(tie), child, g_child,
-                                      False))
+                heapq.heappush(heap, (g_child + weight * h_child, h_child, next(tie), child,
+                                      g_child, False))
+            last = time.perf_counter() - now
         return outcome
 
 
@@ -547,7 +573,8 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
     quick = _quick_reason(problem, clearance)
     if quick:
         return _result(PlanStatus.NO_PATH, 'no feasible path: %s' % quick, started, None, info)
-    search = _Search(problem, cancel, deadline - EVALUATION_RESERVE_S)
+    reserve = EVALUATION_RESERVE_S + (BODY_RESERVE_S if cfg.body_clearance else 0.0)
+    search = _Search(problem, cancel, deadline - reserve)
     turn = turn_limit(cfg.psi_max_deg, cfg.psi_limit_deg)
     info['turn_deg'] = math.degrees(turn)
     best: Optional[_Outcome] = None
@@ -555,7 +582,7 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
     exhausted: List[int] = []
     for level in range(LEVELS):
         lattice = build_lattice(float(cfg.link_length), turn, level)
-        outcome = search.run(lattice, level, clearance)
+        outcome = search.run(lattice, level, clearance, FIRST_WEIGHT)
         info['runs'].append(_run_info(level, clearance, turn, outcome))
         if outcome.status == 'cancelled':
             return _result(PlanStatus.CANCELLED, 'cancelled by the caller after %d expansions'
