@@ -78,7 +78,7 @@ knee is not on the lattice; the first feasible path of a hard scene may take mos
 second (the heuristic ignores the turn limit).
 
 Budget: :func:`plan_complete` checks ``cancel`` before every batch of expansions and the
-deadline too, less the duration of the last batch (a batch expands at most :data:`BATCH`
+deadline too, less the duration of the longest batch so far (a batch expands at most :data:`BATCH`
 states with at most :data:`BATCH_CHILDREN` children); the search stops
 :data:`EVALUATION_RESERVE_S` (plus :data:`BODY_RESERVE_S` when the whole-body clearance is
 asked for) before the deadline, and a candidate is evaluated only while that much is left.
@@ -300,6 +300,7 @@ class _Search:
         self.bound = evaluation.CompletionBound(problem)
         self.distances: Dict[Tuple[int, int], float] = {}
         self.expanded = 0
+        self.slowest = 0.0                    # the longest batch so far (s)
         self.candidates = 0
         self.evaluated = 0
 
@@ -353,10 +354,9 @@ class _Search:
         start_h = float(np.linalg.norm(goal - knee))
         heap = [(weight * start_h, start_h, next(tie), root, 0.0, False)]
         outcome = _Outcome('exhausted')
-        last = 0.0                            # the duration of the last batch
         while heap:
             now = time.perf_counter()
-            if now + last > self.stop:
+            if now + self.slowest > self.stop:
                 outcome.status = 'time'
                 break
             if self.cancel is not None and self.cancel():
@@ -450,7 +450,7 @@ class _Search:
                 h_child = float(rest[row])
                 heapq.heappush(heap, (g_child + weight * h_child, h_child, next(tie), child,
                                       g_child, False))
-            last = time.perf_counter() - now
+            self.slowest = max(self.slowest, time.perf_counter() - now)
         return outcome
 
 
