@@ -6,6 +6,7 @@ and the honest evaluation; the budget and the cancel callback are kept; and the 
 search finds the one passage of a planar scene that a hand-built lattice path proves.
 """
 
+import dataclasses
 import math
 import os
 import time
@@ -239,6 +240,10 @@ def test_a_goal_within_the_clearance_is_no_path_at_once():
 def test_an_invalid_problem_is_a_value():
     result = plan_complete(problem_of(behind_scene(), n=0.5))
     assert result.status is PlanStatus.INVALID_INPUT and 'n must be' in result.reason
+    no_scene = dataclasses.replace(problem_of(behind_scene()), scene=None)
+    result = plan_complete(no_scene)
+    assert result.status is PlanStatus.INVALID_INPUT and 'invalid scene' in result.reason
+    assert result.variant == 'COMPLETE' and result.info['stage'] == 'complete'
 
 
 @pytest.mark.parametrize('k', [0, 1, 5])

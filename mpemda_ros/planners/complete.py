@@ -103,8 +103,8 @@ DEFAULT_BUDGET_S = 1.0
 #: The turn limit's Eq. 9 bound stays this far below psi_limit (deg).
 PSI_MARGIN_DEG = 0.25
 #: The search keeps this much more than the required clearance: the evaluation's min d_obs
-#: is a lower bound within PATH_SPACING / 2 = 0.005 of the true minimum.
-CLEARANCE_MARGIN = 0.01
+#: is a lower bound within PATH_SPACING / 2 of the true minimum, so it stays above c.
+CLEARANCE_MARGIN = evaluation.PATH_SPACING
 #: Lattice levels: steps are integer vectors of norm in [4, 5] * 2^level, times L / 4 / 2^level.
 LEVELS = 2
 #: The weight of the heuristic in the first run (weighted A*): on 30 random paper-like
@@ -523,12 +523,14 @@ def _quick_reason(problem: PlanningProblem, clearance: float) -> Optional[str]:
         return 'the goal lies beyond the feed reach P_max = %.3f' % high
     ends = scene.distance(np.vstack([start, knee, goal]))
     if ends[2] <= clearance:
-        return 'the goal lies within the clearance (d_obs %.3f <= %.3f)' % (ends[2], clearance)
+        return 'the goal lies within the search clearance (d_obs %.3f <= %.3f)' % (
+            ends[2], clearance)
     if feed > 0.0 and not segments_clear(scene, start[None], knee[None], ends[:1], ends[1:2],
                                          clearance)[0]:
-        return 'the straight feed does not keep the clearance %.3f' % clearance
+        return 'the straight feed does not keep the search clearance %.3f' % clearance
     if ends[1] <= clearance:
-        return 'the knee lies within the clearance (d_obs %.3f <= %.3f)' % (ends[1], clearance)
+        return 'the knee lies within the search clearance (d_obs %.3f <= %.3f)' % (
+            ends[1], clearance)
     return None
 
 
@@ -541,13 +543,15 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
     problem : PlanningProblem
         The request (validated here: an invalid one gives INVALID_INPUT).
     cancel : callable, optional
-        Returns True to stop (CANCELLED); checked at every expansion.
+        Returns True to stop (CANCELLED); called before every batch of expansions (at
+        most :data:`BATCH` states, one scene query per round of their clearance tests).
     deadline : float, optional
         Absolute ``time.perf_counter()`` value to return by; default: now +
         :data:`DEFAULT_BUDGET_S`.
     anytime : bool
         After the first feasible path, keep searching for a higher J until the deadline
-        (default); False returns the first one, the shortest path of the lattice.
+        (default); False returns the first one, whose planned length is within
+        :data:`FIRST_WEIGHT` times the shortest of the lattice.
 
     Returns
     -------
@@ -570,7 +574,11 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
     cfg = problem.config
     clearance = float(cfg.clearance) + CLEARANCE_MARGIN
     info: dict = {'first_feasible_ms': None, 'runs': []}
-    quick = _quick_reason(problem, clearance)
+    try:
+        quick = _quick_reason(problem, clearance)
+    except (AttributeError, TypeError, ValueError) as error:
+        return _result(PlanStatus.INVALID_INPUT, 'invalid scene: %s' % error, started, None,
+                       info)
     if quick:
         return _result(PlanStatus.NO_PATH, 'no feasible path: %s' % quick, started, None, info)
     reserve = EVALUATION_RESERVE_S + (BODY_RESERVE_S if cfg.body_clearance else 0.0)
