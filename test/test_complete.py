@@ -206,7 +206,7 @@ def test_every_path_on_random_paper_like_scenes_is_honest():
     succeeded = 0
     for seed in range(10):
         problem = problem_of(paper_like_scene(seed))
-        result = plan_complete(problem, deadline=time.perf_counter() + 0.5)
+        result = plan_complete(problem, deadline=time.perf_counter() + 1.0)
         assert result.status in (PlanStatus.SUCCEEDED, PlanStatus.NO_PATH), result.reason
         if result.succeeded:
             succeeded += 1

@@ -108,8 +108,8 @@ CLEARANCE_MARGIN = evaluation.PATH_SPACING
 #: Lattice levels: steps are integer vectors of norm in [4, 5] * 2^level, times L / 4 / 2^level.
 LEVELS = 2
 #: The weight of the heuristic in the first run (weighted A*): on 30 random paper-like
-#: scenes 1.3 finds the first feasible path in 25 ms (median; 48 ms p95) instead of 82 ms
-#: (423 ms) with 1.0, as many of them, 0.1 longer on average.
+#: scenes (test_complete's) 1.3 finds the first feasible path in 22-25 ms (median; 48-57 ms
+#: p95) instead of 82 ms (423 ms) with 1.0, on as many scenes, 0.1 longer on average.
 FIRST_WEIGHT = 1.3
 #: States expanded together (their distances in shared calls), while their children number
 #: at most :data:`BATCH_CHILDREN` (one state at least).
