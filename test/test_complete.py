@@ -174,6 +174,14 @@ def test_the_walks_fail_where_complete_finds_a_path(constructed_results, name):
     assert_honest(problem, result)
 
 
+def test_the_first_feasible_path_does_not_depend_on_time(constructed_results):
+    """Without the anytime runs the search is deterministic: the same path at any budget."""
+    problem, result = constructed_results['gap']
+    again = plan_complete(problem, deadline=time.perf_counter() + 2 * BUDGET_S, anytime=False)
+    assert np.array_equal(again.path, result.path)
+    assert again.info['expanded'] == result.info['expanded']
+
+
 def test_the_pocket_path_goes_around_the_tube(constructed_results):
     _, result = constructed_results['pocket']
     middle = result.path[np.argmin(np.abs(result.path[:, 0] - 13.0))]
