@@ -97,7 +97,7 @@ def cloud_scene(scene, points, voxel_size: float):
 def in_process(scene, points, voxel_size: float, repeats: int) -> dict:
     """Time conversion, scene (KD-tree) and planning for one cloud; return the row."""
     from mpemda_ros import conversions
-    from mpemda_ros.planners import plan
+    from mpemda_ros.pipeline import plan
     msg = conversions.xyz_to_pointcloud2(points, 'world')
     conv, build, planning, total = [], [], [], []
     result = None

@@ -73,7 +73,7 @@ def obstacle_pair(scene, seed: int = 0):
     Both plans (paper scene plus one sphere of radius SPHERE_RADIUS, ES3 n = 1.5) succeed.
     """
     from mpemda_ros.evaluation import path_min_distance
-    from mpemda_ros.planners import plan
+    from mpemda_ros.pipeline import plan
     cfg = {'variant': VARIANT, 'n': 1.5}
     rng = np.random.default_rng(seed)
     p0 = plan(common.problem_for(scene, **cfg)).path
@@ -97,7 +97,7 @@ def obstacle_pair(scene, seed: int = 0):
 
 def goal_pair(scene):
     """Return two goals that ES3 plans feasibly to (with different paths)."""
-    from mpemda_ros.planners import plan
+    from mpemda_ros.pipeline import plan
     found = []
     for goal in GOALS:
         problem = common.problem_for(scene.replace(goal=np.asarray(goal, float)),
@@ -326,7 +326,7 @@ def node_stages(scene, ca, cb, repeats: int) -> dict:
     process (``node.main``).
     """
     from mpemda_ros import cables, conversions, evaluation, follow, invariants, node, sweep
-    from mpemda_ros.planners import plan
+    from mpemda_ros.pipeline import plan
     sa, sb = _with_sphere(scene, ca), _with_sphere(scene, cb)
     # As the node plans: without the whole-body clearance, which follows the path.
     pa = common.problem_for(sa, variant=VARIANT, n=1.5, body_clearance=False)

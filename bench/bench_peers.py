@@ -151,7 +151,7 @@ def run_peer(modules, scene, problem, planner: str, clearance: float, budget_s: 
 def run_ours(scene, repeats: int) -> dict:
     """Time AUTO (and AUTO+refine when available) on the same scene."""
     from mpemda_ros.evaluation import evaluate_path
-    from mpemda_ros.planners import plan
+    from mpemda_ros.pipeline import plan
     cases = [('AUTO', {'variant': 'AUTO'})]
     if common.refine_available():
         cases.append(('AUTO+refine', {'variant': 'AUTO', 'refine': True}))

@@ -30,9 +30,9 @@ GOAL_AUTO_MS = 100.0
 
 def cases():
     """Return the (label, config dict) of every benchmarked planner."""
-    from mpemda_ros.planners import VARIANTS
+    from mpemda_ros.pipeline import variants
     # common.problem_for starts from the node's configuration (module docstring).
-    out = [(v, {'variant': v, 'n': 1.5}) for v in VARIANTS]
+    out = [(v, {'variant': v, 'n': 1.5}) for v in variants()]
     if common.refine_available():
         out.append(('AUTO+refine', {'variant': 'AUTO', 'refine': True}))
     return out
@@ -51,7 +51,7 @@ def time_cases(problems: dict, repeats: int) -> dict:
     84 ms and 127 ms in two windows a minute apart when each case ran all its repeats at
     once).
     """
-    from mpemda_ros.planners import plan
+    from mpemda_ros.pipeline import plan
     out = {label: ([], []) for label in problems}
     rounds = max(1, min(ROUNDS, repeats))
     for index in range(rounds):
@@ -139,10 +139,11 @@ def markdown(rows: dict, repeats: int) -> str:
 
 def goals(rows: dict, refine: bool) -> str:
     """Return the goal lines (met or not) of the rows."""
-    from mpemda_ros.planners import VARIANTS_MPE_MDA
-    singles = {k: r for k, r in rows.items() if k in VARIANTS_MPE_MDA and
+    from mpemda_ros.pipeline import MPE_MDA, variants
+    family = variants(MPE_MDA)
+    singles = {k: r for k, r in rows.items() if k in family and
                r['metrics'] and r['metrics']['feasible']} or \
-        {k: r for k, r in rows.items() if k in VARIANTS_MPE_MDA}
+        {k: r for k, r in rows.items() if k in family}
     best = min(singles, key=lambda k: singles[k]['planning_ms']['median'])
     t_best = singles[best]['planning_ms']
     t_auto = rows['AUTO']['planning_ms']

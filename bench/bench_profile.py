@@ -48,7 +48,7 @@ def pyinstrument_text(fn) -> str:
 
 def run(quick: bool) -> dict:
     """Profile every case; return the data and write profile.txt."""
-    from mpemda_ros.planners import plan
+    from mpemda_ros.pipeline import plan
     data = []
     text = []
     for label, problem in cases(quick):

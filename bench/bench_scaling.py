@@ -56,7 +56,7 @@ def random_obstacles(count: int, x_range, keep_clear, seed: int = 0) -> tuple:
 
 def time_case(problem, repeats: int) -> dict:
     """Plan ``repeats`` times and once under cProfile; return times, status and split."""
-    from mpemda_ros.planners import plan
+    from mpemda_ros.pipeline import plan
     result = plan(problem)
     times = []
     for _ in range(repeats):

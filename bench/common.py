@@ -202,7 +202,7 @@ def problem_for(scene, **config):
 
     The config starts from :data:`NODE_CONFIG`.
     """
-    from mpemda_ros.planners import PlannerConfig, PlanningProblem
+    from mpemda_ros.problem import PlannerConfig, PlanningProblem
     return PlanningProblem(scene=scene, start=np.asarray(scene.start, float),
                            goal=np.asarray(scene.goal, float),
                            straight_length=float(scene.straight_length),
@@ -220,6 +220,7 @@ TERMS = (
     (os.path.join('mpemda_ros', 'sweep.py'), 'motion'),
     (os.path.join('mpemda_ros', 'evaluation.py'), 'evaluation'),
     (os.path.join('mpemda_ros', 'planners'), 'planner'),
+    (os.path.join('mpemda_ros', 'pipeline.py'), 'planner'),
     (os.path.join('mpemda_ros', 'selection.py'), 'planner'),
     (os.path.join('mpemda_ros', 'potential.py'), 'planner'),
     (os.path.join('mpemda_ros', 'refine.py'), 'refine'),

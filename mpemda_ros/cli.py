@@ -18,8 +18,8 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
-from mpemda_ros import planners
-from mpemda_ros.planners import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
+from mpemda_ros import cables, follow, pipeline, plotting
+from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
 from mpemda_ros.resources import default_scene_path
 from mpemda_ros.scene import load_scene, SceneError
 
@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog='mpemda-plan', description='Plan MPE-MDA paths offline (no ROS needed).')
     parser.add_argument('--scene', default=None,
                         help='scene YAML file (default: the installed paper scene)')
-    parser.add_argument('--variant', default='ES3', choices=planners.VARIANTS,
+    parser.add_argument('--variant', default='ES3', choices=pipeline.variants(),
                         help='planner (default ES3)')
     parser.add_argument('--n', type=float, default=1.5, help='small links per link (>= 1)')
     parser.add_argument('--n-sweep', type=float, nargs=3, metavar=('START', 'STOP', 'STEP'),
@@ -86,9 +86,9 @@ def make_problem(scene, variant: str, n: float, args: argparse.Namespace) -> Pla
 def run_variant(problem: PlanningProblem, sweep: bool) -> PlanResult:
     """Plan one variant, over its n grid when ``sweep`` (MPE-MDA variants only)."""
     variant = problem.config.variant
-    if sweep and variant in planners.VARIANTS_MPE_MDA:
-        return planners.sweep(problem, variant)
-    return planners.plan(problem)
+    if sweep and variant in pipeline.variants(pipeline.MPE_MDA):
+        return pipeline.sweep(problem, variant)
+    return pipeline.plan(problem)
 
 
 def report_rows(scene, args: argparse.Namespace) -> List[dict]:
@@ -122,7 +122,7 @@ def format_report(rows: Sequence[dict]) -> str:
         lines.append('| %s | %s %s %s | %s | %.2f | %.2f | %.2f | %s |' % (
             row['variant'], n, ours, result.status.value, paper_n, paper[0], paper[1],
             paper[2], paper_j))
-    best = [r['result'] for r in rows if r['variant'] in planners.VARIANTS_MPE_MDA and
+    best = [r['result'] for r in rows if r['variant'] in pipeline.variants(pipeline.MPE_MDA) and
             r['result'].metrics is not None and r['result'].metrics.feasible]
     if best:
         top = max(best, key=lambda r: r.metrics.J)
@@ -152,11 +152,10 @@ def result_json(result: PlanResult, problem: PlanningProblem, motion: bool,
     """Return the ``--json`` object (with ``motion`` when asked)."""
     data = result.as_dict()
     if 'J_before' in result.info:
-        # The refinement's effect (issue 9): J x 100 before and after, and its own time.
+        # The refinement's effect: J x 100 before and after, and its own time.
         data['refine'] = {key: result.info.get(key) for key in (
             'J_before', 'J_after', 'refine_ms', 'refined', 'refine_reason')}
     if motion and len(result.path) >= 2:
-        from mpemda_ros import cables, follow
         arm = follow.ArmModel(num_links=problem.config.num_links,
                               link_length=problem.config.link_length)
         full = follow.compute_motion(result.path, arm, problem.straight_length,
@@ -180,7 +179,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(format_report(rows))
         print('report time: %.0f ms' % ((time.perf_counter() - started) * 1e3))
         if args.plot:
-            from mpemda_ros import plotting
             plotting.plot_paths(scene, [r['result'] for r in rows], args.plot)
         return 0
     problem = make_problem(scene, args.variant, args.n, args)
@@ -190,7 +188,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     else:
         print(summary_line(result))
     if args.plot:
-        from mpemda_ros import plotting
         results = list(result.sweep) if result.sweep else [result]
         plotting.plot_paths(scene, results if args.sweep or args.variant == 'AUTO'
                             else [result], args.plot)

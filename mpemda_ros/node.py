@@ -46,7 +46,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from mpemda_ros import (cables, conversions, evaluation, follow, invariants, planners,
+from mpemda_ros import (cables, conversions, evaluation, follow, invariants, pipeline,
                         resources, sweep)
 from mpemda_ros import scene as scene_mod
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
@@ -93,7 +93,7 @@ def _int_range(low: int, high: int) -> List[IntegerRange]:
 #: config/planner.yaml. Ranges are coarse bounds; the exact rules are in validate_settings.
 PARAMETERS: Dict[str, Tuple[object, str, Optional[Tuple[float, float]],
                             Optional[Tuple[int, int]]]] = {
-    'variant': ('ES3', 'planner: ' + ' '.join(planners.VARIANTS), None, None),
+    'variant': ('ES3', 'planner: ' + ' '.join(pipeline.variants()), None, None),
     'n': (1.5, 'virtual small links per link (real, >= 1), Eq. 10-14', (1.0, 100.0), None),
     'n_sweep': ([1.0, 3.0, 0.1], '[start, stop, step] of the n grid that AUTO runs', None,
                 None),
@@ -180,7 +180,8 @@ def validate_settings(settings: Dict[str, object]) -> Optional[str]:
                  'cables.radius', 'cables.disc_offset', 'feed_speed', 'setpoint_rate'):
         if not math.isfinite(float(settings[name])):
             return '%s must be finite, got %r' % (name, settings[name])
-    reason = planner_config(settings).validate()
+    reason = pipeline.unknown_variant(str(settings['variant'])) or \
+        planner_config(settings).validate()
     if reason:
         return reason
     for name in ('cables.radius', 'cables.disc_offset', 'feed_speed', 'setpoint_rate'):
@@ -679,7 +680,7 @@ class PlannerNode(Node):
                                   config=planner_config(settings),
                                   goal_direction=snap['goal_direction'])
         self._mark('prepare')
-        result = planners.plan(problem, cancel=lambda: self._stale(preempt))
+        result = pipeline.plan(problem, cancel=lambda: self._stale(preempt))
         self._mark('plan')
         if not result.succeeded:
             self._flush_log()  # before the outcome's own log lines

@@ -18,9 +18,6 @@ from mpemda_ros.scene import Scene
 #: A callable that returns True when the caller wants the planner to stop.
 CancelCallback = Callable[[], bool]
 
-VARIANTS_MPE_MDA = ('ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3')
-VARIANTS_APF = ('APF1', 'APF2', 'APF3', 'APF4')
-VARIANTS = VARIANTS_MPE_MDA + VARIANTS_APF + ('AUTO',)
 AIM_DISTANCES = ('squared', 'euclidean')
 
 
@@ -44,7 +41,8 @@ class PlannerConfig:
     Attributes
     ----------
     variant : str
-        One of :data:`VARIANTS`.
+        The name of a registered planner (:func:`mpemda_ros.pipeline.variants`; the
+        pipeline checks it, this type does not know the registry).
     n : float
         Number of virtual small links per link (real, >= 1), Eq. 10-14.
     n_sweep : tuple of float
@@ -71,7 +69,7 @@ class PlannerConfig:
         The fixed first direction of ES2/VS2 (the paper's (0, 0, 1)).
     first_direction_mode : str
         ``'cap'``: the first selection cap is centred on ``first_direction``;
-        ``'exact'``: the first step is taken exactly along it (paper_notes.md, point 7).
+        ``'exact'``: the first step is taken exactly along it (docs/paper_notes.md, point 7).
     backward_target : str
         Where the backward planners (ES2, ES3, VS2, VS3) are attracted to: ``'knee'``
         (the end of the straight feed, (7, 0, 0) in the paper) or ``'start'``.
@@ -88,11 +86,11 @@ class PlannerConfig:
         ``'paper'``: stop when the target is within one step and join it straight
         (Section III); ``'in_range'``: join only when that closing segment lies inside the
         selection range (and, for backward plans, meets the straight feed within the
-        first point's range), else keep stepping (paper_notes.md, point 5);
+        first point's range), else keep stepping (docs/paper_notes.md, point 5);
         ``'endgame'``: near the target, prefer the candidates from which that in-range
         closing is possible at the next step, then join as ``'paper'`` does.
     vs_rule : str
-        How VS picks n_{w+1} (paper_notes.md, point 6): ``'greedy'`` (minimum E over the
+        How VS picks n_{w+1} (docs/paper_notes.md, point 6): ``'greedy'`` (minimum E over the
         union of the caps: collapses to n = 1), ``'rate'`` (largest potential decrease per
         unit step length) or ``'lookahead'`` (the same over two steps).
     """
@@ -119,9 +117,13 @@ class PlannerConfig:
     vs_rule: str = 'lookahead'
 
     def validate(self) -> Optional[str]:
-        """Return None when the configuration is valid, else the reason it is not."""
-        if self.variant not in VARIANTS:
-            return 'unknown variant %r (expected one of %s)' % (self.variant, ' '.join(VARIANTS))
+        """Return None when the configuration is valid, else the reason it is not.
+
+        Whether a planner is registered as ``variant`` is the registry's question
+        (:func:`mpemda_ros.pipeline.unknown_variant`), asked by the pipeline and the shells.
+        """
+        if not isinstance(self.variant, str):
+            return 'variant must be a string, got %r' % (self.variant,)
         numbers = {
             'n': self.n, 'psi_max_deg': self.psi_max_deg, 'psi_limit_deg': self.psi_limit_deg,
             'link_length': self.link_length, 'clearance': self.clearance}

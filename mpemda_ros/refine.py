@@ -1,7 +1,7 @@
-"""J-optimal refinement of a planned path (beyond the paper; issue 9).
+"""J-optimal refinement of a planned path (beyond the paper).
 
 The greedy MPE-MDA step rule stops at a path whose score J of Eq. 8 is far from the best
-that the scene allows (paper_notes.md, point 10). :func:`refine_path` moves the path's
+that the scene allows (docs/paper_notes.md, point 10). :func:`refine_path` moves the path's
 points to maximise J subject to the three constraints of Eq. 8, then verifies the result
 with the same honest evaluation as the planners (:func:`mpemda_ros.evaluation.evaluate_path`)
 and keeps the input when the result is not better.

@@ -6,8 +6,8 @@ import time
 import numpy as np
 import pytest
 
+from mpemda_ros.pipeline import plan
 from mpemda_ros.planners import apf
-from mpemda_ros.planners import plan
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.scene import Cuboid, load_scene, Pose, Scene, Sphere
 

@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from mpemda_ros.planners import PlannerConfig, PlanningProblem, PlanStatus
+from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.planners.mpemda import _result, _walk_for, plan_mpemda, plan_mpemda_batch
 from mpemda_ros.scene import load_scene, Pose, Scene, Sphere
 from mpemda_ros import selection

@@ -6,10 +6,10 @@ import os
 import numpy as np
 import pytest
 
-from mpemda_ros.evaluation import CompletionBound, evaluate_path
-from mpemda_ros.planners import plan, PlannerConfig, PlanningProblem, PlanStatus
-from mpemda_ros.planners import _run_grid, _select
+from mpemda_ros.evaluation import evaluate_path
+from mpemda_ros.pipeline import _run_grid, _select, CompletionBound, plan
 from mpemda_ros.planners.mpemda import plan_mpemda_batch
+from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.scene import load_scene
 
 PAPER = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'config',

@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from mpemda_ros import follow, invariants, planners
+from mpemda_ros import follow, invariants, pipeline
 from mpemda_ros.node import FEED_STEP
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.resources import default_scene_path
@@ -19,7 +19,7 @@ def plan_and_motion():
     problem = PlanningProblem(scene=load_scene(default_scene_path()), start=np.zeros(3),
                               goal=np.array([20.0, 0, 0]), straight_length=7.0,
                               config=PlannerConfig())
-    result = planners.plan(problem)
+    result = pipeline.plan(problem)
     assert result.status is PlanStatus.SUCCEEDED
     motion = follow.compute_motion(result.path, follow.ArmModel(), 7.0, feed_step=FEED_STEP)
     return problem, result, motion

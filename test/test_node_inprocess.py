@@ -29,7 +29,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from mpemda_ros import conversions as conv
 from mpemda_ros import evaluation, node as node_mod, resources
 from mpemda_ros import scene as scene_mod
-from mpemda_ros.planners import PlanResult, PlanStatus
+from mpemda_ros.problem import PlanResult, PlanStatus
 
 TIMEOUT = 10.0
 NODE = node_mod.NODE_NAME
@@ -627,8 +627,8 @@ class _BlockingPlanner:
 def test_obstacles_preempt_a_goal_plan_once(fresh, monkeypatch):
     """A new obstacle set preempts a running plan that did not react to obstacles yet."""
     planner, client = fresh
-    fake = _BlockingPlanner(node_mod.planners.plan)
-    monkeypatch.setattr(node_mod.planners, 'plan', fake)
+    fake = _BlockingPlanner(node_mod.pipeline.plan)
+    monkeypatch.setattr(node_mod.pipeline, 'plan', fake)
     after = client.count('path')
     client.publish_goal([19.0, 0.0, 0.0])
     assert fake.started.wait(TIMEOUT)
@@ -645,8 +645,8 @@ def test_obstacles_do_not_preempt_a_plan_for_obstacles(fresh, monkeypatch):
     planner, client = fresh
     assert all(r.successful for r in client.set_parameters(replan_policy='always'))
     assert wait_idle(planner)
-    fake = _BlockingPlanner(node_mod.planners.plan, block_s=0.6)
-    monkeypatch.setattr(node_mod.planners, 'plan', fake)
+    fake = _BlockingPlanner(node_mod.pipeline.plan, block_s=0.6)
+    monkeypatch.setattr(node_mod.pipeline, 'plan', fake)
     client.obstacles_pub.publish(MarkerArray(markers=[sphere_marker(8, (3, 3, 3), 0.3)]))
     assert fake.started.wait(TIMEOUT)
     for k in range(10):

@@ -1,17 +1,18 @@
 """MPE-MDA planners and their honest evaluation on the paper's scene and constructed cases."""
 
+import json
 import math
 import os
 
 import numpy as np
 import pytest
 
-from mpemda_ros import follow
+from mpemda_ros import cli, follow
 from mpemda_ros.evaluation import objective_J, path_length
-from mpemda_ros.planners import (
-    plan, PlannerConfig, PlanningProblem, PlanStatus, registry, sweep, VARIANTS,
-    VARIANTS_MPE_MDA)
+from mpemda_ros.pipeline import (
+    MPE_MDA, plan, register, registry, sweep, unknown_variant, unregister, variants)
 from mpemda_ros.planners.mpemda import plan_mpemda
+from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
 from mpemda_ros.scene import load_scene, Scene, Sphere, Pose
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -36,11 +37,52 @@ def empty_scene(goal=(20.0, 0.0, 0.0)):
 def sweeps(scene):
     """Each MPE-MDA variant over the default n grid (computed once for the module)."""
     return {variant: sweep(problem_for(scene, variant=variant), variant)
-            for variant in VARIANTS_MPE_MDA}
+            for variant in variants(MPE_MDA)}
 
 
-def test_every_variant_is_registered():
-    assert set(VARIANTS) <= set(registry())
+def test_the_registry_lists_the_papers_planners_and_auto():
+    """Independent truth: the ten algorithms of Table 4 and AUTO, in the table's order."""
+    assert variants() == ('ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3', 'APF1', 'APF2', 'APF3',
+                          'APF4', 'AUTO')
+    assert variants(MPE_MDA) == ('ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3')
+    assert variants('APF') == ('APF1', 'APF2', 'APF3', 'APF4')
+    assert tuple(registry()) == variants()
+    assert unknown_variant('ES1') is None and unknown_variant('APF1', MPE_MDA)
+    with pytest.raises(ValueError):
+        register('ES1', family=MPE_MDA)(lambda problem, cancel=None: None)
+
+
+def test_a_new_planner_is_one_registration(scene, capsys):
+    """A toy planner registered once: plan() runs and evaluates it, the CLI offers it."""
+    calls = []
+
+    def toy(problem, cancel=None):
+        calls.append(problem.config.variant)
+        path = np.vstack([problem.start, problem.knee, problem.goal])
+        return PlanResult(status=PlanStatus.SUCCEEDED, variant='TOY', path=path, steps=1)
+
+    register('TOY', family='toy')(toy)
+    try:
+        assert variants()[-1] == 'TOY' and variants('toy') == ('TOY',)
+        result = plan(problem_for(scene, variant='TOY'))
+        assert calls == ['TOY'] and result.variant == 'TOY' and result.steps == 1
+        # The pipeline evaluated the toy's path: P_long of start -> knee -> goal.
+        knee = scene.start + np.array([scene.straight_length, 0.0, 0.0])
+        length = np.linalg.norm(knee - scene.start) + np.linalg.norm(scene.goal - knee)
+        assert result.metrics.P_long == pytest.approx(length, abs=1e-12)
+        assert cli.build_parser().parse_args(['--variant', 'TOY']).variant == 'TOY'
+        code = cli.main(['--variant', 'TOY', '--json'])
+        printed = json.loads(capsys.readouterr().out)
+        assert printed['variant'] == 'TOY' and printed['status'] == result.status.value
+        assert code == (0 if result.succeeded else 1) and len(calls) == 2
+    finally:
+        unregister('TOY')
+    assert 'TOY' not in variants()
+    gone = plan(problem_for(scene, variant='TOY'))
+    assert gone.status is PlanStatus.INVALID_INPUT and 'no planner registered as' in gone.reason
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(['--variant', 'TOY'])
+    capsys.readouterr()
 
 
 def test_table4_J_column_is_eq8_of_its_other_columns():
@@ -55,7 +97,7 @@ def test_table4_J_column_is_eq8_of_its_other_columns():
     assert objective_J(16.71, 57.35, 0.17, (20.0, 23.0))[0] == 0.0
 
 
-@pytest.mark.parametrize('variant', VARIANTS_MPE_MDA)
+@pytest.mark.parametrize('variant', variants(MPE_MDA))
 def test_every_variant_finds_a_feasible_path_in_its_sweep(sweeps, variant):
     best = sweeps[variant]
     assert best.status is PlanStatus.SUCCEEDED, best.reason
@@ -65,7 +107,7 @@ def test_every_variant_finds_a_feasible_path_in_its_sweep(sweeps, variant):
                                  if r.status is PlanStatus.SUCCEEDED)
 
 
-@pytest.mark.parametrize('variant', VARIANTS_MPE_MDA)
+@pytest.mark.parametrize('variant', variants(MPE_MDA))
 def test_metrics_are_recomputed_independently(scene, sweeps, variant):
     """P_long, min d_obs (dense sampling) and max psi (brute-force chain) agree."""
     best = sweeps[variant]
@@ -83,7 +125,7 @@ def test_metrics_are_recomputed_independently(scene, sweeps, variant):
     joints = follow.joint_positions(path, np.linspace(0.0, feed_end, 4000), arm)
     assert np.linalg.norm(joints[-1, -1] - path[-1]) < 1e-9
     grid_max = float(np.degrees(follow.deflection_angles(joints)).max())
-    # The motion is sampled (issue 5: max psi stable to 0.05 deg under step halving).
+    # The motion is sampled (max psi stable to 0.05 deg under step halving).
     assert grid_max <= best.metrics.max_psi_deg + 0.05
     assert grid_max >= best.metrics.max_psi_deg - 0.3
     J, *_ = objective_J(best.metrics.P_long, best.metrics.max_psi_deg, best.metrics.min_d_obs,
@@ -157,7 +199,7 @@ def test_vs_differs_from_es_with_n_1(scene, sweeps):
 
 
 def test_greedy_vs_collapses_to_n_1(scene):
-    """paper_notes.md point 6: the literal rule picks n = 1 after the first step."""
+    """docs/paper_notes.md point 6: the literal rule picks n = 1 after the first step."""
     greedy = plan_mpemda(problem_for(scene, variant='VS3', n=1.0, vs_rule='greedy'), 'VS3', 1.0)
     es = plan_mpemda(problem_for(scene, variant='ES3', n=1.0), 'ES3', 1.0)
     assert set(greedy.info['chosen_n']) == {1.0}

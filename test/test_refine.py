@@ -1,4 +1,4 @@
-"""J-optimal refinement (issue 9): better than its input, honest, deterministic, cancellable."""
+"""J-optimal refinement: better than its input, honest, deterministic, cancellable."""
 
 import json
 import math
@@ -9,8 +9,8 @@ import pytest
 
 from mpemda_ros import cli, follow
 from mpemda_ros.evaluation import evaluate_path
-from mpemda_ros.planners import (
-    plan, PlanningProblem, PlanStatus, VARIANTS_MPE_MDA)
+from mpemda_ros.pipeline import MPE_MDA, plan, variants
+from mpemda_ros.problem import PlanningProblem, PlanStatus
 from mpemda_ros.refine import plot_J_vs_time, refine_path
 from mpemda_ros.scene import HalfSpace, load_scene, Pose, Scene, Sphere
 
@@ -31,7 +31,7 @@ def problem_for(scene, **changes):
 @pytest.fixture(scope='module')
 def planned(scene):
     """Each MPE-MDA variant at its default n, unrefined (computed once for the module)."""
-    return {variant: plan(problem_for(scene, variant=variant)) for variant in VARIANTS_MPE_MDA}
+    return {variant: plan(problem_for(scene, variant=variant)) for variant in variants(MPE_MDA)}
 
 
 def independent_metrics(scene, path):
@@ -67,7 +67,7 @@ def test_auto_refined_beats_bit_star_on_the_paper_scene(scene):
     assert np.array_equal(result.path[-1], scene.goal)
 
 
-@pytest.mark.parametrize('variant', VARIANTS_MPE_MDA)
+@pytest.mark.parametrize('variant', variants(MPE_MDA))
 def test_never_worse_and_keeps_every_constraint(scene, planned, variant):
     problem = problem_for(scene, variant=variant)
     result = planned[variant]

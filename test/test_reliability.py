@@ -22,7 +22,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 import yaml
 
-from mpemda_ros import conversions as conv, follow, invariants, node as node_mod, planners
+from mpemda_ros import conversions as conv, follow, invariants, node as node_mod, pipeline
 from mpemda_ros import resources, scene as scene_mod
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from ros_helpers import planner_in_process, status_values, wait_idle, wait_status, wait_until
@@ -41,7 +41,7 @@ def honest():
     scene = paper_scene()
     problem = PlanningProblem(scene=scene, start=np.zeros(3), goal=np.array([20.0, 0, 0]),
                               straight_length=7.0, config=PlannerConfig())
-    result = planners.plan(problem)
+    result = pipeline.plan(problem)
     assert result.status is PlanStatus.SUCCEEDED
     motion = follow.compute_motion(result.path, follow.ArmModel(), 7.0,
                                    feed_step=node_mod.FEED_STEP)
@@ -115,7 +115,7 @@ def _replan(client):
 
 def test_invariant_violation_in_node_is_reported_not_published(ros, monkeypatch):
     planner, client = ros
-    real_plan = planners.plan
+    real_plan = pipeline.plan
     blocked = {}
 
     def falsified(problem, cancel=None):
@@ -130,7 +130,7 @@ def test_invariant_violation_in_node_is_reported_not_published(ros, monkeypatch)
     assert wait_idle(planner)
     before = path_of(client.latest('path'))
     paths, diag = client.count('path'), client.count('diagnostics')
-    monkeypatch.setattr(node_mod.planners, 'plan', falsified)
+    monkeypatch.setattr(node_mod.pipeline, 'plan', falsified)
     _replan(client)
     status = wait_status(client, diag, lambda s: 'INVARIANT_VIOLATED' in s.message)
     assert status is not None, 'the falsified result was not reported'
@@ -141,7 +141,7 @@ def test_invariant_violation_in_node_is_reported_not_published(ros, monkeypatch)
     assert client.count('path') == paths, 'a plan breaking its claims was published'
     assert np.allclose(path_of(client.latest('path')), before)
     # The next (honest) request is published again.
-    monkeypatch.setattr(node_mod.planners, 'plan', real_plan)
+    monkeypatch.setattr(node_mod.pipeline, 'plan', real_plan)
     diag = client.count('diagnostics')
     _replan(client)
     assert client.wait('path', paths) is not None
@@ -150,7 +150,7 @@ def test_invariant_violation_in_node_is_reported_not_published(ros, monkeypatch)
 
 def test_planner_exception_is_caught_reported_and_next_request_served(ros, monkeypatch):
     planner, client = ros
-    real_plan = planners.plan
+    real_plan = pipeline.plan
     calls = []
 
     def raises_once(problem, cancel=None):
@@ -159,7 +159,7 @@ def test_planner_exception_is_caught_reported_and_next_request_served(ros, monke
             raise RuntimeError('injected planner fault')
         return real_plan(problem, cancel)
     assert wait_idle(planner)
-    monkeypatch.setattr(node_mod.planners, 'plan', raises_once)
+    monkeypatch.setattr(node_mod.pipeline, 'plan', raises_once)
     paths, diag = client.count('path'), client.count('diagnostics')
     _replan(client)
     status = wait_status(client, diag, lambda s: 'injected planner fault' in s.message)

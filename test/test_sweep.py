@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mpemda_ros import follow, sweep
-from mpemda_ros.planners import plan
+from mpemda_ros.pipeline import plan
 from mpemda_ros.problem import PlannerConfig, PlanningProblem
 from mpemda_ros.scene import load_scene, Scene, Sphere
 

@@ -4,7 +4,7 @@ All four treat the tip as a point robot that starts at the end of the straight f
 (``problem.knee``, (7, 0, 0) in the paper) and is attracted to the goal in 3D; the
 returned path is ``assemble_path(problem, points, True)`` (start -> knee -> points), like
 the MPE-MDA planners, and its honest evaluation is left to
-:func:`mpemda_ros.planners.plan`.
+:func:`mpemda_ros.pipeline.plan`.
 
 =======  ===========================================================================
 APF1     Classic attractive/repulsive APF (Khatib 1986), fixed-step gradient descent.
@@ -76,7 +76,6 @@ from typing import Callable, List, Optional, Tuple
 
 import numpy as np
 
-from mpemda_ros.planners.base import register
 from mpemda_ros.problem import (
     assemble_path, CancelCallback, PlanningProblem, PlanResult, PlanStatus)
 
@@ -494,7 +493,6 @@ def _finish_descent(problem: PlanningProblem, variant: str, descent: _Descent,
                    info)
 
 
-@register('APF1')
 def plan_apf1(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
               params: ApfParams = DEFAULT_PARAMS) -> PlanResult:
     """Plan with the classic APF (Khatib 1986): fixed-step descent of the classic field.
@@ -549,7 +547,6 @@ def _hexagon_probes(axis: np.ndarray, radii: np.ndarray) -> np.ndarray:
     return np.asarray(radii, float)[:, None, None] * dirs[None]
 
 
-@register('APF2')
 def plan_apf2(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
               params: ApfParams = DEFAULT_PARAMS) -> PlanResult:
     """Plan with the improved APF of Fan et al. [17]: distance-corrected repulsion + hexagon.
@@ -640,7 +637,6 @@ def _hexagon_escape(problem: PlanningProblem, field: ApfField, lock: np.ndarray,
     return flat[flat_best].copy()
 
 
-@register('APF3')
 def plan_apf3(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
               params: ApfParams = DEFAULT_PARAMS) -> PlanResult:
     """Plan with the classic APF and the backtracking-filling escape of Wu et al. [15].
@@ -748,7 +744,6 @@ def _sample_box(problem: PlanningProblem, margin: float) -> Tuple[np.ndarray, np
     return low, high
 
 
-@register('APF4')
 def plan_apf4(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
               params: ApfParams = DEFAULT_PARAMS) -> PlanResult:
     """Plan with an APF-guided random tree as in Wang et al. [18] / Wu et al. [19].
