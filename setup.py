@@ -21,7 +21,7 @@ setup(
     ],
     # ROS client libraries (rclpy and the message packages) come from the ROS distro or,
     # in a venv, from the ROS wheels that scripts/bootstrap.sh installs: never from here.
-    install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML'],
+    install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML', 'threadpoolctl'],
     extras_require={
         'plot': ['matplotlib'],
         'test': ['pytest', 'hypothesis', 'flake8', 'flake8-quotes', 'pydocstyle'],

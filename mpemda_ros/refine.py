@@ -55,14 +55,16 @@ Measured on the paper's scene (2 cores, loaded): ES3's best path (n = 1.2), J x 
 """
 
 import contextlib
-import ctypes
 import dataclasses
+import functools
 import math
+import threading
 import time
-from typing import Callable, Iterator, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.optimize import minimize
+from threadpoolctl import ThreadpoolController
 
 from mpemda_ros.evaluation import evaluate_path, path_length
 from mpemda_ros.problem import PathMetrics, PlanningProblem
@@ -88,31 +90,38 @@ _MARGIN = 1e-6   # keeps the logs finite at the bounds
 FTOL = 1e-6
 
 
+@functools.lru_cache(maxsize=None)
+def _blas_controller() -> ThreadpoolController:
+    """Return the controller of the BLAS libraries loaded (once: scanning costs ~2 ms)."""
+    return ThreadpoolController()
+
+
+_blas_lock = threading.Lock()
+_blas_users: List[Any] = [0, None]   # refinements running, the limiter they share
+
+
 @contextlib.contextmanager
 def _single_blas_thread() -> Iterator[None]:
-    """Run the block with one OpenBLAS thread in the calling thread (restored afterwards).
+    """Run the block with one BLAS thread (restored when the last such block ends).
 
     SLSQP works on small dense matrices: on a loaded 2-core machine OpenBLAS's worker
     threads make it several times slower (measured 500 ms against 80 ms for 40
-    iterations). ``openblas_set_num_threads_local`` (OpenBLAS >= 0.3.27) changes the
-    calling thread only; anything unavailable (no OpenBLAS, not Linux) is a no-op.
+    iterations). The limit (:mod:`threadpoolctl`) is process-wide, so concurrent
+    refinements share one: the first sets it and the last restores the original limits
+    (each restoring its own would leave the limit at 1 when they overlap).
     """
-    restore = []
-    try:
-        with open('/proc/self/maps') as maps:
-            libraries = sorted({line.split()[-1] for line in maps
-                                if 'openblas' in line.lower() and '.so' in line})
-        for library in libraries:
-            setter = ctypes.CDLL(library).openblas_set_num_threads_local
-            setter.restype, setter.argtypes = ctypes.c_int, [ctypes.c_int]
-            restore.append((setter, setter(1)))
-    except (OSError, AttributeError, IndexError):
-        pass
+    with _blas_lock:
+        if _blas_users[0] == 0:
+            _blas_users[1] = _blas_controller().limit(limits=1, user_api='blas')
+        _blas_users[0] += 1
     try:
         yield
     finally:
-        for setter, previous in restore:
-            setter(previous)
+        with _blas_lock:
+            _blas_users[0] -= 1
+            if _blas_users[0] == 0:
+                _blas_users[1].restore_original_limits()
+                _blas_users[1] = None
 
 
 class _Stop(Exception):

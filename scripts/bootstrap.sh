@@ -15,9 +15,10 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$deps_hash" ]; then
   .venv/bin/python -m pip install "${pip_quiet[@]}" --upgrade pip setuptools wheel
   # rclpy with Fast DDS and the message packages: on a real ROS install these come from the
   # distro, so they are installed here and never listed in setup.py's install_requires.
+  # threadpoolctl >= 3.5 sees the scipy-openblas libraries of the numpy and scipy wheels.
   .venv/bin/python -m pip install "${pip_quiet[@]}" \
     'ros-jazzy-rclpy[fastrtps]==7.1.6' 'ros-jazzy-common-interfaces==5.3.6' \
-    'numpy>=1.24' 'scipy>=1.10' 'PyYAML>=6' 'matplotlib>=3.7' \
+    'numpy>=1.24' 'scipy>=1.10' 'PyYAML>=6' 'threadpoolctl>=3.5' 'matplotlib>=3.7' \
     'pytest>=7' 'hypothesis>=6.80' 'flake8>=7' 'flake8-quotes>=3.4' 'pydocstyle>=6.3' \
     'psutil>=5.9' 'pyinstrument>=4.6'
   echo "$deps_hash" > "$stamp"

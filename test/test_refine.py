@@ -6,12 +6,13 @@ import os
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from mpemda_ros import cli, follow
 from mpemda_ros.evaluation import evaluate_path
 from mpemda_ros.pipeline import MPE_MDA, plan, variants
 from mpemda_ros.problem import PlanningProblem, PlanStatus
-from mpemda_ros.refine import plot_J_vs_time, refine_path
+from mpemda_ros.refine import _single_blas_thread, plot_J_vs_time, refine_path
 from mpemda_ros.scene import HalfSpace, load_scene, Pose, Scene, Sphere
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -211,3 +212,26 @@ def test_other_scenes(scene):
     empty = one.replace(obstacles=(), walls=())
     kept = refine_path(problem_for(empty), path)
     assert not kept.improved and np.array_equal(kept.path, path)
+
+
+def test_single_blas_thread_limits_and_restores_even_when_overlapping():
+    """Inside every guard BLAS has one thread; the last guard to end restores the original.
+
+    Independent truth: threadpoolctl's own report of the loaded BLAS libraries. Two guards
+    that overlap (as two refinements in two threads do) must not leave the limit at 1.
+    """
+    def blas_threads():
+        return [lib['num_threads'] for lib in threadpool_info() if lib['user_api'] == 'blas']
+
+    if not blas_threads():
+        pytest.skip('no BLAS library that threadpoolctl controls')
+    with threadpool_limits(2, user_api='blas'):    # a known original, whatever the machine
+        original = blas_threads()
+        first, second = _single_blas_thread(), _single_blas_thread()
+        first.__enter__()
+        assert set(blas_threads()) == {1}
+        second.__enter__()
+        first.__exit__(None, None, None)
+        assert set(blas_threads()) == {1}       # the second refinement still runs
+        second.__exit__(None, None, None)
+        assert blas_threads() == original
