@@ -62,6 +62,7 @@ def plot_arm_motion(motion: Any, scene: Optional[Any] = None, path: Optional[Any
     if count < 1:
         raise ValueError(f'count must be >= 1, got {count}')
     try:
+        # Imported here for start-up time: matplotlib is optional and slow to import.
         import matplotlib
         matplotlib.use('Agg')
         import matplotlib.pyplot as plt
@@ -153,6 +154,7 @@ def plot_paths(scene: Any, results: Sequence[Any], filename: str = 'paths.png',
     str
         ``filename``.
     """
+    # Imported here for start-up time: matplotlib is optional and slow to import.
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt

@@ -537,6 +537,7 @@ def plot_J_vs_time(entries: Sequence[Tuple[str, float, float]], filename: str,
     str
         The file written.
     """
+    # Imported here for start-up time: matplotlib is optional and slow to import.
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt

@@ -26,6 +26,7 @@ def share_directory() -> str:
     candidates = []
     if os.environ.get('AMENT_PREFIX_PATH'):
         try:
+            # Imported here: an optional dependency, present in a ROS installation only.
             from ament_index_python.packages import get_package_share_directory
             candidates.append(get_package_share_directory(PACKAGE_NAME))
         except (ImportError, LookupError, OSError):
