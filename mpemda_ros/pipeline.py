@@ -13,7 +13,7 @@ selection (feasible, highest J).
 
 The table of planners is at the end of this module: one registration line per name, in
 the order of :func:`variants`. Adding a planner is its module under
-``mpemda_ros/planners/`` plus one line there. The table lives here, not in
+``mpemda_ros/planners/`` plus one line in that table. The table lives here, not in
 :mod:`mpemda_ros.planners`, because AUTO is a name of the same list but not a planner of
 that layer: it is a search over the MPE-MDA planners with this module's evaluation,
 pruning and selection, so the planners' layer (which this module imports) cannot name it.
