@@ -1,7 +1,7 @@
-"""J-optimal refinement of a planned path (beyond the paper; issue 9).
+"""J-optimal refinement of a planned path (beyond the paper).
 
 The greedy MPE-MDA step rule stops at a path whose score J of Eq. 8 is far from the best
-that the scene allows (paper_notes.md, point 10). :func:`refine_path` moves the path's
+that the scene allows (docs/paper_notes.md, point 10). :func:`refine_path` moves the path's
 points to maximise J subject to the three constraints of Eq. 8, then verifies the result
 with the same honest evaluation as the planners (:func:`mpemda_ros.evaluation.evaluate_path`)
 and keeps the input when the result is not better.
@@ -55,14 +55,16 @@ Measured on the paper's scene (2 cores, loaded): ES3's best path (n = 1.2), J x 
 """
 
 import contextlib
-import ctypes
 import dataclasses
+import functools
 import math
+import threading
 import time
-from typing import Callable, Iterator, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.optimize import minimize
+from threadpoolctl import ThreadpoolController
 
 from mpemda_ros.evaluation import evaluate_path, path_length
 from mpemda_ros.problem import PathMetrics, PlanningProblem
@@ -88,31 +90,38 @@ _MARGIN = 1e-6   # keeps the logs finite at the bounds
 FTOL = 1e-6
 
 
+@functools.lru_cache(maxsize=None)
+def _blas_controller() -> ThreadpoolController:
+    """Return the controller of the BLAS libraries loaded (once: scanning costs ~2 ms)."""
+    return ThreadpoolController()
+
+
+_blas_lock = threading.Lock()
+_blas_users: List[Any] = [0, None]   # refinements running, the limiter they share
+
+
 @contextlib.contextmanager
 def _single_blas_thread() -> Iterator[None]:
-    """Run the block with one OpenBLAS thread in the calling thread (restored afterwards).
+    """Run the block with one BLAS thread (restored when the last such block ends).
 
     SLSQP works on small dense matrices: on a loaded 2-core machine OpenBLAS's worker
     threads make it several times slower (measured 500 ms against 80 ms for 40
-    iterations). ``openblas_set_num_threads_local`` (OpenBLAS >= 0.3.27) changes the
-    calling thread only; anything unavailable (no OpenBLAS, not Linux) is a no-op.
+    iterations). The limit (:mod:`threadpoolctl`) is process-wide, so concurrent
+    refinements share one: the first sets it and the last restores the original limits
+    (each restoring its own would leave the limit at 1 when they overlap).
     """
-    restore = []
-    try:
-        with open('/proc/self/maps') as maps:
-            libraries = sorted({line.split()[-1] for line in maps
-                                if 'openblas' in line.lower() and '.so' in line})
-        for library in libraries:
-            setter = ctypes.CDLL(library).openblas_set_num_threads_local
-            setter.restype, setter.argtypes = ctypes.c_int, [ctypes.c_int]
-            restore.append((setter, setter(1)))
-    except (OSError, AttributeError, IndexError):
-        pass
+    with _blas_lock:
+        if _blas_users[0] == 0:
+            _blas_users[1] = _blas_controller().limit(limits=1, user_api='blas')
+        _blas_users[0] += 1
     try:
         yield
     finally:
-        for setter, previous in restore:
-            setter(previous)
+        with _blas_lock:
+            _blas_users[0] -= 1
+            if _blas_users[0] == 0:
+                _blas_users[1].restore_original_limits()
+                _blas_users[1] = None
 
 
 class _Stop(Exception):
@@ -528,6 +537,7 @@ def plot_J_vs_time(entries: Sequence[Tuple[str, float, float]], filename: str,
     str
         The file written.
     """
+    # Imported here for start-up time: matplotlib is optional and slow to import.
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
