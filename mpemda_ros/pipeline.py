@@ -7,9 +7,8 @@
 whose status says whether the three constraints of Eq. 8 hold. It never raises for a bad
 problem (INVALID_INPUT) and never hangs (step caps, ``cancel`` checked at every step).
 :func:`sweep` runs one MPE-MDA variant over the n grid; AUTO (:func:`plan_auto`) runs all of
-them and prunes the candidates that cannot win (:class:`CompletionBound`,
-:func:`J_upper_bound`, :func:`max_psi_lower_bound`); both pick the winner with the same
-selection (feasible, highest J).
+them and prunes the candidates that cannot win (the bounds of J in :mod:`mpemda_ros.bounds`);
+both pick the winner with the same selection (feasible, highest J).
 
 The table of planners is at the end of this module: one registration line per name, in
 the order of :func:`variants`. Adding a planner is its module under
@@ -24,25 +23,22 @@ names through the re-exported :func:`variants`, :func:`registry` and
 """
 
 import dataclasses
-import math
 import time
-from typing import Any, List, Optional
+from typing import List, Optional
 
 import numpy as np
 
-from mpemda_ros.evaluation import (arm_model, evaluate_path, objective_J, path_length,
-                                   path_min_distance, paths_min_distance)
+from mpemda_ros.bounds import CompletionBound, J_upper_bound, max_psi_lower_bound
+from mpemda_ros.evaluation import evaluate_path, path_length, paths_min_distance
 from mpemda_ros.planners import apf
 from mpemda_ros.planners.mpemda import plan_mpemda, plan_mpemda_batch
 from mpemda_ros.planners.registry import (PlannerFunction, register, registry,
                                           unknown_variant, unregister, variants)
 from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanResult, PlanStatus
 from mpemda_ros.refine import refine_path
-from mpemda_ros.sweep import sweep_limits
 
-__all__ = ['APF', 'AUTO', 'CompletionBound', 'J_upper_bound', 'MPE_MDA', 'PRUNE_SPACING',
-           'cancel_requested', 'max_psi_lower_bound', 'plan', 'plan_auto', 'register',
-           'registry', 'sweep', 'unknown_variant', 'unregister', 'variants']
+__all__ = ['APF', 'AUTO', 'MPE_MDA', 'PRUNE_SPACING', 'cancel_requested', 'plan', 'plan_auto',
+           'register', 'registry', 'sweep', 'unknown_variant', 'unregister', 'variants']
 
 #: Families of the table: the MPE-MDA variants (the names that the batched walks of
 #: :func:`mpemda_ros.planners.mpemda.plan_mpemda_batch` take, hence the names that
@@ -233,11 +229,11 @@ def _run_grid(problem: PlanningProblem, variant_names, n_values, cancel,
     pruning):
 
     * a walk whose every completion scores J below it is abandoned before its next step
-      (:class:`CompletionBound`);
+      (:class:`mpemda_ros.bounds.CompletionBound`);
     * a walk that reached its target is evaluated over its whole motion only when an upper
       bound of its J that needs no motion (max psi >= 0, the coarse path clearance), and
       then one from a subsample of the sweep (a lower bound of max psi), can beat it
-      (:func:`J_upper_bound`, :func:`max_psi_lower_bound`).
+      (:mod:`mpemda_ros.bounds`).
 
     Skipped and abandoned candidates carry the cheap metrics and ``info['pruned'] = True``.
     """
@@ -361,133 +357,6 @@ def _violation(problem: PlanningProblem, result: PlanResult) -> float:
     excess += max(0.0, m.P_long - high) / max(high - low, 1e-9)
     excess += max(0.0, low - m.P_long) / max(high - low, 1e-9)
     return excess
-
-
-def J_upper_bound(problem: PlanningProblem, path: np.ndarray,
-                  max_psi_lower: float = 0.0, min_d_obs: Optional[float] = None) -> float:
-    """Return an upper bound of J for a path without computing its whole motion.
-
-    Used to skip the motion of sweep candidates that cannot beat the best one found.
-
-    Parameters
-    ----------
-    problem : PlanningProblem
-        Limits and scene.
-    path : ndarray, shape (K, 3)
-        The whole path.
-    max_psi_lower : float
-        A lower bound of the path's max psi in degrees (0, or
-        :func:`max_psi_lower_bound`).
-    min_d_obs : float, optional
-        :func:`~mpemda_ros.evaluation.path_min_distance` of ``path`` if already known.
-    """
-    cfg = problem.config
-    P_long = path_length(path)
-    min_d = path_min_distance(problem.scene, path) if min_d_obs is None else float(min_d_obs)
-    J, _, _, _ = objective_J(P_long, max_psi_lower, min_d, problem.length_bounds,
-                             cfg.psi_limit_deg, cfg.clearance)
-    return J
-
-
-class CompletionBound:
-    """An upper bound of J over every completion of unfinished walks (AUTO's early stop).
-
-    A walk from its origin to its target has so far ``travelled`` and is ``remaining``
-    away; the path it would end with passes through every discrete point chosen so far.
-    Hence, by the triangle inequality and because min d_obs is a minimum along the path:
-
-    * P_long >= |start - knee| + travelled + remaining (the planned part runs from the knee
-      to the goal, in either planning direction);
-    * min d_obs <= the smallest d_obs at the chosen points (the lower bound of
-      :func:`~mpemda_ros.evaluation.path_min_distance` cannot exceed any sampled distance);
-    * max psi >= ``max_psi_low``, 0 or the largest deflection at the vertex events that the
-      walk has fixed already (both batches of :mod:`mpemda_ros.planners.mpemda`: the chord
-      pair from a chosen point toward the goal, once it lies within the planned part,
-      ``vertex_deflections``; the sweep of the evaluation samples every vertex event,
-      :func:`mpemda_ros.sweep.sweep_limits`).
-
-    J of Eq. 8 grows with min d_obs and falls with P_long (above P_min), and is 0 when a
-    constraint fails, so ``(psi_limit - psi) (d - clearance)^3 / (P - P_min)^3`` with those bounds
-    is at least the J of any completion (0 when ``d <= clearance`` or ``P >= P_max``, inf
-    when ``P <= P_min``). A walk whose bound lies below :attr:`best_J`, the best J of the
-    candidates already evaluated, cannot win and is abandoned.
-    """
-
-    def __init__(self, problem: PlanningProblem) -> None:
-        cfg = problem.config
-        self.best_J = 0.0
-        self._feed = float(np.linalg.norm(problem.knee - np.asarray(problem.start, float)))
-        self._low, self._high = problem.length_bounds
-        self._psi_limit = float(cfg.psi_limit_deg)
-        self._clearance = float(cfg.clearance)
-
-    def upper(self, travelled: np.ndarray, remaining: np.ndarray,
-              min_d_obs: np.ndarray, max_psi_low: Any = 0.0) -> np.ndarray:
-        """Return the bound of J for walks (W,) from their travelled, remaining and min d_obs.
-
-        Parameters
-        ----------
-        travelled, remaining, min_d_obs : ndarray, shape (W,)
-            Planned length so far, straight distance to the target and the smallest d_obs
-            at the chosen points (inf while none is chosen).
-        max_psi_low : float or ndarray, shape (W,)
-            A lower bound of each completion's max psi (degrees, class docstring).
-        """
-        p_long = self._feed + np.asarray(travelled, float) + np.asarray(remaining, float)
-        excess = np.asarray(min_d_obs, float) - self._clearance
-        over = p_long - self._low
-        margin = self._psi_limit - np.asarray(max_psi_low, float)
-        with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
-            bound = margin * excess ** 3 / over ** 3
-        bound = np.where(over <= 0.0, np.inf, bound)
-        return np.where((excess <= 0.0) | (p_long >= self._high) | (margin <= 0.0), 0.0,
-                        bound)
-
-    def reason(self, steps: int, travelled: float, remaining: float, min_d_obs: float,
-               max_psi_low: float = 0.0) -> str:
-        """Return the reason recorded for a walk abandoned after ``steps`` steps."""
-        upper = float(self.upper(travelled, remaining, min_d_obs, max_psi_low))
-        return 'abandoned after step %d: no completion can score J above %.4f, below the ' \
-            'best J %.4f found' % (steps, upper, self.best_J) + \
-            (' (max psi >= %.2f deg)' % max_psi_low if max_psi_low > 0.0 else '')
-
-    def hopeless(self, travelled: np.ndarray, remaining: np.ndarray,
-                 min_d_obs: np.ndarray, max_psi_low: Any = 0.0) -> np.ndarray:
-        """Return which walks (W,) cannot beat :attr:`best_J` (none while it is 0)."""
-        if self.best_J <= 0.0:
-            return np.zeros(np.shape(travelled), bool)
-        return self.upper(travelled, remaining, min_d_obs, max_psi_low) < self.best_J
-
-    def hopeless_one(self, travelled: float, remaining: float, min_d_obs: float,
-                     max_psi_low: float = 0.0) -> bool:
-        """Return :meth:`hopeless` of one walk, in plain floats (a VS walk asks every step)."""
-        if self.best_J <= 0.0:
-            return False
-        p_long = self._feed + travelled + remaining
-        excess = min_d_obs - self._clearance
-        margin = self._psi_limit - max_psi_low
-        if excess <= 0.0 or p_long >= self._high or margin <= 0.0:
-            return True                       # every completion fails: J = 0
-        over = p_long - self._low
-        if over <= 0.0 or math.isinf(excess):
-            return False
-        return margin * excess ** 3 / over ** 3 < self.best_J
-
-
-def max_psi_lower_bound(problem: PlanningProblem, path: np.ndarray,
-                        subsample: int = 12) -> float:
-    """Return a lower bound of the evaluated max psi (degrees) from a coarse sample.
-
-    Every ``subsample``-th chord of the sweep's grid (:func:`mpemda_ros.sweep.sweep_limits`):
-    a subset of the samples of the full evaluation, so its largest deflection cannot exceed
-    the evaluated one (up to rounding); 0 when the motion cannot be computed.
-    """
-    try:
-        coarse = sweep_limits(path, arm_model(problem), problem.straight_length,
-                              subsample=subsample)
-    except ValueError:
-        return 0.0
-    return float(coarse.max_psi_deg)
 
 
 def _mpemda_planner(variant: str) -> PlannerFunction:

@@ -18,7 +18,7 @@ LAYERS = (
     ('geometry and kinematics', ('__init__', 'scene', 'scene_families', 'potential',
                                  'selection', 'follow', 'cables', 'resources')),
     ('problem types', ('problem',)),
-    ('path sweep and evaluation', ('sweep', 'evaluation', 'invariants')),
+    ('path sweep and evaluation', ('sweep', 'evaluation', 'bounds', 'invariants')),
     ('planners', ('planners', 'planners.*', 'refine')),
     ('pipeline', ('pipeline',)),
     ('shell', ('cli', 'plotting', 'conversions', 'node', 'node.*')),

@@ -15,7 +15,9 @@ import numpy as np
 import pytest
 
 from mpemda_ros import evaluation, follow, invariants, selection, sweep
-from mpemda_ros.planners import complete, plan, PlanningProblem, PlanStatus
+from mpemda_ros.pipeline import plan
+from mpemda_ros.planners import complete
+from mpemda_ros.problem import PlanningProblem, PlanStatus
 from mpemda_ros.planners.complete import (
     build_lattice, CLEARANCE_MARGIN, plan_complete, PSI_MARGIN_DEG, segments_clear,
     turn_limit)

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from mpemda_ros.evaluation import evaluate_path
-from mpemda_ros.pipeline import _run_grid, _select, CompletionBound, plan
+from mpemda_ros.bounds import CompletionBound
+from mpemda_ros.pipeline import _run_grid, _select, plan
 from mpemda_ros.planners.mpemda import plan_mpemda_batch
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.scene import load_scene

@@ -68,7 +68,7 @@ The first feasible path is nearly the shortest at clearance c' (its J of Eq. 8 i
 the path grazes the obstacles). Until the deadline the search is run again with a larger
 clearance, a smaller turn limit or the finer level (:data:`ANYTIME_RUNS`); each run prunes
 the states from which no completion can beat the best J so far
-(:class:`mpemda_ros.evaluation.CompletionBound`, with the smallest d_obs at the points of
+(:class:`mpemda_ros.bounds.CompletionBound`, with the smallest d_obs at the points of
 the state's own branch) and ends at its first feasible path of a higher J. The best J is
 returned: which runs finish depends on the time left, so on the machine's load. (The
 J-optimal refinement of :mod:`mpemda_ros.refine` can follow, as for any planner.)
@@ -94,7 +94,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from mpemda_ros import evaluation, selection
+from mpemda_ros import bounds, evaluation, selection
 from mpemda_ros.problem import (
     assemble_path, CancelCallback, PathMetrics, PlanningProblem, PlanResult, PlanStatus)
 
@@ -297,7 +297,7 @@ class _Search:
         self.feed = float(np.linalg.norm(self.knee - np.asarray(problem.start, float)))
         # The planned part must stay below P_max - |start - knee| (strict in Eq. 8).
         self.reach = problem.length_bounds[1] - self.feed
-        self.bound = evaluation.CompletionBound(problem)
+        self.bound = bounds.CompletionBound(problem)
         self.distances: Dict[Tuple[int, int], float] = {}
         self.expanded = 0
         self.slowest = 0.0                    # the longest batch so far (s)
