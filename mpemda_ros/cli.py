@@ -8,6 +8,7 @@ Examples
 ``mpemda-plan --report``              a Table-4 style table of all ten algorithms
 ``mpemda-plan --plot paths.png``      the paths in 3D and d_obs against x_end (Fig. 10-12)
 ``mpemda-plan --json --motion``       adds the follow-the-leader motion and cable commands
+``mpemda-plan --generate clutter --seed 3 --out scene.yaml``  writes a random scene file
 """
 
 import argparse
@@ -17,8 +18,9 @@ import time
 from typing import List, Optional, Sequence
 
 import numpy as np
+import yaml
 
-from mpemda_ros import planners
+from mpemda_ros import planners, scene_families
 from mpemda_ros.planners import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
 from mpemda_ros.resources import default_scene_path
 from mpemda_ros.scene import load_scene, SceneError
@@ -68,7 +70,36 @@ def build_parser() -> argparse.ArgumentParser:
                         help='print a Table-4 style report of all ten algorithms')
     parser.add_argument('--plot', metavar='FILE', default=None,
                         help='draw the paths in 3D and d_obs against x_end')
+    parser.add_argument('--generate', metavar='FAMILY', default=None,
+                        help='write a random scene of FAMILY (%s) and exit' %
+                        ', '.join(scene_families.FAMILIES))
+    parser.add_argument('--seed', default=None, help='with --generate: the seed (>= 0)')
+    parser.add_argument('--out', metavar='FILE', default=None,
+                        help='with --generate: the scene file (default: standard output)')
     return parser
+
+
+def generate_scene_file(args: argparse.Namespace) -> int:
+    """Write the scene of ``--generate FAMILY --seed S`` to ``--out``; return the exit code."""
+    try:
+        seed = int(args.seed)
+    except (TypeError, ValueError):
+        seed = None
+    try:
+        if seed is None:
+            raise ValueError('--generate needs --seed S, a non-negative integer, got %r'
+                             % (args.seed,))
+        text = yaml.safe_dump(scene_families.generate(args.generate, seed), sort_keys=False,
+                               default_flow_style=None)
+        if args.out is None:
+            sys.stdout.write(text)
+        else:
+            with open(args.out, 'w', encoding='utf-8') as fh:
+                fh.write(text)
+    except (OSError, ValueError) as error:
+        print('mpemda-plan: %s' % error, file=sys.stderr)
+        return 2
+    return 0
 
 
 def make_problem(scene, variant: str, n: float, args: argparse.Namespace) -> PlanningProblem:
@@ -168,6 +199,8 @@ def result_json(result: PlanResult, problem: PlanningProblem, motion: bool,
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run ``mpemda-plan``; return the process exit code (0 on success, 1 if infeasible)."""
     args = build_parser().parse_args(argv)
+    if args.generate is not None:
+        return generate_scene_file(args)
     path = args.scene or default_scene_path()
     try:
         scene = load_scene(path)
