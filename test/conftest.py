@@ -1,8 +1,40 @@
-"""Shared pytest setup: keep DDS traffic of the tests on this machine."""
+"""Shared pytest setup: DDS traffic kept on this machine, and the paper's scene and problem."""
 
 import os
+
+import pytest
+
+from mpemda_ros.planners import PlanningProblem
+from mpemda_ros.scene import load_scene, Scene
 
 # Tests that open DDS participants must not see other runs: the README's test command
 # sets these; this keeps a plain `pytest` run just as contained.
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('ROS_DOMAIN_ID', str(101 + os.getpid() % 100))
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+#: The paper's scene (Table 1, Fig. 2) of this source tree.
+PAPER_SCENE_FILE = os.path.join(ROOT, 'config', 'paper_scene.yaml')
+
+
+def _problem_for(scene: Scene, **config) -> PlanningProblem:
+    """Return the problem of ``scene`` (its start, goal, feed) with PlannerConfig changes."""
+    return PlanningProblem.from_scene(scene, **config)
+
+
+@pytest.fixture(scope='session')
+def paper_scene() -> Scene:
+    """The paper's scene, loaded once (scenes are immutable)."""
+    return load_scene(PAPER_SCENE_FILE)
+
+
+@pytest.fixture(scope='session')
+def paper_problem(paper_scene) -> PlanningProblem:
+    """The paper's problem with PlannerConfig's defaults (ES3, n = 1.5)."""
+    return _problem_for(paper_scene)
+
+
+@pytest.fixture(scope='session')
+def problem_for():
+    """``problem_for(scene, **config)``: the problem of a scene with PlannerConfig changes."""
+    return _problem_for

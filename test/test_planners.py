@@ -1,7 +1,6 @@
 """MPE-MDA planners and their honest evaluation on the paper's scene and constructed cases."""
 
 import math
-import os
 
 import numpy as np
 import pytest
@@ -12,19 +11,7 @@ from mpemda_ros.planners import (
     plan, PlannerConfig, PlanningProblem, PlanStatus, registry, sweep, VARIANTS,
     VARIANTS_MPE_MDA)
 from mpemda_ros.planners.mpemda import plan_mpemda
-from mpemda_ros.scene import load_scene, Scene, Sphere, Pose
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')
-
-
-@pytest.fixture(scope='module')
-def scene():
-    return load_scene(PAPER)
-
-
-def problem_for(scene, **changes):
-    return PlanningProblem.from_scene(scene, **changes)
+from mpemda_ros.scene import Scene, Sphere, Pose
 
 
 def empty_scene(goal=(20.0, 0.0, 0.0)):
@@ -33,9 +20,9 @@ def empty_scene(goal=(20.0, 0.0, 0.0)):
 
 
 @pytest.fixture(scope='module')
-def sweeps(scene):
+def sweeps(paper_scene, problem_for):
     """Each MPE-MDA variant over the default n grid (computed once for the module)."""
-    return {variant: sweep(problem_for(scene, variant=variant), variant)
+    return {variant: sweep(problem_for(paper_scene, variant=variant), variant)
             for variant in VARIANTS_MPE_MDA}
 
 
@@ -66,15 +53,15 @@ def test_every_variant_finds_a_feasible_path_in_its_sweep(sweeps, variant):
 
 
 @pytest.mark.parametrize('variant', VARIANTS_MPE_MDA)
-def test_metrics_are_recomputed_independently(scene, sweeps, variant):
+def test_metrics_are_recomputed_independently(paper_scene, sweeps, variant):
     """P_long, min d_obs (dense sampling) and max psi (brute-force chain) agree."""
     best = sweeps[variant]
     path = best.path
-    assert np.allclose(path[0], scene.start) and np.allclose(path[-1], scene.goal)
+    assert np.allclose(path[0], paper_scene.start) and np.allclose(path[-1], paper_scene.goal)
     assert best.metrics.P_long == pytest.approx(path_length(path), abs=1e-12)
     t = np.linspace(0.0, 1.0, 401)[None, :, None]
     dense = (path[:-1, None, :] + t * (path[1:] - path[:-1])[:, None, :]).reshape(-1, 3)
-    sampled_min = float(np.min(scene.distance(dense)))
+    sampled_min = float(np.min(paper_scene.distance(dense)))
     assert best.metrics.min_d_obs <= sampled_min + 1e-12
     assert best.metrics.min_d_obs >= sampled_min - 0.01
     # max psi from a uniform fine feed grid: never above the reported value, and close.
@@ -101,14 +88,14 @@ def test_es3_at_the_papers_n_is_near_its_row(sweeps):
     assert abs(m.min_d_obs - 0.95) < 0.05
 
 
-def test_discrete_points_keep_the_clearance(scene, sweeps):
+def test_discrete_points_keep_the_clearance(paper_scene, sweeps):
     """Candidates inside the clearance are never chosen while free ones exist."""
     for best in sweeps.values():
         inner = best.path[2:-1]   # after start and knee, before the goal
-        assert np.all(scene.distance(inner) > 0.6)
+        assert np.all(paper_scene.distance(inner) > 0.6)
 
 
-def test_backward_paths_are_reversed_and_join_the_straight_feed(scene, sweeps):
+def test_backward_paths_are_reversed_and_join_the_straight_feed(paper_scene, sweeps):
     for variant in ('ES2', 'ES3', 'VS2', 'VS3'):
         best = sweeps[variant]
         path = best.path
@@ -121,13 +108,13 @@ def test_backward_paths_are_reversed_and_join_the_straight_feed(scene, sweeps):
         assert best.info['junction_ok'] == bool(inside)
 
 
-def test_es2_takes_the_fixed_first_direction_exactly(scene):
-    problem = problem_for(scene, variant='ES2', n=1.5, first_direction_mode='exact')
+def test_es2_takes_the_fixed_first_direction_exactly(paper_scene, problem_for):
+    problem = problem_for(paper_scene, variant='ES2', n=1.5, first_direction_mode='exact')
     result = plan_mpemda(problem, 'ES2', 1.5)
     step = result.path[-2] - result.path[-1]       # first planned step, seen backward
     assert step / np.linalg.norm(step) == pytest.approx([0.0, 0.0, 1.0], abs=1e-12)
-    goal_pose = problem_for(scene, variant='ES2', n=1.5, first_direction_mode='exact')
-    goal_pose = PlanningProblem(scene=scene, start=goal_pose.start, goal=goal_pose.goal,
+    goal_pose = problem_for(paper_scene, variant='ES2', n=1.5, first_direction_mode='exact')
+    goal_pose = PlanningProblem(scene=paper_scene, start=goal_pose.start, goal=goal_pose.goal,
                                 straight_length=7.0, config=goal_pose.config,
                                 goal_direction=np.array([0.0, 1.0, 0.0]))
     result = plan_mpemda(goal_pose, 'ES2', 1.5)
@@ -135,9 +122,9 @@ def test_es2_takes_the_fixed_first_direction_exactly(scene):
     assert step / np.linalg.norm(step) == pytest.approx([0.0, -1.0, 0.0], abs=1e-12)
 
 
-def test_es_steps_have_length_l_n_and_turn_at_most_gamma_n(scene):
+def test_es_steps_have_length_l_n_and_turn_at_most_gamma_n(paper_scene, problem_for):
     n = 1.5
-    result = plan_mpemda(problem_for(scene, variant='ES1', n=n), 'ES1', n)
+    result = plan_mpemda(problem_for(paper_scene, variant='ES1', n=n), 'ES1', n)
     psi = math.radians(40.0)
     ln = 2.0 * math.sin(psi / (2 * n)) / math.sin(psi / 2)
     planned = result.path[1:-1]        # knee .. last discrete point
@@ -149,17 +136,18 @@ def test_es_steps_have_length_l_n_and_turn_at_most_gamma_n(scene):
     assert np.all(turns <= math.degrees(psi / n) + 1e-6)
 
 
-def test_vs_differs_from_es_with_n_1(scene, sweeps):
-    vs = plan_mpemda(problem_for(scene, variant='VS3', n=1.0), 'VS3', 1.0)
-    es = plan_mpemda(problem_for(scene, variant='ES3', n=1.0), 'ES3', 1.0)
+def test_vs_differs_from_es_with_n_1(paper_scene, sweeps, problem_for):
+    vs = plan_mpemda(problem_for(paper_scene, variant='VS3', n=1.0), 'VS3', 1.0)
+    es = plan_mpemda(problem_for(paper_scene, variant='ES3', n=1.0), 'ES3', 1.0)
     assert set(vs.info['chosen_n']) - {1.0}
     assert len(vs.path) != len(es.path) or not np.allclose(vs.path, es.path)
 
 
-def test_greedy_vs_collapses_to_n_1(scene):
+def test_greedy_vs_collapses_to_n_1(paper_scene, problem_for):
     """paper_notes.md point 6: the literal rule picks n = 1 after the first step."""
-    greedy = plan_mpemda(problem_for(scene, variant='VS3', n=1.0, vs_rule='greedy'), 'VS3', 1.0)
-    es = plan_mpemda(problem_for(scene, variant='ES3', n=1.0), 'ES3', 1.0)
+    greedy = plan_mpemda(problem_for(paper_scene, variant='VS3', n=1.0, vs_rule='greedy'),
+                         'VS3', 1.0)
+    es = plan_mpemda(problem_for(paper_scene, variant='ES3', n=1.0), 'ES3', 1.0)
     assert set(greedy.info['chosen_n']) == {1.0}
     # Same discrete points as ES with n = 1 (VS only closes later: its reach is its
     # shortest admissible step).
@@ -167,8 +155,8 @@ def test_greedy_vs_collapses_to_n_1(scene):
     assert np.allclose(greedy.path[:common], es.path[:common])
 
 
-def test_auto_returns_the_best_feasible_J(scene, sweeps):
-    result = plan(problem_for(scene, variant='AUTO'))
+def test_auto_returns_the_best_feasible_J(paper_scene, sweeps, problem_for):
+    result = plan(problem_for(paper_scene, variant='AUTO'))
     assert result.status is PlanStatus.SUCCEEDED
     config = PlannerConfig()
     assert len(result.sweep) == 3 * len(config.n_grid()) + 3 * len(config.vs_n_set)
@@ -180,7 +168,7 @@ def test_auto_returns_the_best_feasible_J(scene, sweeps):
     assert result.metrics.min_body_clearance > 0.0
 
 
-def test_cancel_stops_at_once(scene):
+def test_cancel_stops_at_once(paper_scene, problem_for):
     calls = []
 
     def cancel():
@@ -188,18 +176,18 @@ def test_cancel_stops_at_once(scene):
         return True
     for variant in ('ES3', 'VS1', 'AUTO'):
         calls.clear()
-        result = plan(problem_for(scene, variant=variant), cancel)
+        result = plan(problem_for(paper_scene, variant=variant), cancel)
         assert result.status is PlanStatus.CANCELLED
         assert len(calls) <= 2
 
 
-def test_cancel_midway(scene):
+def test_cancel_midway(paper_scene, problem_for):
     count = [0]
 
     def cancel():
         count[0] += 1
         return count[0] > 3
-    result = plan(problem_for(scene, variant='ES3', n=1.5), cancel)
+    result = plan(problem_for(paper_scene, variant='ES3', n=1.5), cancel)
     assert result.status is PlanStatus.CANCELLED
     assert result.steps == 3
 
@@ -212,21 +200,21 @@ def test_cancel_midway(scene):
     (dict(n=float('nan')), 'finite'),
     (dict(aim_distance='manhattan'), 'aim_distance'),
 ])
-def test_invalid_configuration_is_a_status(scene, changes, words):
-    result = plan(problem_for(scene, **changes))
+def test_invalid_configuration_is_a_status(paper_scene, changes, words, problem_for):
+    result = plan(problem_for(paper_scene, **changes))
     assert result.status is PlanStatus.INVALID_INPUT
     assert words in result.reason
 
 
-def test_invalid_problem_is_a_status(scene):
-    bad = PlanningProblem(scene=scene, start=np.zeros(3), goal=np.array([np.nan, 0, 0]),
+def test_invalid_problem_is_a_status(paper_scene):
+    bad = PlanningProblem(scene=paper_scene, start=np.zeros(3), goal=np.array([np.nan, 0, 0]),
                           straight_length=7.0)
     result = plan(bad)
     assert result.status is PlanStatus.INVALID_INPUT and 'goal' in result.reason
 
 
-def test_step_cap_is_no_path(scene):
-    result = plan(problem_for(scene, variant='ES3', n=1.5, max_steps=3))
+def test_step_cap_is_no_path(paper_scene, problem_for):
+    result = plan(problem_for(paper_scene, variant='ES3', n=1.5, max_steps=3))
     assert result.status is PlanStatus.NO_PATH and 'step cap' in result.reason
 
 
@@ -256,9 +244,9 @@ def test_collision_when_every_candidate_is_inside():
     assert result.status is PlanStatus.COLLISION
 
 
-def test_unreachable_limit_is_reported(scene):
+def test_unreachable_limit_is_reported(paper_scene, problem_for):
     """A tiny clearance-free detour is impossible: a clearance of 3 fails honestly."""
-    result = plan(problem_for(scene, variant='ES3', n=1.5, clearance=3.0))
+    result = plan(problem_for(paper_scene, variant='ES3', n=1.5, clearance=3.0))
     assert result.status in (PlanStatus.LIMIT_VIOLATED, PlanStatus.COLLISION,
                              PlanStatus.NO_PATH, PlanStatus.ORBITING)
     assert result.reason
@@ -275,7 +263,7 @@ def test_empty_scene_goes_straight():
     assert not result.metrics.length_ok
 
 
-def test_planning_is_deterministic(scene):
-    a = plan(problem_for(scene, variant='VS3', n=1.0))
-    b = plan(problem_for(scene, variant='VS3', n=1.0))
+def test_planning_is_deterministic(paper_scene, problem_for):
+    a = plan(problem_for(paper_scene, variant='VS3', n=1.0))
+    b = plan(problem_for(paper_scene, variant='VS3', n=1.0))
     assert np.array_equal(a.path, b.path)

@@ -2,7 +2,6 @@
 
 import json
 import math
-import os
 
 import numpy as np
 import pytest
@@ -10,28 +9,18 @@ import pytest
 from mpemda_ros import cli, follow
 from mpemda_ros.evaluation import evaluate_path
 from mpemda_ros.planners import (
-    plan, PlanningProblem, PlanStatus, VARIANTS_MPE_MDA)
+    plan, PlanStatus, VARIANTS_MPE_MDA)
 from mpemda_ros.refine import plot_J_vs_time, refine_path
-from mpemda_ros.scene import HalfSpace, load_scene, Pose, Scene, Sphere
+from mpemda_ros.scene import HalfSpace, Pose, Scene, Sphere
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')
 FLAGS = ('psi_ok', 'clearance_ok', 'length_ok', 'platform_ok')
 
 
 @pytest.fixture(scope='module')
-def scene():
-    return load_scene(PAPER)
-
-
-def problem_for(scene, **changes):
-    return PlanningProblem.from_scene(scene, **changes)
-
-
-@pytest.fixture(scope='module')
-def planned(scene):
+def planned(paper_scene, problem_for):
     """Each MPE-MDA variant at its default n, unrefined (computed once for the module)."""
-    return {variant: plan(problem_for(scene, variant=variant)) for variant in VARIANTS_MPE_MDA}
+    return {variant: plan(problem_for(paper_scene, variant=variant))
+            for variant in VARIANTS_MPE_MDA}
 
 
 def independent_metrics(scene, path):
@@ -47,15 +36,15 @@ def independent_metrics(scene, path):
     return P_long, min_d, psi, float(motion.min_body_clearance), J100
 
 
-def test_auto_refined_beats_bit_star_on_the_paper_scene(scene):
+def test_auto_refined_beats_bit_star_on_the_paper_scene(paper_scene, problem_for):
     """AUTO + refinement: J x 100 >= 300 (BIT* + smoothing: 283), all constraints met."""
-    result = plan(problem_for(scene, variant='AUTO', refine=True))
+    result = plan(problem_for(paper_scene, variant='AUTO', refine=True))
     assert result.status is PlanStatus.SUCCEEDED
     assert result.info['refined'], result.info['refine_reason']
     assert result.info['J_after'] == pytest.approx(result.metrics.J100)
     assert result.info['J_after'] >= 300.0 > result.info['J_before']
     assert 0.0 < result.info['refine_ms'] <= result.planning_ms
-    P_long, min_d, psi, body, J100 = independent_metrics(scene, result.path)
+    P_long, min_d, psi, body, J100 = independent_metrics(paper_scene, result.path)
     assert 20.0 < P_long < 23.0
     assert min_d > 0.6
     assert psi < 42.5
@@ -64,12 +53,12 @@ def test_auto_refined_beats_bit_star_on_the_paper_scene(scene):
     # The evaluation's min d_obs is a lower bound within 0.01: J agrees to that precision.
     assert result.metrics.J100 == pytest.approx(J100, rel=0.05)
     assert np.array_equal(result.path[:2], [[0.0, 0.0, 0.0], [7.0, 0.0, 0.0]])
-    assert np.array_equal(result.path[-1], scene.goal)
+    assert np.array_equal(result.path[-1], paper_scene.goal)
 
 
 @pytest.mark.parametrize('variant', VARIANTS_MPE_MDA)
-def test_never_worse_and_keeps_every_constraint(scene, planned, variant):
-    problem = problem_for(scene, variant=variant)
+def test_never_worse_and_keeps_every_constraint(paper_scene, planned, variant, problem_for):
+    problem = problem_for(paper_scene, variant=variant)
     result = planned[variant]
     before = evaluate_path(problem, result.path, body=True)
     refined = refine_path(problem, result.path, before=before)
@@ -85,8 +74,8 @@ def test_never_worse_and_keeps_every_constraint(scene, planned, variant):
         assert np.array_equal(refined.path, result.path)
 
 
-def test_es3_refinement_is_large_and_deterministic(scene, planned):
-    problem = problem_for(scene)
+def test_es3_refinement_is_large_and_deterministic(paper_scene, planned, problem_for):
+    problem = problem_for(paper_scene)
     path = planned['ES3'].path
     runs = [refine_path(problem, path, time_limit_ms=math.inf) for _ in range(2)]
     assert runs[0].improved and runs[0].metrics.J100 >= 300.0
@@ -95,9 +84,9 @@ def test_es3_refinement_is_large_and_deterministic(scene, planned):
     assert runs[0].iterations == runs[1].iterations
 
 
-def test_a_bad_feasible_path_is_improved(scene):
+def test_a_bad_feasible_path_is_improved(paper_scene, problem_for):
     """A feasible detour far above the obstacles (many sharp-ish corners)."""
-    problem = problem_for(scene)
+    problem = problem_for(paper_scene)
     path = np.array([[0, 0, 0], [7, 0, 0], [8.5, 0.2, 0.6], [10, 0.2, 1.5], [12, 0.4, 1.9],
                      [14, 0.5, 1.9], [16, 0.3, 1.7], [18, 0.1, 1.0], [20, 0, 0]], float)
     before = evaluate_path(problem, path, body=True)
@@ -118,8 +107,8 @@ def test_a_bad_feasible_path_is_improved(scene):
     np.array([[0, 0, 0], [7, 0, 0], [12, 0, 0]]),                 # does not reach the goal
     np.array([[0, 0, 0], [20, 0, 0]]),                            # straight: P_long = 20
 ])
-def test_never_raises_and_keeps_infeasible_inputs(scene, bad):
-    problem = problem_for(scene)
+def test_never_raises_and_keeps_infeasible_inputs(paper_scene, bad, problem_for):
+    problem = problem_for(paper_scene)
     refined = refine_path(problem, bad)
     assert not refined.improved
     assert refined.reason.startswith('not refined')
@@ -128,9 +117,9 @@ def test_never_raises_and_keeps_infeasible_inputs(scene, bad):
             np.asarray(refined.path), np.asarray(bad, float), equal_nan=True)
 
 
-def test_an_infeasible_plan_stays_reported_honestly(scene):
-    plain = plan(problem_for(scene, variant='APF1'))
-    refined = plan(problem_for(scene, variant='APF1', refine=True))
+def test_an_infeasible_plan_stays_reported_honestly(paper_scene, problem_for):
+    plain = plan(problem_for(paper_scene, variant='APF1'))
+    refined = plan(problem_for(paper_scene, variant='APF1', refine=True))
     assert plain.status is not PlanStatus.SUCCEEDED
     assert refined.status is plain.status
     assert refined.reason == plain.reason
@@ -141,8 +130,8 @@ def test_an_infeasible_plan_stays_reported_honestly(scene):
     assert refined.info['J_before'] == refined.info['J_after'] == plain.metrics.J100
 
 
-def test_cancel_returns_the_input(scene, planned):
-    problem = problem_for(scene)
+def test_cancel_returns_the_input(paper_scene, planned, problem_for):
+    problem = problem_for(paper_scene)
     path = planned['ES3'].path
     calls = []
 
@@ -157,8 +146,8 @@ def test_cancel_returns_the_input(scene, planned):
     assert len(calls) == 6
 
 
-def test_time_and_iteration_caps_are_honoured(scene, planned):
-    problem = problem_for(scene)
+def test_time_and_iteration_caps_are_honoured(paper_scene, planned, problem_for):
+    problem = problem_for(paper_scene)
     path = planned['ES3'].path
     before = evaluate_path(problem, path, body=True)
     for kwargs in (dict(time_limit_ms=0.0), dict(max_iter=1)):
@@ -168,7 +157,7 @@ def test_time_and_iteration_caps_are_honoured(scene, planned):
         assert refined.metrics.feasible
 
 
-def test_plan_without_refine_has_no_refine_info(scene, planned):
+def test_plan_without_refine_has_no_refine_info(paper_scene, planned):
     assert 'J_after' not in planned['ES3'].info
 
 
@@ -192,7 +181,7 @@ def test_plot_J_vs_time(tmp_path):
         assert image.read(8) == b'\x89PNG\r\n\x1a\n'
 
 
-def test_other_scenes(scene):
+def test_other_scenes(problem_for):
     """One sphere and a floor: a refinement beyond the paper's scene; no obstacle: J = inf."""
     one = Scene(obstacles=(Sphere(radius=1.0, pose=Pose.from_xyz_rpy([13, 0.3, 0], [0, 0, 0]),
                                   name='ball'),),
