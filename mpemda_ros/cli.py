@@ -89,8 +89,8 @@ def generate_scene_file(args: argparse.Namespace) -> int:
         if seed is None:
             raise ValueError('--generate needs --seed S, a non-negative integer, got %r'
                              % (args.seed,))
-        text = yaml.safe_dump(scene_families.generate(args.generate, seed), sort_keys=False,
-                               default_flow_style=None)
+        data = scene_families.generate(args.generate, seed)
+        text = yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
         if args.out is None:
             sys.stdout.write(text)
         else:

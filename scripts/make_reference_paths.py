@@ -16,9 +16,10 @@ takes longer than ``--max-seconds`` is left out (listed under ``dropped``) to ke
 test that replays the file quick.
 
 Only the planner API that the reference commit already has is used (``planners.plan``,
-``PlannerConfig``, ``PlanningProblem``, ``scene.load_scene``). test/test_reference_paths.py
-imports :func:`problem_for`, :func:`record` and :func:`scene_files` from here, so that the
-replay builds the problem and reads the result exactly as the reference did.
+``PlannerConfig``, ``PlanningProblem.from_scene``, ``scene.load_scene``).
+test/test_reference_paths.py imports :func:`problem_for`, :func:`record` and
+:func:`scene_files` from here, so that the replay builds the problem and reads the result
+exactly as the reference did.
 """
 
 import argparse
@@ -63,10 +64,7 @@ def scene_files(scenes_dir: str = SCENES_DIR) -> List[Tuple[str, str]]:
 
 def problem_for(scene: Any, config: Dict[str, Any]) -> Any:
     """Return the planning problem of ``scene`` with ``PlannerConfig(**config)``."""
-    return planners.PlanningProblem(
-        scene=scene, start=np.asarray(scene.start, float), goal=np.asarray(scene.goal, float),
-        straight_length=float(scene.straight_length),
-        config=planners.PlannerConfig(**config))
+    return planners.PlanningProblem.from_scene(scene, planners.PlannerConfig(**config))
 
 
 def _hex(value: Optional[float]) -> Optional[str]:

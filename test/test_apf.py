@@ -1,6 +1,5 @@
 """Tests of the four APF baselines (mpemda_ros.planners.apf), issue 4 item 4."""
 
-import os
 import time
 
 import numpy as np
@@ -8,10 +7,9 @@ import pytest
 
 from mpemda_ros.planners import apf
 from mpemda_ros.planners import plan
-from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
-from mpemda_ros.scene import Cuboid, load_scene, Pose, Scene, Sphere
+from mpemda_ros.problem import PlanStatus
+from mpemda_ros.scene import Cuboid, Pose, Scene, Sphere
 
-PAPER_SCENE = os.path.join(os.path.dirname(__file__), '..', 'config', 'paper_scene.yaml')
 APFS = ('APF1', 'APF2', 'APF3', 'APF4')
 PLANNERS = {'APF1': apf.plan_apf1, 'APF2': apf.plan_apf2, 'APF3': apf.plan_apf3,
             'APF4': apf.plan_apf4}
@@ -20,18 +18,6 @@ STATUSES = {PlanStatus.SUCCEEDED, PlanStatus.LIMIT_VIOLATED, PlanStatus.COLLISIO
 GOAL = np.array([20.0, 0.0, 0.0])
 #: Wall-clock bound per raw planner call (they take ~30 ms; the CPU is shared).
 TIME_BOUND_S = 2.0
-
-
-@pytest.fixture(scope='module')
-def paper_scene():
-    return load_scene(PAPER_SCENE)
-
-
-def _problem(scene, variant='APF1'):
-    return PlanningProblem(scene=scene, start=np.asarray(scene.start, float),
-                           goal=np.asarray(scene.goal, float),
-                           straight_length=float(scene.straight_length),
-                           config=PlannerConfig(variant=variant))
 
 
 def _free_scene(obstacles=()):
@@ -68,8 +54,8 @@ def _planned_min_distance(scene, result):
 
 
 @pytest.mark.parametrize('variant', APFS)
-def test_paper_scene_returns_a_defined_status_in_time(paper_scene, variant):
-    problem = _problem(paper_scene, variant)
+def test_paper_scene_returns_a_defined_status_in_time(paper_scene, variant, problem_for):
+    problem = problem_for(paper_scene, variant=variant)
     raw, elapsed = _timed(PLANNERS[variant], problem, None)
     assert elapsed < TIME_BOUND_S
     assert raw.variant == variant and raw.n is None
@@ -86,27 +72,28 @@ def test_paper_scene_returns_a_defined_status_in_time(paper_scene, variant):
         np.testing.assert_allclose(raw.path[-1], paper_scene.goal)
 
 
-def test_apf1_paper_scene_locks_in_a_local_minimum(paper_scene):
+def test_apf1_paper_scene_locks_in_a_local_minimum(paper_scene, problem_for):
     """With d0 = 2.5 (Eq. 7's range) the goal, 2.08 from Obs2, is repelled: APF1 locks.
 
     As the paper's APF1, it does not reach the target; the lock is the classic field's
     minimum beside the goal. APF2's distance correction reaches the goal.
     """
-    result = plan(_problem(paper_scene, 'APF1'))
+    result = plan(problem_for(paper_scene, variant='APF1'))
     assert result.status is PlanStatus.LOCAL_MINIMUM
     lock = np.asarray(result.info['lock_point'])
     assert np.linalg.norm(lock - paper_scene.goal) > apf.DEFAULT_PARAMS.step
     assert 'locked at' in result.reason
-    assert plan(_problem(paper_scene, 'APF2')).path[-1] == pytest.approx(paper_scene.goal)
+    assert plan(problem_for(paper_scene, variant='APF2')).path[-1] == \
+        pytest.approx(paper_scene.goal)
 
 
-def test_apf1_with_a_short_influence_slides_to_the_goal(paper_scene):
+def test_apf1_with_a_short_influence_slides_to_the_goal(paper_scene, problem_for):
     """With d0 = 2 (below the goal's 2.08 from Obs2) the classic APF reaches the goal.
 
     The honest evaluation then finds the deflection limit broken (the paper's other finding
     about the APF paths).
     """
-    problem = _problem(paper_scene, 'APF1')
+    problem = problem_for(paper_scene, variant='APF1')
     raw = apf.plan_apf1(problem, None, apf.ApfParams(influence=2.0))
     np.testing.assert_allclose(raw.path[-1], paper_scene.goal)
     assert raw.status is PlanStatus.SUCCEEDED
@@ -114,14 +101,14 @@ def test_apf1_with_a_short_influence_slides_to_the_goal(paper_scene):
     assert evaluate_path(problem, raw.path).max_psi_deg > 42.5
 
 
-def test_apf1_locks_when_goal_is_inside_an_obstacle_influence(paper_scene):
+def test_apf1_locks_when_goal_is_inside_an_obstacle_influence(paper_scene, problem_for):
     """d0 = 3 puts the goal (2.08 from Obs2) inside the repulsion: the classic APF locks.
 
     The distance correction of Fan et al. (APF2) is made for exactly this case and reaches
     the goal with the same gains.
     """
     params = apf.ApfParams(influence=3.0)
-    problem = _problem(paper_scene, 'APF1')
+    problem = problem_for(paper_scene, variant='APF1')
     locked = apf.plan_apf1(problem, None, params)
     assert locked.status is PlanStatus.LOCAL_MINIMUM
     lock = np.asarray(locked.info['lock_point'])
@@ -134,9 +121,9 @@ def test_apf1_locks_when_goal_is_inside_an_obstacle_influence(paper_scene):
 
 
 @pytest.mark.parametrize('variant', APFS)
-def test_obstacle_free_scene_reaches_goal(variant):
+def test_obstacle_free_scene_reaches_goal(variant, problem_for):
     scene = _free_scene()
-    raw, elapsed = _timed(PLANNERS[variant], _problem(scene, variant), None)
+    raw, elapsed = _timed(PLANNERS[variant], problem_for(scene, variant=variant), None)
     assert elapsed < TIME_BOUND_S
     assert raw.status is PlanStatus.SUCCEEDED
     np.testing.assert_allclose(raw.path[-1], GOAL)
@@ -146,10 +133,10 @@ def test_obstacle_free_scene_reaches_goal(variant):
 
 
 @pytest.mark.parametrize('trap', ['plate', 'cup'])
-def test_symmetric_trap_locks_apf1_and_the_others_escape(trap):
+def test_symmetric_trap_locks_apf1_and_the_others_escape(trap, problem_for):
     obstacles = [_plate()] if trap == 'plate' else _cup()
     scene = _free_scene(obstacles)
-    locked = apf.plan_apf1(_problem(scene, 'APF1'), None)
+    locked = apf.plan_apf1(problem_for(scene, variant='APF1'), None)
     assert locked.status is PlanStatus.LOCAL_MINIMUM
     lock = np.asarray(locked.info['lock_point'])
     assert np.linalg.norm(lock - GOAL) > 4.0
@@ -157,7 +144,7 @@ def test_symmetric_trap_locks_apf1_and_the_others_escape(trap):
     np.testing.assert_allclose(lock[1:], 0.0, atol=1e-6)      # symmetric: on the axis
     assert locked.info['lock_obstacle_distance'] > 0.0
     for variant in ('APF2', 'APF3', 'APF4'):
-        raw, elapsed = _timed(PLANNERS[variant], _problem(scene, variant), None)
+        raw, elapsed = _timed(PLANNERS[variant], problem_for(scene, variant=variant), None)
         assert elapsed < TIME_BOUND_S, variant
         assert raw.status is PlanStatus.SUCCEEDED, (variant, raw.reason)
         np.testing.assert_allclose(raw.path[-1], GOAL)
@@ -166,39 +153,39 @@ def test_symmetric_trap_locks_apf1_and_the_others_escape(trap):
             assert raw.info['escapes'] >= 1, variant
 
 
-def test_without_repulsion_the_walk_reports_the_collision():
+def test_without_repulsion_the_walk_reports_the_collision(problem_for):
     scene = _free_scene([_plate()])
-    raw = apf.plan_apf1(_problem(scene, 'APF1'), None, apf.ApfParams(k_rep=0.0))
+    raw = apf.plan_apf1(problem_for(scene, variant='APF1'), None, apf.ApfParams(k_rep=0.0))
     assert raw.status is PlanStatus.COLLISION
     assert 'obstacle' in raw.reason
     assert scene.distance(raw.path[-1:])[0] <= 1e-6
 
 
 @pytest.mark.parametrize('variant', APFS)
-def test_cancel_stops_at_once(paper_scene, variant):
+def test_cancel_stops_at_once(paper_scene, variant, problem_for):
     calls = []
 
     def cancel():
         calls.append(1)
         return True
 
-    raw, elapsed = _timed(PLANNERS[variant], _problem(paper_scene, variant), cancel)
+    raw, elapsed = _timed(PLANNERS[variant], problem_for(paper_scene, variant=variant), cancel)
     assert raw.status is PlanStatus.CANCELLED
     assert raw.steps == 0 and len(calls) == 1
     assert elapsed < 0.5
-    result = plan(_problem(paper_scene, variant), cancel)
+    result = plan(problem_for(paper_scene, variant=variant), cancel)
     assert result.status is PlanStatus.CANCELLED and result.metrics is None
 
 
 @pytest.mark.parametrize('variant', APFS)
-def test_cancel_later_stops_within_one_step(paper_scene, variant):
+def test_cancel_later_stops_within_one_step(paper_scene, variant, problem_for):
     calls = []
 
     def cancel():
         calls.append(1)
         return len(calls) > 10
 
-    raw = PLANNERS[variant](_problem(paper_scene, variant), cancel)
+    raw = PLANNERS[variant](problem_for(paper_scene, variant=variant), cancel)
     assert raw.status is PlanStatus.CANCELLED
     assert raw.steps <= 10
 
@@ -234,8 +221,8 @@ def test_force_is_minus_gradient_of_potential(paper_scene, n_f):
         np.testing.assert_allclose(force, numeric, rtol=1e-4, atol=1e-4)
 
 
-def test_apf4_is_deterministic_and_keeps_clearance(paper_scene):
-    problem = _problem(paper_scene, 'APF4')
+def test_apf4_is_deterministic_and_keeps_clearance(paper_scene, problem_for):
+    problem = problem_for(paper_scene, variant='APF4')
     first = apf.plan_apf4(problem, None)
     second = apf.plan_apf4(problem, None)
     assert first.status is PlanStatus.SUCCEEDED
@@ -252,15 +239,17 @@ def test_apf4_is_deterministic_and_keeps_clearance(paper_scene):
         not np.array_equal(other.path, first.path)
 
 
-def test_apf4_iteration_bound_gives_no_path():
+def test_apf4_iteration_bound_gives_no_path(problem_for):
     scene = _free_scene([_plate()])
-    raw = apf.plan_apf4(_problem(scene, 'APF4'), None, apf.ApfParams(rrt_iterations=5))
+    raw = apf.plan_apf4(problem_for(scene, variant='APF4'), None,
+                        apf.ApfParams(rrt_iterations=5))
     assert raw.status is PlanStatus.NO_PATH
     assert raw.steps <= 5 and 'iterations' in raw.reason
 
 
-def test_step_cap_bounds_the_walk():
+def test_step_cap_bounds_the_walk(problem_for):
     scene = _free_scene()
-    raw = apf.plan_apf1(_problem(scene, 'APF1'), None, apf.ApfParams(max_steps=20))
+    raw = apf.plan_apf1(problem_for(scene, variant='APF1'), None,
+                        apf.ApfParams(max_steps=20))
     assert raw.status is PlanStatus.LOCAL_MINIMUM
     assert raw.steps == 20 and 'step cap' in raw.reason

@@ -57,6 +57,7 @@ def test_sweep_keeps_the_best_feasible(capsys):
     assert data['metrics']['J'] >= single['metrics']['J']
 
 
+@pytest.mark.slow
 def test_report_lists_ten_algorithms_beside_the_paper(capsys):
     code, out = run(capsys, '--report')
     lines = [line for line in out.out.splitlines() if line.startswith('| ')]

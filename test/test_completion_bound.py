@@ -1,40 +1,27 @@
 """AUTO's early stop: the completion bound never lies below the J its walk ends with."""
 
 import dataclasses
-import os
 
 import numpy as np
 import pytest
 
 from mpemda_ros.evaluation import CompletionBound, evaluate_path
-from mpemda_ros.planners import plan, PlannerConfig, PlanningProblem, PlanStatus
+from mpemda_ros.planners import plan, PlannerConfig, PlanStatus
 from mpemda_ros.planners import _run_grid, _select
 from mpemda_ros.planners.mpemda import plan_mpemda_batch
-from mpemda_ros.scene import load_scene
-
-PAPER = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'config',
-                     'paper_scene.yaml')
 
 
 @pytest.fixture(scope='module')
-def problem():
-    scene = load_scene(PAPER)
-    return PlanningProblem(scene=scene, start=np.asarray(scene.start, float),
-                           goal=np.asarray(scene.goal, float), straight_length=7.0,
-                           config=PlannerConfig())
-
-
-@pytest.fixture(scope='module')
-def finished(problem):
+def finished(paper_problem):
     """Every ES and VS walk of AUTO's grid run to its end (no bound), with its metrics."""
-    cfg = problem.config
+    cfg = paper_problem.config
     specs = [(v, float(n)) for v in ('ES1', 'ES2', 'ES3') for n in cfg.n_grid()]
     specs += [(v, float(n)) for v in ('VS1', 'VS2', 'VS3') for n in sorted(cfg.vs_n_set)]
-    raws = plan_mpemda_batch(problem, specs)
+    raws = plan_mpemda_batch(paper_problem, specs)
     out = []
     for raw in raws:
         if raw.status is PlanStatus.SUCCEEDED:
-            out.append((raw, evaluate_path(problem, raw.path, body=False)))
+            out.append((raw, evaluate_path(paper_problem, raw.path, body=False)))
     return out
 
 
@@ -46,18 +33,18 @@ def planned_points(problem, raw):
     return path
 
 
-def test_bound_holds_at_every_step_of_every_walk(problem, finished):
+def test_bound_holds_at_every_step_of_every_walk(paper_problem, finished):
     """At each step, bound(travelled, remaining, min d_obs so far) >= the final J."""
-    bound = CompletionBound(problem)
+    bound = CompletionBound(paper_problem)
     checked = 0
     for raw, metrics in finished:
-        points = planned_points(problem, raw)
+        points = planned_points(paper_problem, raw)
         target = points[-1]
         steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
         travelled = np.concatenate([[0.0], np.cumsum(steps)])[:-1]
         remaining = np.linalg.norm(points[:-1] - target, axis=1)
         # d_obs at the points chosen so far (none at the origin yet: inf).
-        d = problem.scene.distance(points[1:-1])
+        d = paper_problem.scene.distance(points[1:-1])
         min_d = np.concatenate([[np.inf], np.minimum.accumulate(d)])
         upper = bound.upper(travelled, remaining, min_d)
         assert np.all(upper >= metrics.J - 1e-12), (raw.variant, raw.n)
@@ -65,10 +52,10 @@ def test_bound_holds_at_every_step_of_every_walk(problem, finished):
     assert checked > 300
 
 
-def test_bound_edges(problem):
-    bound = CompletionBound(problem)
-    low, high = problem.length_bounds
-    feed = problem.straight_length
+def test_bound_edges(paper_problem):
+    bound = CompletionBound(paper_problem)
+    low, high = paper_problem.length_bounds
+    feed = paper_problem.straight_length
     # Still at most P_min long: nothing is known, the bound is infinite.
     assert np.isinf(bound.upper(np.array([0.0]), np.array([low - feed]), np.array([2.0])))[0]
     # Inside the clearance, or past the feed reach: every completion fails (J = 0).
@@ -84,14 +71,14 @@ def test_bound_edges(problem):
     assert bound.hopeless(np.array([15.0]), np.array([0.0]), np.array([0.7])).all()
 
 
-def test_early_stop_keeps_the_winner_and_abandons_walks(problem):
+def test_early_stop_keeps_the_winner_and_abandons_walks(paper_problem):
     """AUTO with the early stop picks the same candidate as the exhaustive evaluation."""
-    cfg = problem.config
+    cfg = paper_problem.config
     variants = ['ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3']
     vs = sorted(set(cfg.vs_n_set))
-    full = _run_grid(problem, variants, None, None, prune=False, vs_values=vs)
-    best_full = _select(problem, full, 0.0)
-    auto = plan(dataclasses.replace(problem, config=PlannerConfig(variant='AUTO')))
+    full = _run_grid(paper_problem, variants, None, None, prune=False, vs_values=vs)
+    best_full = _select(paper_problem, full, 0.0)
+    auto = plan(dataclasses.replace(paper_problem, config=PlannerConfig(variant='AUTO')))
     assert (auto.variant, auto.n) == (best_full.variant, best_full.n)
     assert auto.metrics.J == pytest.approx(best_full.metrics.J, rel=1e-12)
     assert np.array_equal(auto.path, best_full.path)
@@ -108,8 +95,8 @@ def test_early_stop_keeps_the_winner_and_abandons_walks(problem):
     assert sum(r.steps for r in auto.sweep) < sum(r.steps for r in full)
 
 
-def test_scalar_and_array_forms_agree(problem):
-    bound = CompletionBound(problem)
+def test_scalar_and_array_forms_agree(paper_problem):
+    bound = CompletionBound(paper_problem)
     rng = np.random.default_rng(7)
     travelled = rng.uniform(0.0, 20.0, 4000)
     remaining = rng.uniform(0.0, 15.0, 4000)
@@ -124,19 +111,20 @@ def test_scalar_and_array_forms_agree(problem):
             assert 0 < arrays.sum() < len(arrays)
 
 
-def test_auto_without_body_clearance_reports_the_metrics_of_its_path(problem):
+def test_auto_without_body_clearance_reports_the_metrics_of_its_path(paper_problem):
     """The node's configuration: the winner keeps the metrics its evaluation computed."""
     config = PlannerConfig(variant='AUTO', body_clearance=False)
-    result = plan(dataclasses.replace(problem, config=config))
+    result = plan(dataclasses.replace(paper_problem, config=config))
     assert result.status is PlanStatus.SUCCEEDED
-    again = evaluate_path(dataclasses.replace(problem, config=config), result.path, body=False)
+    again = evaluate_path(dataclasses.replace(paper_problem, config=config), result.path,
+                          body=False)
     assert np.isnan(result.metrics.min_body_clearance) and np.isnan(again.min_body_clearance)
     for key, value in again.as_dict().items():
         if key != 'min_body_clearance':
             assert getattr(result.metrics, key) == value, key
 
 
-def test_vertex_deflections_are_the_sweeps_event_samples(problem, finished):
+def test_vertex_deflections_are_the_sweeps_event_samples(paper_problem, finished):
     """vertex_deflections equals the sweep's chord deflection at every vertex event.
 
     On every finished walk of the grid: the deflection of the chord pair from each vertex of
@@ -148,7 +136,7 @@ def test_vertex_deflections_are_the_sweeps_event_samples(problem, finished):
     from mpemda_ros import follow, sweep
     from mpemda_ros.evaluation import arm_model
     from mpemda_ros.planners.mpemda import PSI_LOW_MARGIN_DEG, vertex_deflections
-    arm = arm_model(problem)
+    arm = arm_model(paper_problem)
     compared = 0
     for raw, metrics in finished:
         path = raw.path
@@ -173,7 +161,7 @@ def test_vertex_deflections_are_the_sweeps_event_samples(problem, finished):
         if metrics.max_psi_deg == metrics.max_psi_deg:          # not nan
             assert np.all(ours[fits] - PSI_LOW_MARGIN_DEG <= metrics.max_psi_deg)
         # The walk's own order: backward walks run goal -> knee, toward the goal is -1.
-        points = planned_points(problem, raw)
+        points = planned_points(paper_problem, raw)
         if not raw.info['forward']:
             k = len(points)
             rev = vertex_deflections(np.broadcast_to(points, (k - 2,) + points.shape),
@@ -188,15 +176,15 @@ def test_vertex_deflections_are_the_sweeps_event_samples(problem, finished):
     assert compared > 500
 
 
-def test_psi_low_prunes_more_and_keeps_the_winner(problem):
+def test_psi_low_prunes_more_and_keeps_the_winner(paper_problem):
     """With the vertex events, AUTO abandons walks earlier and still picks the winner."""
     import mpemda_ros.planners.mpemda as mpemda
     auto_config = PlannerConfig(variant='AUTO')
-    with_events = plan(dataclasses.replace(problem, config=auto_config))
+    with_events = plan(dataclasses.replace(paper_problem, config=auto_config))
     original = mpemda._EqualStepBatch._raise_psi_low
     try:
         mpemda._EqualStepBatch._raise_psi_low = lambda self, walks: None
-        without = plan(dataclasses.replace(problem, config=auto_config))
+        without = plan(dataclasses.replace(paper_problem, config=auto_config))
     finally:
         mpemda._EqualStepBatch._raise_psi_low = original
     assert (with_events.variant, with_events.n) == (without.variant, without.n)
@@ -206,8 +194,8 @@ def test_psi_low_prunes_more_and_keeps_the_winner(problem):
     assert steps[0] < steps[1], steps
     # The psi_low a walk was abandoned with lies below the max psi that walk ends with when
     # run to its end (ES and VS batches, forward and backward walks).
-    cfg = problem.config
-    full = _run_grid(problem, ['ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3'], None, None,
+    cfg = paper_problem.config
+    full = _run_grid(paper_problem, ['ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3'], None, None,
                      prune=False, vs_values=sorted(set(cfg.vs_n_set)))
     by_spec = {(r.variant, r.n): r for r in full}
     checked = set()

@@ -8,17 +8,13 @@ import pytest
 
 from mpemda_ros import follow, invariants, planners
 from mpemda_ros.node import FEED_STEP
-from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
-from mpemda_ros.resources import default_scene_path
-from mpemda_ros.scene import load_scene
+from mpemda_ros.problem import PlanStatus
 
 
 @pytest.fixture(scope='module')
-def plan_and_motion():
+def plan_and_motion(paper_problem):
     """Return (problem, result, motion) of an ES3 plan of the paper scene."""
-    problem = PlanningProblem(scene=load_scene(default_scene_path()), start=np.zeros(3),
-                              goal=np.array([20.0, 0, 0]), straight_length=7.0,
-                              config=PlannerConfig())
+    problem = paper_problem
     result = planners.plan(problem)
     assert result.status is PlanStatus.SUCCEEDED
     motion = follow.compute_motion(result.path, follow.ArmModel(), 7.0, feed_step=FEED_STEP)

@@ -80,6 +80,7 @@ def test_the_copied_constants_are_the_paper_scenes(paper_scene):
     assert scene_families.NARROW_CLEARANCE == PlannerConfig().clearance
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('family', scene_families.FAMILIES)
 def test_same_seed_same_scene_different_seeds_differ(family, generated):
     for seed in (0, 7, 49):
@@ -89,6 +90,7 @@ def test_same_seed_same_scene_different_seeds_differ(family, generated):
     assert generated[family][0]['obstacles'] != generated[family][1]['obstacles']
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('family', scene_families.FAMILIES)
 def test_common_constraints(family, generated, paper_scene):
     """Start, feed, walls, goal box and the exclusions around the straight run and goal."""
@@ -129,6 +131,7 @@ def _primitive_checks(data, paper_sizes):
     return primitives
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('family, low, high', [('paper', 3, 8), ('clutter', 10, 20)])
 def test_primitive_families(family, low, high, generated):
     kinds = set()
@@ -143,6 +146,7 @@ def test_primitive_families(family, low, high, generated):
     assert len(rotations) > 100          # randomly oriented, not a few fixed poses
 
 
+@pytest.mark.slow
 def test_sensor_family(generated):
     for data in generated['sensor']:
         primitives = _primitive_checks(data, scene_families.PAPER_SIZES)
@@ -164,6 +168,7 @@ def test_sensor_family(generated):
             assert np.linalg.norm(mean - (KNEE + t * (goal - KNEE))) < 7.0
 
 
+@pytest.mark.slow
 def test_narrow_family(generated):
     """Two cuboids whose distance is the gap, 2 clearance + 0.4..1.5, the line in between."""
     clearance = PlannerConfig().clearance
@@ -201,6 +206,7 @@ def _assert_same_scene(data, again):
                        rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('family', scene_families.FAMILIES)
 def test_round_trip(family, generated, tmp_path):
     for data in generated[family][:3]:

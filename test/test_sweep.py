@@ -8,15 +8,9 @@ import pytest
 from mpemda_ros import follow, sweep
 from mpemda_ros.planners import plan
 from mpemda_ros.problem import PlannerConfig, PlanningProblem
-from mpemda_ros.scene import load_scene, Scene, Sphere
+from mpemda_ros.scene import Scene, Sphere
 
 ARM = follow.ArmModel()
-
-
-@pytest.fixture(scope='module')
-def paper_scene():
-    from mpemda_ros.resources import default_scene_path
-    return load_scene(default_scene_path())
 
 
 def _random_path(rng: np.random.Generator, segments: int = 12, turn_deg: float = 30.0):
