@@ -135,15 +135,21 @@ def _primitive_checks(data, paper_sizes):
 @pytest.mark.parametrize('family, low, high', [('paper', 3, 8), ('clutter', 10, 20)])
 def test_primitive_families(family, low, high, generated):
     kinds = set()
-    rotations = set()
+    axes = []
     for data in generated[family]:
         primitives = _primitive_checks(data, scene_families.PAPER_SIZES)
         assert len(primitives) == len(data['obstacles'])
         assert low <= len(primitives) <= high
         kinds |= {o['type'] for o in primitives}
-        rotations |= {tuple(o['pose']['rpy']) for o in primitives}
+        for o in primitives:
+            obstacle = _load(dict(data, obstacles=[o])).obstacles[0]
+            axes.append(obstacle.pose.rotation[:, 2])
     assert kinds == set(PRIMITIVES)
-    assert len(rotations) > 100          # randomly oriented, not a few fixed poses
+    # Uniformly random rotations: the body z axes are spread evenly over the sphere (mean
+    # about 0, each squared component about 1/3; ~1/sqrt(count) off by chance).
+    axes = np.array(axes)
+    assert np.linalg.norm(axes.mean(axis=0)) < 0.2
+    assert np.allclose((axes ** 2).mean(axis=0), 1.0 / 3.0, atol=0.1)
 
 
 @pytest.mark.slow
@@ -165,7 +171,7 @@ def test_sensor_family(generated):
             mean = obstacle.world_points.mean(axis=0)
             t = np.clip(np.dot(mean - KNEE, goal - KNEE) / np.dot(goal - KNEE, goal - KNEE),
                         0.0, 1.0)
-            assert np.linalg.norm(mean - (KNEE + t * (goal - KNEE))) < 7.0
+            assert np.linalg.norm(mean - (KNEE + t * (goal - KNEE))) < 5.0
 
 
 @pytest.mark.slow
