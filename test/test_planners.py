@@ -19,6 +19,7 @@ def empty_scene(goal=(20.0, 0.0, 0.0)):
                  goal=np.asarray(goal, float))
 
 
+# The tests that use it are marked slow: the sweeps take about 3 s.
 @pytest.fixture(scope='module')
 def sweeps(paper_scene, problem_for):
     """Each MPE-MDA variant over the default n grid (computed once for the module)."""
@@ -42,6 +43,7 @@ def test_table4_J_column_is_eq8_of_its_other_columns():
     assert objective_J(16.71, 57.35, 0.17, (20.0, 23.0))[0] == 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('variant', VARIANTS_MPE_MDA)
 def test_every_variant_finds_a_feasible_path_in_its_sweep(sweeps, variant):
     best = sweeps[variant]
@@ -52,6 +54,7 @@ def test_every_variant_finds_a_feasible_path_in_its_sweep(sweeps, variant):
                                  if r.status is PlanStatus.SUCCEEDED)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('variant', VARIANTS_MPE_MDA)
 def test_metrics_are_recomputed_independently(paper_scene, sweeps, variant):
     """P_long, min d_obs (dense sampling) and max psi (brute-force chain) agree."""
@@ -78,6 +81,7 @@ def test_metrics_are_recomputed_independently(paper_scene, sweeps, variant):
     assert best.metrics.J == pytest.approx(J)
 
 
+@pytest.mark.slow
 def test_es3_at_the_papers_n_is_near_its_row(sweeps):
     """Table 4, ES3 (n = 1.5): 20.73 / 35.71 deg / 0.95 (an independent reading: 20.98 /
     36.6 / 0.95 with the squared d_aim)."""
@@ -88,6 +92,7 @@ def test_es3_at_the_papers_n_is_near_its_row(sweeps):
     assert abs(m.min_d_obs - 0.95) < 0.05
 
 
+@pytest.mark.slow
 def test_discrete_points_keep_the_clearance(paper_scene, sweeps):
     """Candidates inside the clearance are never chosen while free ones exist."""
     for best in sweeps.values():
@@ -95,6 +100,7 @@ def test_discrete_points_keep_the_clearance(paper_scene, sweeps):
         assert np.all(paper_scene.distance(inner) > 0.6)
 
 
+@pytest.mark.slow
 def test_backward_paths_are_reversed_and_join_the_straight_feed(paper_scene, sweeps):
     for variant in ('ES2', 'ES3', 'VS2', 'VS3'):
         best = sweeps[variant]
@@ -136,6 +142,7 @@ def test_es_steps_have_length_l_n_and_turn_at_most_gamma_n(paper_scene, problem_
     assert np.all(turns <= math.degrees(psi / n) + 1e-6)
 
 
+@pytest.mark.slow
 def test_vs_differs_from_es_with_n_1(paper_scene, sweeps, problem_for):
     vs = plan_mpemda(problem_for(paper_scene, variant='VS3', n=1.0), 'VS3', 1.0)
     es = plan_mpemda(problem_for(paper_scene, variant='ES3', n=1.0), 'ES3', 1.0)
@@ -155,6 +162,7 @@ def test_greedy_vs_collapses_to_n_1(paper_scene, problem_for):
     assert np.allclose(greedy.path[:common], es.path[:common])
 
 
+@pytest.mark.slow
 def test_auto_returns_the_best_feasible_J(paper_scene, sweeps, problem_for):
     result = plan(problem_for(paper_scene, variant='AUTO'))
     assert result.status is PlanStatus.SUCCEEDED

@@ -250,6 +250,7 @@ def _random_primitive(rng, kind, pose):
                               pose=pose)
 
 
+@pytest.mark.slow
 def test_body_boxes_hold_the_solids():
     """Each primitive's broad-phase box holds its surface samples and its inside point."""
     from mpemda_ros.scene import _cull_table
