@@ -17,9 +17,8 @@ test that replays the file quick.
 
 Only the planner API that the reference commit already has is used (``planners.plan``,
 ``PlannerConfig``, ``PlanningProblem.from_scene``, ``scene.load_scene``).
-test/test_reference_paths.py imports :func:`problem_for`, :func:`record` and
-:func:`scene_files` from here, so that the replay builds the problem and reads the result
-exactly as the reference did.
+test/test_reference_paths.py replays the cases with the current code (the problem from
+``PlanningProblem.from_scene(scene, PlannerConfig(**config))``, as here).
 """
 
 import argparse

@@ -3,35 +3,26 @@
 test/data/reference_paths.json was written by scripts/make_reference_paths.py with an
 earlier source tree on PYTHONPATH (its ``source``); this replays every stored (scene,
 variant) with the current code and compares status, reason, steps, winner, n, every path
-coordinate and the metrics P_long, max psi, min d_obs and J as ``float.hex`` strings.
+coordinate and the metrics P_long, max psi, min d_obs and J as ``float.hex`` strings (so
+that even the sign of a zero counts).
 """
 
 import dataclasses
-import importlib.util
 import json
 import os
 
+import numpy as np
 import pytest
 
-from mpemda_ros import planners
+from mpemda_ros.planners import plan
+from mpemda_ros.problem import PlannerConfig, PlanningProblem, VARIANTS
 from mpemda_ros.scene import load_scene
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-REFERENCE = os.path.join(ROOT, 'test', 'data', 'reference_paths.json')
-
-
-def _load_script():
-    path = os.path.join(ROOT, 'scripts', 'make_reference_paths.py')
-    spec = importlib.util.spec_from_file_location('make_reference_paths', path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-SCRIPT = _load_script()
-with open(REFERENCE, encoding='utf-8') as _fh:
+with open(os.path.join(ROOT, 'test', 'data', 'reference_paths.json'), encoding='utf-8') as _fh:
     DATA = json.load(_fh)
 CASES = DATA['cases']
+METRICS = ('P_long', 'max_psi_deg', 'min_d_obs', 'J')
 _SCENES = {}
 
 pytestmark = pytest.mark.slow
@@ -43,26 +34,38 @@ def _scene(name):
     return _SCENES[name]
 
 
+def _hex(value):
+    return None if value is None else float(value).hex()
+
+
 def test_the_reference_covers_every_variant_and_scene():
     """The stored cases are the full grid less the listed slow ones, with a known source."""
-    assert DATA['source']
-    fields = {f.name for f in dataclasses.fields(planners.PlannerConfig)}
-    seen = set()
+    assert DATA['source'] and 'paper' in DATA['scenes']
+    fields = {f.name for f in dataclasses.fields(PlannerConfig)}
+    seen = []
     for case in CASES + DATA['dropped']:
         assert set(case['config']) <= fields
-        seen.add((case['scene'], case['config']['variant']))
-    assert seen == {(scene, v) for scene in DATA['scenes'] for v in SCRIPT.VARIANTS}
-    assert len(seen) == len(CASES) + len(DATA['dropped'])
-    assert {name for name, _ in SCRIPT.scene_files()} == set(DATA['scenes'])
+        assert case['config']['body_clearance'] is False
+        seen.append((case['scene'], case['config']['variant']))
+    assert sorted(seen) == sorted((scene, v) for scene in DATA['scenes'] for v in VARIANTS)
+    for path in DATA['scenes'].values():
+        assert os.path.isfile(os.path.join(ROOT, path))
 
 
 @pytest.mark.parametrize('case', CASES, ids=['%s-%s' % (c['scene'], c['config']['variant'])
                                              for c in CASES])
 def test_plan_is_bit_identical_to_the_reference(case):
-    problem = SCRIPT.problem_for(_scene(case['scene']), case['config'])
-    got = SCRIPT.record(planners.plan(problem))
+    problem = PlanningProblem.from_scene(_scene(case['scene']), PlannerConfig(**case['config']))
+    result = plan(problem)
     expected = case['result']
-    for key in ('status', 'reason', 'variant', 'n', 'steps', 'metrics'):
-        assert got[key] == expected[key], key
-    assert len(got['path']) == len(expected['path'])
-    assert got['path'] == expected['path']
+    assert result.status.value == expected['status']
+    assert result.reason == expected['reason']
+    assert result.variant == expected['variant']
+    assert _hex(result.n) == expected['n']
+    assert result.steps == expected['steps']
+    metrics = None if result.metrics is None else {
+        key: _hex(getattr(result.metrics, key)) for key in METRICS}
+    assert metrics == expected['metrics']
+    path = [[_hex(v) for v in point] for point in np.asarray(result.path, float)]
+    assert len(path) == len(expected['path'])
+    assert path == expected['path']
