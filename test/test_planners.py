@@ -2,7 +2,6 @@
 
 import json
 import math
-import os
 
 import numpy as np
 import pytest
@@ -13,19 +12,7 @@ from mpemda_ros.pipeline import (
     MPE_MDA, plan, register, registry, sweep, unknown_variant, unregister, variants)
 from mpemda_ros.planners.mpemda import plan_mpemda
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
-from mpemda_ros.scene import load_scene, Scene, Sphere, Pose
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')
-
-
-@pytest.fixture(scope='module')
-def scene():
-    return load_scene(PAPER)
-
-
-def problem_for(scene, **changes):
-    return PlanningProblem.from_scene(scene, **changes)
+from mpemda_ros.scene import Scene, Sphere, Pose
 
 
 def empty_scene(goal=(20.0, 0.0, 0.0)):
@@ -33,10 +20,11 @@ def empty_scene(goal=(20.0, 0.0, 0.0)):
                  goal=np.asarray(goal, float))
 
 
+# The tests that use it are marked slow: the sweeps take about 3 s.
 @pytest.fixture(scope='module')
-def sweeps(scene):
+def sweeps(paper_scene, problem_for):
     """Each MPE-MDA variant over the default n grid (computed once for the module)."""
-    return {variant: sweep(problem_for(scene, variant=variant), variant)
+    return {variant: sweep(problem_for(paper_scene, variant=variant), variant)
             for variant in variants(MPE_MDA)}
 
 
@@ -52,7 +40,7 @@ def test_the_registry_lists_the_papers_planners_and_auto():
         register('ES1', family=MPE_MDA)(lambda problem, cancel=None: None)
 
 
-def test_a_new_planner_is_one_registration(scene, capsys):
+def test_a_new_planner_is_one_registration(paper_scene, problem_for, capsys):
     """A toy planner registered once: plan() runs and evaluates it, the CLI offers it."""
     calls = []
 
@@ -64,11 +52,11 @@ def test_a_new_planner_is_one_registration(scene, capsys):
     register('TOY', family='toy')(toy)
     try:
         assert variants()[-1] == 'TOY' and variants('toy') == ('TOY',)
-        result = plan(problem_for(scene, variant='TOY'))
+        result = plan(problem_for(paper_scene, variant='TOY'))
         assert calls == ['TOY'] and result.variant == 'TOY' and result.steps == 1
         # The pipeline evaluated the toy's path: P_long of start -> knee -> goal.
-        knee = scene.start + np.array([scene.straight_length, 0.0, 0.0])
-        length = np.linalg.norm(knee - scene.start) + np.linalg.norm(scene.goal - knee)
+        knee = paper_scene.start + np.array([paper_scene.straight_length, 0.0, 0.0])
+        length = np.linalg.norm(knee - paper_scene.start) + np.linalg.norm(paper_scene.goal - knee)
         assert result.metrics.P_long == pytest.approx(length, abs=1e-12)
         assert cli.build_parser().parse_args(['--variant', 'TOY']).variant == 'TOY'
         code = cli.main(['--variant', 'TOY', '--json'])
@@ -78,7 +66,7 @@ def test_a_new_planner_is_one_registration(scene, capsys):
     finally:
         unregister('TOY')
     assert 'TOY' not in variants()
-    gone = plan(problem_for(scene, variant='TOY'))
+    gone = plan(problem_for(paper_scene, variant='TOY'))
     assert gone.status is PlanStatus.INVALID_INPUT and 'no planner registered as' in gone.reason
     with pytest.raises(SystemExit):
         cli.build_parser().parse_args(['--variant', 'TOY'])
@@ -97,6 +85,7 @@ def test_table4_J_column_is_eq8_of_its_other_columns():
     assert objective_J(16.71, 57.35, 0.17, (20.0, 23.0))[0] == 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('variant', variants(MPE_MDA))
 def test_every_variant_finds_a_feasible_path_in_its_sweep(sweeps, variant):
     best = sweeps[variant]
@@ -107,16 +96,17 @@ def test_every_variant_finds_a_feasible_path_in_its_sweep(sweeps, variant):
                                  if r.status is PlanStatus.SUCCEEDED)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('variant', variants(MPE_MDA))
-def test_metrics_are_recomputed_independently(scene, sweeps, variant):
+def test_metrics_are_recomputed_independently(paper_scene, problem_for, sweeps, variant):
     """P_long, min d_obs (dense sampling) and max psi (brute-force chain) agree."""
     best = sweeps[variant]
     path = best.path
-    assert np.allclose(path[0], scene.start) and np.allclose(path[-1], scene.goal)
+    assert np.allclose(path[0], paper_scene.start) and np.allclose(path[-1], paper_scene.goal)
     assert best.metrics.P_long == pytest.approx(path_length(path), abs=1e-12)
     t = np.linspace(0.0, 1.0, 401)[None, :, None]
     dense = (path[:-1, None, :] + t * (path[1:] - path[:-1])[:, None, :]).reshape(-1, 3)
-    sampled_min = float(np.min(scene.distance(dense)))
+    sampled_min = float(np.min(paper_scene.distance(dense)))
     assert best.metrics.min_d_obs <= sampled_min + 1e-12
     assert best.metrics.min_d_obs >= sampled_min - 0.01
     # max psi from a uniform fine feed grid: never above the reported value, and close.
@@ -133,6 +123,7 @@ def test_metrics_are_recomputed_independently(scene, sweeps, variant):
     assert best.metrics.J == pytest.approx(J)
 
 
+@pytest.mark.slow
 def test_es3_at_the_papers_n_is_near_its_row(sweeps):
     """Table 4, ES3 (n = 1.5): 20.73 / 35.71 deg / 0.95 (an independent reading: 20.98 /
     36.6 / 0.95 with the squared d_aim)."""
@@ -143,14 +134,16 @@ def test_es3_at_the_papers_n_is_near_its_row(sweeps):
     assert abs(m.min_d_obs - 0.95) < 0.05
 
 
-def test_discrete_points_keep_the_clearance(scene, sweeps):
+@pytest.mark.slow
+def test_discrete_points_keep_the_clearance(paper_scene, sweeps):
     """Candidates inside the clearance are never chosen while free ones exist."""
     for best in sweeps.values():
         inner = best.path[2:-1]   # after start and knee, before the goal
-        assert np.all(scene.distance(inner) > 0.6)
+        assert np.all(paper_scene.distance(inner) > 0.6)
 
 
-def test_backward_paths_are_reversed_and_join_the_straight_feed(scene, sweeps):
+@pytest.mark.slow
+def test_backward_paths_are_reversed_and_join_the_straight_feed(paper_scene, sweeps):
     for variant in ('ES2', 'ES3', 'VS2', 'VS3'):
         best = sweeps[variant]
         path = best.path
@@ -163,13 +156,13 @@ def test_backward_paths_are_reversed_and_join_the_straight_feed(scene, sweeps):
         assert best.info['junction_ok'] == bool(inside)
 
 
-def test_es2_takes_the_fixed_first_direction_exactly(scene):
-    problem = problem_for(scene, variant='ES2', n=1.5, first_direction_mode='exact')
+def test_es2_takes_the_fixed_first_direction_exactly(paper_scene, problem_for):
+    problem = problem_for(paper_scene, variant='ES2', n=1.5, first_direction_mode='exact')
     result = plan_mpemda(problem, 'ES2', 1.5)
     step = result.path[-2] - result.path[-1]       # first planned step, seen backward
     assert step / np.linalg.norm(step) == pytest.approx([0.0, 0.0, 1.0], abs=1e-12)
-    goal_pose = problem_for(scene, variant='ES2', n=1.5, first_direction_mode='exact')
-    goal_pose = PlanningProblem(scene=scene, start=goal_pose.start, goal=goal_pose.goal,
+    goal_pose = problem_for(paper_scene, variant='ES2', n=1.5, first_direction_mode='exact')
+    goal_pose = PlanningProblem(scene=paper_scene, start=goal_pose.start, goal=goal_pose.goal,
                                 straight_length=7.0, config=goal_pose.config,
                                 goal_direction=np.array([0.0, 1.0, 0.0]))
     result = plan_mpemda(goal_pose, 'ES2', 1.5)
@@ -177,9 +170,9 @@ def test_es2_takes_the_fixed_first_direction_exactly(scene):
     assert step / np.linalg.norm(step) == pytest.approx([0.0, -1.0, 0.0], abs=1e-12)
 
 
-def test_es_steps_have_length_l_n_and_turn_at_most_gamma_n(scene):
+def test_es_steps_have_length_l_n_and_turn_at_most_gamma_n(paper_scene, problem_for):
     n = 1.5
-    result = plan_mpemda(problem_for(scene, variant='ES1', n=n), 'ES1', n)
+    result = plan_mpemda(problem_for(paper_scene, variant='ES1', n=n), 'ES1', n)
     psi = math.radians(40.0)
     ln = 2.0 * math.sin(psi / (2 * n)) / math.sin(psi / 2)
     planned = result.path[1:-1]        # knee .. last discrete point
@@ -191,17 +184,19 @@ def test_es_steps_have_length_l_n_and_turn_at_most_gamma_n(scene):
     assert np.all(turns <= math.degrees(psi / n) + 1e-6)
 
 
-def test_vs_differs_from_es_with_n_1(scene, sweeps):
-    vs = plan_mpemda(problem_for(scene, variant='VS3', n=1.0), 'VS3', 1.0)
-    es = plan_mpemda(problem_for(scene, variant='ES3', n=1.0), 'ES3', 1.0)
+@pytest.mark.slow
+def test_vs_differs_from_es_with_n_1(paper_scene, sweeps, problem_for):
+    vs = plan_mpemda(problem_for(paper_scene, variant='VS3', n=1.0), 'VS3', 1.0)
+    es = plan_mpemda(problem_for(paper_scene, variant='ES3', n=1.0), 'ES3', 1.0)
     assert set(vs.info['chosen_n']) - {1.0}
     assert len(vs.path) != len(es.path) or not np.allclose(vs.path, es.path)
 
 
-def test_greedy_vs_collapses_to_n_1(scene):
+def test_greedy_vs_collapses_to_n_1(paper_scene, problem_for):
     """docs/paper_notes.md point 6: the literal rule picks n = 1 after the first step."""
-    greedy = plan_mpemda(problem_for(scene, variant='VS3', n=1.0, vs_rule='greedy'), 'VS3', 1.0)
-    es = plan_mpemda(problem_for(scene, variant='ES3', n=1.0), 'ES3', 1.0)
+    greedy = plan_mpemda(problem_for(paper_scene, variant='VS3', n=1.0, vs_rule='greedy'),
+                         'VS3', 1.0)
+    es = plan_mpemda(problem_for(paper_scene, variant='ES3', n=1.0), 'ES3', 1.0)
     assert set(greedy.info['chosen_n']) == {1.0}
     # Same discrete points as ES with n = 1 (VS only closes later: its reach is its
     # shortest admissible step).
@@ -209,8 +204,9 @@ def test_greedy_vs_collapses_to_n_1(scene):
     assert np.allclose(greedy.path[:common], es.path[:common])
 
 
-def test_auto_returns_the_best_feasible_J(scene, sweeps):
-    result = plan(problem_for(scene, variant='AUTO'))
+@pytest.mark.slow
+def test_auto_returns_the_best_feasible_J(paper_scene, sweeps, problem_for):
+    result = plan(problem_for(paper_scene, variant='AUTO'))
     assert result.status is PlanStatus.SUCCEEDED
     config = PlannerConfig()
     assert len(result.sweep) == 3 * len(config.n_grid()) + 3 * len(config.vs_n_set)
@@ -222,7 +218,7 @@ def test_auto_returns_the_best_feasible_J(scene, sweeps):
     assert result.metrics.min_body_clearance > 0.0
 
 
-def test_cancel_stops_at_once(scene):
+def test_cancel_stops_at_once(paper_scene, problem_for):
     calls = []
 
     def cancel():
@@ -230,18 +226,18 @@ def test_cancel_stops_at_once(scene):
         return True
     for variant in ('ES3', 'VS1', 'AUTO'):
         calls.clear()
-        result = plan(problem_for(scene, variant=variant), cancel)
+        result = plan(problem_for(paper_scene, variant=variant), cancel)
         assert result.status is PlanStatus.CANCELLED
         assert len(calls) <= 2
 
 
-def test_cancel_midway(scene):
+def test_cancel_midway(paper_scene, problem_for):
     count = [0]
 
     def cancel():
         count[0] += 1
         return count[0] > 3
-    result = plan(problem_for(scene, variant='ES3', n=1.5), cancel)
+    result = plan(problem_for(paper_scene, variant='ES3', n=1.5), cancel)
     assert result.status is PlanStatus.CANCELLED
     assert result.steps == 3
 
@@ -254,21 +250,21 @@ def test_cancel_midway(scene):
     (dict(n=float('nan')), 'finite'),
     (dict(aim_distance='manhattan'), 'aim_distance'),
 ])
-def test_invalid_configuration_is_a_status(scene, changes, words):
-    result = plan(problem_for(scene, **changes))
+def test_invalid_configuration_is_a_status(paper_scene, changes, words, problem_for):
+    result = plan(problem_for(paper_scene, **changes))
     assert result.status is PlanStatus.INVALID_INPUT
     assert words in result.reason
 
 
-def test_invalid_problem_is_a_status(scene):
-    bad = PlanningProblem(scene=scene, start=np.zeros(3), goal=np.array([np.nan, 0, 0]),
+def test_invalid_problem_is_a_status(paper_scene):
+    bad = PlanningProblem(scene=paper_scene, start=np.zeros(3), goal=np.array([np.nan, 0, 0]),
                           straight_length=7.0)
     result = plan(bad)
     assert result.status is PlanStatus.INVALID_INPUT and 'goal' in result.reason
 
 
-def test_step_cap_is_no_path(scene):
-    result = plan(problem_for(scene, variant='ES3', n=1.5, max_steps=3))
+def test_step_cap_is_no_path(paper_scene, problem_for):
+    result = plan(problem_for(paper_scene, variant='ES3', n=1.5, max_steps=3))
     assert result.status is PlanStatus.NO_PATH and 'step cap' in result.reason
 
 
@@ -298,9 +294,9 @@ def test_collision_when_every_candidate_is_inside():
     assert result.status is PlanStatus.COLLISION
 
 
-def test_unreachable_limit_is_reported(scene):
+def test_unreachable_limit_is_reported(paper_scene, problem_for):
     """A tiny clearance-free detour is impossible: a clearance of 3 fails honestly."""
-    result = plan(problem_for(scene, variant='ES3', n=1.5, clearance=3.0))
+    result = plan(problem_for(paper_scene, variant='ES3', n=1.5, clearance=3.0))
     assert result.status in (PlanStatus.LIMIT_VIOLATED, PlanStatus.COLLISION,
                              PlanStatus.NO_PATH, PlanStatus.ORBITING)
     assert result.reason
@@ -317,7 +313,7 @@ def test_empty_scene_goes_straight():
     assert not result.metrics.length_ok
 
 
-def test_planning_is_deterministic(scene):
-    a = plan(problem_for(scene, variant='VS3', n=1.0))
-    b = plan(problem_for(scene, variant='VS3', n=1.0))
+def test_planning_is_deterministic(paper_scene, problem_for):
+    a = plan(problem_for(paper_scene, variant='VS3', n=1.0))
+    b = plan(problem_for(paper_scene, variant='VS3', n=1.0))
     assert np.array_equal(a.path, b.path)
