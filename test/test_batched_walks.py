@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mpemda_ros.planners import PlannerConfig, PlanningProblem, PlanStatus
-from mpemda_ros.planners.mpemda import _result, _walk_for, plan_mpemda, plan_mpemda_batch
+from mpemda_ros.planners.mpemda import plan_mpemda, plan_mpemda_batch
 from mpemda_ros.scene import load_scene, Pose, Scene, Sphere
 from mpemda_ros import selection
 
@@ -139,9 +139,8 @@ def test_batched_frames_equal_the_single_frame():
 
 
 def single_vs(problem, variant, n):
-    """The VS walk run alone (no batch), as a raw PlanResult."""
-    walk, forward = _walk_for(problem, variant, n, None)
-    return _result(problem, variant, n, walk, forward)
+    """The VS walk run alone (:mod:`mpemda_ros.planners.mpemda.walk`), as a raw PlanResult."""
+    return plan_mpemda(problem, variant, n)
 
 
 VS_SCENES = {
@@ -162,7 +161,6 @@ def test_batch_of_vs_walks_equals_single_walks(name, rule):
     for (variant, n), result in zip(specs, batched):
         assert (result.variant, result.n) == (variant, n)
         assert_same(single_vs(problem, variant, n), result)
-        assert_same(plan_mpemda(problem, variant, n), result)
     if name == 'empty_in_range':
         assert {r.status for r in batched} == {PlanStatus.ORBITING}
 

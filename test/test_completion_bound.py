@@ -190,15 +190,15 @@ def test_vertex_deflections_are_the_sweeps_event_samples(problem, finished):
 
 def test_psi_low_prunes_more_and_keeps_the_winner(problem):
     """With the vertex events, AUTO abandons walks earlier and still picks the winner."""
-    import mpemda_ros.planners.mpemda as mpemda
+    from mpemda_ros.planners.mpemda import batch
     auto_config = PlannerConfig(variant='AUTO')
     with_events = plan(dataclasses.replace(problem, config=auto_config))
-    original = mpemda._EqualStepBatch._raise_psi_low
+    original = batch.EqualStepBatch.raise_psi_low
     try:
-        mpemda._EqualStepBatch._raise_psi_low = lambda self, walks: None
+        batch.EqualStepBatch.raise_psi_low = lambda self, walks: None
         without = plan(dataclasses.replace(problem, config=auto_config))
     finally:
-        mpemda._EqualStepBatch._raise_psi_low = original
+        batch.EqualStepBatch.raise_psi_low = original
     assert (with_events.variant, with_events.n) == (without.variant, without.n)
     assert np.array_equal(with_events.path, without.path)
     assert with_events.metrics.J == without.metrics.J
