@@ -1,12 +1,14 @@
 """The ES and VS walks run in lockstep batches: every batch reproduces the single walks."""
 
+import math
 import os
 
 import numpy as np
 import pytest
 
 from mpemda_ros.planners import PlannerConfig, PlanningProblem, PlanStatus
-from mpemda_ros.planners.mpemda import plan_mpemda, plan_mpemda_batch
+from mpemda_ros.planners.mpemda import plan_mpemda, plan_mpemda_batch, PotentialField
+from mpemda_ros.planners.mpemda.search import search_caps_steps, serve, surfaces
 from mpemda_ros.scene import load_scene, Pose, Scene, Sphere
 from mpemda_ros import selection
 
@@ -212,3 +214,34 @@ def test_cancel_stops_every_unfinished_vs_walk():
     results = plan_mpemda_batch(problem, specs, lambda: True)
     assert {r.status for r in results} == {PlanStatus.CANCELLED}
     assert {r.steps for r in results} == {0}
+
+
+def test_union_search_of_lone_caps_is_the_search_of_each_cap():
+    """A group of one cap searches that cap alone; a group's choice is its best cap's."""
+    problem = paper_problem()
+    rng = np.random.default_rng(5)
+    count = problem.config.candidates
+    halves = [0.3, 0.6, math.pi, 0.2, 0.45]
+    origin = np.tile(problem.knee + [2.0, 0.5, 0.0], (len(halves), 1))
+    axis = rng.normal(size=(len(halves), 3))
+    length = rng.uniform(0.8, 2.0, len(halves))
+    local, patch, cos_limit = surfaces(halves, count)
+    field = PotentialField(problem.scene, problem.goal)
+    args = (problem.config.clearance, origin, axis, length, local, patch, cos_limit)
+
+    def search(groups, speculate=False):
+        return serve(search_caps_steps(*args, None, speculate, groups),
+                     lambda points, rows: field.evaluate(points), problem.scene.distance)
+    alone = search(None)
+    for speculate in (False, True):
+        lone = search(np.arange(len(halves)), speculate)
+        for a, b in zip(alone, lone):
+            assert np.array_equal(a, b)
+    # Two groups: the choice of each is that of one of its caps searched alone (the cap
+    # of the group's best grid candidate; no segment fallback in this open space).
+    joint = search(np.array([0, 0, 0, 1, 1]))
+    for g, members in enumerate(([0, 1, 2], [3, 4])):
+        cap = joint[5][g]
+        assert cap in members and alone[4][cap]
+        for a, b in zip(joint[:5], alone[:5]):
+            assert np.array_equal(a[g], b[cap])

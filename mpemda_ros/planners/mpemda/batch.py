@@ -552,11 +552,12 @@ class VariableStepBatch:
                                                 cfg.aim_distance, cfg.potential_join)
 
     def _search_together(self, walks, searches) -> list:
-        """Run the :func:`search_caps_steps` of several walks as one search.
+        """Run the :func:`.search.search_caps_steps` of several walks as one search.
 
-        ``searches`` holds each walk's arguments. The search is row by row (every cap's
-        choice depends on its own row only), so each walk gets the value of its own
-        search: its rows of the joint one.
+        ``searches`` holds each walk's arguments. The search is row by row (every cap's or
+        group's choice depends on its own rows only), so each walk gets the value of its
+        own search: its rows of the joint one. (A walk's union searches run inline, as
+        point requests: :meth:`.walk.VariableStepWalk._search`.)
         """
         counts = [len(args[1]) for args in searches]
         offsets = np.concatenate([[0], np.cumsum(counts)])
@@ -573,11 +574,11 @@ class VariableStepBatch:
                         out[mine] = walk_mask(rows[mine] - offsets[j], candidates[mine])
                 return out
             prefer = (np.concatenate([offsets[j] + p[0] for j, p in own]), mask)
-
         evaluate = self._row_evaluator(targets)
         found = serve(search_caps_steps(searches[0][0], *joined, prefer, searches[0][8]),
                       evaluate, self.scene.distance)
-        return [tuple(value[offsets[j]:offsets[j + 1]] for value in found)
+        return [tuple(value[offsets[j]:offsets[j + 1]] for value in found[:5]) +
+                (found[5][offsets[j]:offsets[j + 1]] - offsets[j],)
                 for j in range(len(searches))]
 
     def _ahead_together(self, walks, aheads) -> list:

@@ -22,7 +22,7 @@ of all its walks into one search.
 
 import functools
 import math
-from typing import Sequence
+from typing import Optional
 
 import numpy as np
 
@@ -157,7 +157,8 @@ def segments_clear_steps(origins: np.ndarray, ends: np.ndarray, clearance: float
 
 def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
                       length: np.ndarray, local: np.ndarray, patch: np.ndarray,
-                      cos_limit: np.ndarray, prefer=None, speculate: bool = False):
+                      cos_limit: np.ndarray, prefer=None, speculate: bool = False,
+                      groups: Optional[np.ndarray] = None):
     """Return the choice of each of J caps: grid, refinement, segment checks (module doc).
 
     A search generator (:func:`serve`): the candidates of all caps are evaluated in one
@@ -188,11 +189,17 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
         the patch evaluation, so that the segment checks need no request of their own:
         the same samples, hence the same choice, one ``scene.distance`` call fewer per
         step (worth it for a few caps, where the calls' fixed cost dominates).
+    groups : ndarray of int, shape (J,), optional
+        Search the union of each group's caps (runs of consecutive rows) instead of each
+        cap alone: the grid candidates of a group compete together, and the refinement and
+        segment checks run on the cap of the best one (VS's greedy rule). No ``prefer``
+        row may be in a group of several caps.
 
     Returns
     -------
     tuple of ndarray
-        point (J, 3), direction (J, 3), E (J,), d_obs (J,), free (J,) of each choice.
+        point (S, 3), direction (S, 3), E (S,), d_obs (S,), free (S,) and the cap (S,) of
+        each search's choice: one search per cap (S = J), or per group.
     """
     rows = np.arange(len(origin))
     # 1. The grid candidates of every cap.
@@ -208,11 +215,24 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
             has = preferred.any(axis=1)
             free[end[has]] = preferred[has]
             preferring[end[has]] = True
+    # From here on one row per search: a cap, or a group's union of caps.
+    cap = rows
+    if groups is not None:
+        member, points, dirs, energy, d_obs, free = _union_rows(
+            groups, points, dirs, energy, d_obs, free)
     any_free = free.any(axis=1)
     masked = np.where(free | ~any_free[:, None], energy, np.inf)
+    if groups is not None:
+        masked[member < 0] = np.inf
     best = masked.argmin(axis=1)
-    grid_point, grid_dir = points[rows, best], dirs[rows, best]
-    grid_energy, grid_free = energy[rows, best], free[rows, best]
+    search = np.arange(len(best))
+    if groups is not None:
+        # The rest of a union search runs on the cap of its best grid candidate.
+        cap = member[search, best]
+        origin, axis, length = origin[cap], axis[cap], length[cap]
+        patch, cos_limit, preferring = patch[cap], cos_limit[cap], preferring[cap]
+    grid_point, grid_dir = points[search, best], dirs[search, best]
+    grid_energy, grid_free = energy[search, best], free[search, best]
     # 2. Refinement patches about the grid choice, inside the cap.
     pdirs = selection.rotate_local(patch, grid_dir)
     unit_axis = axis / norms(axis)[:, None]
@@ -223,22 +243,22 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
         ends_all = np.concatenate([ppoints, grid_point[:, None, :]], axis=1)   # (J, P+1, 3)
         samples = segment_samples(origin, ends_all)                           # (J, P+1, S, 3)
         penergy, pd_obs = yield 'eval', np.concatenate(
-            [ppoints, samples.reshape(len(rows), -1, 3)], axis=1), rows
+            [ppoints, samples.reshape(len(search), -1, 3)], axis=1), cap
         seg_clear = (pd_obs[:, npatch:].reshape(samples.shape[:3]) > clearance).all(axis=2)
         penergy, pd_obs = penergy[:, :npatch], pd_obs[:, :npatch]
     else:
-        penergy, pd_obs = yield 'eval', ppoints, rows
+        penergy, pd_obs = yield 'eval', ppoints, cap
     ok &= (pd_obs > clearance) | ~grid_free[:, None]
     ok &= penergy < grid_energy[:, None]
     pref = np.flatnonzero(preferring & grid_free)
     if len(pref):
-        ok[pref] &= prefer[1](pref, ppoints[pref])
+        ok[pref] &= prefer[1](cap[pref], ppoints[pref])
     refined = ok.any(axis=1)
     best2 = np.where(ok, penergy, np.inf).argmin(axis=1)
-    choice = [np.where(refined[:, None], ppoints[rows, best2], grid_point),
-              np.where(refined[:, None], pdirs[rows, best2], grid_dir),
-              np.where(refined, penergy[rows, best2], grid_energy),
-              np.where(refined, pd_obs[rows, best2], d_obs[rows, best]),
+    choice = [np.where(refined[:, None], ppoints[search, best2], grid_point),
+              np.where(refined[:, None], pdirs[search, best2], grid_dir),
+              np.where(refined, penergy[search, best2], grid_energy),
+              np.where(refined, pd_obs[search, best2], d_obs[search, best]),
               grid_free.copy()]
     # 3. Segment checks: the refined, then the grid choice, then the next best grid ones.
     check = np.flatnonzero(any_free)
@@ -257,7 +277,26 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
         if len(fallback):
             yield from fallback_steps(clearance, choice, fallback, origin, points, dirs,
                                       energy, d_obs, masked, best)
-    return tuple(choice)
+    return tuple(choice) + (cap,)
+
+
+def _union_rows(groups: np.ndarray, points, dirs, energy, d_obs, free):
+    """Join the grid rows of each group of caps into one row (a union search per group).
+
+    ``groups`` (J,) numbers the groups, each a run of consecutive rows. Returns the row
+    (cap) of each joined candidate, -1 for the padding of groups with fewer caps, and the
+    joined arrays, shape (G, R * M, ...); padding candidates are not free.
+    """
+    starts = np.flatnonzero(np.concatenate([[True], groups[1:] != groups[:-1]]))
+    sizes = np.diff(np.concatenate([starts, [len(groups)]]))
+    caps = np.arange(int(sizes.max()))
+    member = np.where(caps < sizes[:, None], starts[:, None] + caps, -1)     # (G, R)
+    source = np.maximum(member, 0)
+    width = points.shape[1]
+    joined = [a[source].reshape(len(starts), -1, *a.shape[2:])
+              for a in (points, dirs, energy, d_obs)]
+    free = (free[source] & (member >= 0)[:, :, None]).reshape(len(starts), -1)
+    return (np.repeat(member, width, axis=1), *joined, free)
 
 
 def take(choice, rows, points, dirs, energy, d_obs, picks) -> None:
@@ -324,104 +363,3 @@ def ahead_steps(origins: np.ndarray, axes: np.ndarray, local: np.ndarray,
         out[k] = (float(e[best]), float(lengths[mine[best // points.shape[1]]]),
                   bool(f[best]))
     return out
-
-
-# -- first pass: the union search, still its own code
-def segment_clear_steps(origin: np.ndarray, ends: np.ndarray, clearance: float):
-    """Return a mask (S,) of segments origin->ends[s] whose samples all keep the clearance.
-
-    A search generator (:func:`serve`).
-    """
-    t = (np.arange(1, SEGMENT_SAMPLES + 1) / SEGMENT_SAMPLES)[None, :, None]
-    samples = origin + t * (ends[:, None, :] - origin)
-    d = yield 'dist', samples, None
-    return (d > clearance).all(axis=1)
-
-
-def best_on_caps_steps(origin: np.ndarray, caps: Sequence[Cap], clearance: float,
-                       count: int = 240, refine: bool = True, check_segments: bool = True,
-                       prefer=None):
-    """Return :func:`best_on_caps`; a search generator (:func:`serve`)."""
-    if not caps:
-        return None
-    directions, lengths, owner = [], [], []
-    for index, cap in enumerate(caps):
-        dirs = selection.cap_directions(cap.axis, cap.half_angle, count)
-        directions.append(dirs)
-        lengths.append(np.full(len(dirs), cap.length))
-        owner.append(np.full(len(dirs), index))
-    directions = np.vstack(directions)
-    lengths = np.concatenate(lengths)
-    owner = np.concatenate(owner)
-    points = origin + directions * lengths[:, None]
-    energy, d_obs = yield 'eval', points, None
-    free = d_obs > clearance
-    if prefer is not None and free.any():
-        preferred = free & prefer(points, owner)
-        if preferred.any():
-            free = preferred
-        else:
-            prefer = None
-    any_free = bool(free.any())
-    masked = np.where(free, energy, np.inf) if any_free else energy.copy()
-    best = int(np.argmin(masked))
-    choice = Choice(points[best], directions[best], float(energy[best]), float(d_obs[best]),
-                    caps[int(owner[best])], bool(free[best]))
-    refined = choice
-    if refine:
-        refined = yield from refine_steps(origin, choice, clearance, count,
-                                          prefer if choice.free else None, int(owner[best]))
-    if not (any_free and check_segments):
-        return refined
-    # The segment from the current point must keep the clearance too: check the refined
-    # and the grid choice in one call, then fall back to the next best grid candidates.
-    ends = np.vstack([refined.point, choice.point])
-    ok = yield from segment_clear_steps(origin, ends, clearance)
-    if ok[0]:
-        return refined
-    if ok[1]:
-        return choice
-    masked[best] = np.inf
-    while True:
-        order = np.argsort(masked)[:SEGMENT_CHECKS]
-        order = order[np.isfinite(masked[order])]
-        if len(order) == 0:
-            # Every free end point has a blocked segment: keep the best end point.
-            return refined
-        ok = yield from segment_clear_steps(origin, points[order], clearance)
-        if ok.any():
-            pick = int(order[int(np.argmax(ok))])
-            return Choice(points[pick], directions[pick], float(energy[pick]),
-                          float(d_obs[pick]), caps[int(owner[pick])], True)
-        masked[order] = np.inf
-
-
-def refine_steps(origin: np.ndarray, choice: Choice, clearance: float, count: int,
-                 prefer=None, owner: int = 0):
-    """Search finer patches around the best direction, inside its cap, in one evaluation.
-
-    The patches have the grid's covering radius and a third of it (REFINE_ROUNDS scales).
-    A search generator (:func:`serve`) returning the refined :class:`Choice`.
-    """
-    cap = choice.cap
-    cap_area = 2.0 * math.pi * (1.0 - math.cos(min(cap.half_angle, math.pi)))
-    radius = 1.5 * math.sqrt(cap_area / max(count, 1))
-    axis = cap.axis / np.linalg.norm(cap.axis)
-    cos_limit = math.cos(min(cap.half_angle, math.pi))
-    patches = [selection.cap_directions(choice.direction, radius / 3.0 ** k,
-                                        REFINE_CANDIDATES)[1:] for k in range(REFINE_ROUNDS)]
-    dirs = np.vstack(patches)
-    dirs = dirs[dirs @ axis >= cos_limit - 1e-12]
-    if len(dirs) == 0:
-        return choice
-    points = origin + cap.length * dirs
-    energy, d_obs = yield 'eval', points, None
-    ok = d_obs > clearance if choice.free else np.ones(len(dirs), bool)
-    ok &= energy < choice.energy
-    if prefer is not None:
-        ok &= prefer(points, np.full(len(points), owner))
-    if not ok.any():
-        return choice
-    best = int(np.argmin(np.where(ok, energy, np.inf)))
-    return Choice(points[best], dirs[best], float(energy[best]), float(d_obs[best]), cap,
-                  choice.free)

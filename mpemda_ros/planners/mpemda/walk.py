@@ -26,7 +26,7 @@ import numpy as np
 from mpemda_ros import selection
 from mpemda_ros.planners.mpemda.field import PotentialField
 from mpemda_ros.planners.mpemda.search import (
-    best_on_caps_steps, Cap, Choice, norms, search_caps_steps, serve, SPECULATE_PATCHES,
+    Cap, Choice, norms, search_caps_steps, serve, SPECULATE_PATCHES,
     surfaces)
 from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanStatus
 
@@ -537,8 +537,9 @@ class VariableStepWalk(Walk):
         near = remaining <= LOOKAHEAD_HORIZON * longest
         if (rule == 'greedy' or (rule == 'lookahead' and near)) and not closing:
             # The paper's literal rule: minimum E over the union of the caps.
-            choice = yield from best_on_caps_steps(point, caps, self.cfg.clearance,
-                                                   count=self.cfg.candidates)
+            found = yield from self._search(point, caps, None, np.zeros(len(caps), int))
+            choice = Choice(found[0][0], found[1][0], float(found[2][0]), float(found[3][0]),
+                            caps[int(found[5][0])], bool(found[4][0]))
             next_state = self.next_state(choice, choice.cap)
             self.chosen_n.append(next_state[1])
             self._known_energy = (choice.point, float(choice.energy))
@@ -586,7 +587,6 @@ class VariableStepWalk(Walk):
         The closing flag is the end game's in-range test of the choice. A search generator
         (:func:`.search.serve`).
         """
-        count = self.cfg.candidates
         size = len(caps)
         preferences = [self._closing_preference(cap) if closing else None for cap in caps]
         prefer = None
@@ -601,18 +601,7 @@ class VariableStepWalk(Walk):
                 return self._closing_masks(point, candidates, reach[lookup[rows]],
                                            cos_half[lookup[rows]])
             prefer = (with_pref, mask)
-        halves = tuple(cap.half_angle for cap in caps)
-        stacks = self._stacks.get(halves)
-        if stacks is None:
-            # The candidate and patch directions of these caps about +Z (read-only, reused
-            # by every step with the same half-angles).
-            stacks = surfaces(halves, count)
-            self._stacks[halves] = stacks
-        # One request for the whole search: a batch runs those of all its walks as one.
-        found = yield 'search', (
-            self.cfg.clearance, np.tile(point, (size, 1)),
-            np.array([cap.axis for cap in caps], float), np.array([cap.length for cap in caps]),
-            stacks[0], stacks[1], stacks[2], prefer, self.speculate), None
+        found = yield from self._search(point, caps, prefer, None)
         hits = np.zeros(size, bool)
         if prefer is not None:
             rows = with_pref[found[4][with_pref]]
@@ -621,6 +610,29 @@ class VariableStepWalk(Walk):
         choices = [Choice(found[0][k], found[1][k], float(found[2][k]), float(found[3][k]),
                           cap, bool(found[4][k])) for k, cap in enumerate(caps)]
         return choices, hits.tolist()
+
+    def _search(self, point: np.ndarray, caps: List[Cap], prefer, groups):
+        """Return :func:`.search.search_caps_steps` on ``caps`` from ``point``.
+
+        One request for the search of each cap alone: a batch runs those of all its walks
+        as one. A search generator (:func:`.search.serve`).
+        """
+        halves = tuple(cap.half_angle for cap in caps)
+        stacks = self._stacks.get(halves)
+        if stacks is None:
+            # The candidate and patch directions of these caps about +Z (read-only, reused
+            # by every step with the same half-angles).
+            stacks = surfaces(halves, self.cfg.candidates)
+            self._stacks[halves] = stacks
+        search = (self.cfg.clearance, np.tile(point, (len(caps), 1)),
+                  np.array([cap.axis for cap in caps], float),
+                  np.array([cap.length for cap in caps]), stacks[0], stacks[1], stacks[2],
+                  prefer, self.speculate, groups)
+        if groups is not None:
+            # A union search runs inline, its requests answered with the walk's others:
+            # the batch's rounds, hence the order in which walks end, stay as they were.
+            return (yield from search_caps_steps(*search))
+        return (yield 'search', search, None)
 
     def _closing_masks(self, point, candidates, reach, cos_half):
         """Return :func:`closing_masks` for candidate sets (R, M, 3) from ``point``."""
