@@ -9,7 +9,7 @@ import pytest
 from mpemda_ros.planners import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.planners.mpemda import plan_mpemda, plan_mpemda_batch, PotentialField
 from mpemda_ros.planners.mpemda.search import search_caps_steps, serve, surfaces
-from mpemda_ros.scene import load_scene, Pose, Scene, Sphere
+from mpemda_ros.scene import Cuboid, load_scene, Pose, Scene, Sphere
 from mpemda_ros import selection
 
 PAPER = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'config',
@@ -35,6 +35,9 @@ def plain_problem(goal, obstacles=(), **changes):
 
 
 BLOB = Sphere(radius=6.0, pose=Pose.from_xyz_rpy([8.0, 0.0, 0.0], [0, 0, 0]), name='blob')
+BALL = Sphere(radius=3.0, pose=Pose.from_xyz_rpy([13.0, 0.0, 0.0], [0, 0, 0]), name='ball')
+WALL = Cuboid(size=(1.0, 16.0, 16.0), pose=Pose.from_xyz_rpy([12.0, 0.0, 0.0], [0, 0, 0]),
+              name='wall')
 SCENES = {
     'paper': lambda: paper_problem(),
     'paper_exact_first': lambda: paper_problem(first_direction_mode='exact'),
@@ -43,6 +46,14 @@ SCENES = {
     'empty': lambda: plain_problem((20.0, 0.0, 0.0)),
     'empty_in_range': lambda: plain_problem((8.0, 2.5, 0.0), final_connection='in_range'),
     'blob': lambda: plain_problem((20.0, 0.0, 0.0), (BLOB,)),
+    # A wall across the way: a short feed reach ends walks over the length budget, a long
+    # one with the weaker euclidean attraction stalls them in front of it; a ball before
+    # the goal makes them circle it.
+    'wall_budget': lambda: plain_problem((20.0, 0.0, 0.0), (WALL,), num_links=4),
+    'wall_stall': lambda: plain_problem((20.0, 0.0, 0.0), (WALL,), aim_distance='euclidean',
+                                        num_links=30),
+    'ball_stall': lambda: plain_problem((20.0, 0.0, 0.0), (BALL,), aim_distance='euclidean',
+                                        num_links=30),
 }
 
 
@@ -51,7 +62,7 @@ def assert_same(single, batched):
     assert batched.reason == single.reason
     assert batched.steps == single.steps
     assert batched.path.shape == single.path.shape
-    assert np.allclose(batched.path, single.path, rtol=0.0, atol=1e-9)
+    assert np.array_equal(batched.path, single.path)      # to the bit
     for key in ('junction_ok', 'final_ok', 'forward', 'discrete_points', 'chosen_n'):
         assert batched.info[key] == single.info[key], key
 
@@ -79,6 +90,27 @@ def test_special_scenes_end_as_expected():
     problem = SCENES['blob']()
     results = plan_mpemda_batch(problem, [('ES1', 1.0), ('ES3', 1.5)])
     assert results[0].status is PlanStatus.COLLISION
+
+
+def test_the_scenes_reach_every_end_test():
+    """Every end test of the walk ends some walk of the ES scenes (so all are compared)."""
+    reasons = set()
+    for name in ('paper', 'paper_step_cap', 'empty_in_range', 'wall_budget', 'wall_stall',
+                 'ball_stall'):
+        problem = SCENES[name]()
+        specs = [(variant, float(n)) for variant in ES for n in problem.config.n_grid()]
+        reasons.update(result.reason.split(' ')[0] + ' ' + result.status.name
+                       for result in plan_mpemda_batch(problem, specs))
+    assert {'step COLLISION', 'path NO_PATH', 'no LOCAL_MINIMUM', 'circling ORBITING',
+            ' SUCCEEDED'} <= reasons
+    texts = set()
+    for name in ('empty_in_range', 'ball_stall', 'paper_step_cap'):
+        problem = SCENES[name]()
+        specs = [(variant, float(n)) for variant in ES for n in problem.config.n_grid()]
+        texts.update(result.reason[:40] for result in plan_mpemda_batch(problem, specs))
+    assert any(text.startswith('circling the target: turned') for text in texts)
+    assert any(text.startswith('circling the target: no progress') for text in texts)
+    assert any(text.startswith('step cap') for text in texts)
 
 
 def test_mixed_batch_keeps_the_order_and_runs_vs_alone():
@@ -150,6 +182,10 @@ VS_SCENES = {
     'paper_endgame': lambda rule: paper_problem(vs_rule=rule, final_connection='endgame'),
     'empty_in_range': lambda rule: plain_problem((8.0, 2.5, 0.0), final_connection='in_range',
                                                  vs_rule=rule),
+    'wall_budget': lambda rule: plain_problem((20.0, 0.0, 0.0), (WALL,), num_links=4,
+                                              vs_rule=rule),
+    'wall_stall': lambda rule: plain_problem((20.0, 0.0, 0.0), (WALL,), aim_distance='euclidean',
+                                             num_links=30, vs_rule=rule),
 }
 
 

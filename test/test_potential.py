@@ -6,7 +6,10 @@ from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
 
+from mpemda_ros.planners.mpemda.field import D_OBS_CAP, energy_rows, PotentialField
 from mpemda_ros.potential import aim_distance, distance_potential, total_potential
+from mpemda_ros.resources import default_scene_path
+from mpemda_ros.scene import load_scene, Scene
 
 
 def printed_eq7(d):
@@ -71,3 +74,37 @@ def test_total_potential_is_low_near_target_high_near_obstacles():
     e = total_potential(np.array([0.0, 10.0, 10.0]), np.array([5.0, 5.0, 0.05]))
     assert e[0] < e[1] < e[2]
     assert e[2] == pytest.approx(10.0 + 100.0)
+
+
+def test_potential_field_is_eq7_of_the_scene_distances():
+    """E of the planner's field, point by point with the printed Eq. 7 (paper join)."""
+    scene = load_scene(default_scene_path())
+    rng = np.random.default_rng(11)
+    points = rng.uniform([0.0, -4.0, -3.0], [22.0, 6.0, 4.0], (4, 30, 3))
+    target = np.array([20.0, 0.0, 0.0])
+    d_obs = scene.distance(points.reshape(-1, 3))
+    for form, power in (('squared', 2), ('euclidean', 1)):
+        energy, distance = PotentialField(scene, target, form).evaluate(points)
+        assert energy.shape == distance.shape == points.shape[:2]
+        assert np.array_equal(distance.ravel(), d_obs)
+        truth = [printed_eq7(np.linalg.norm(p - target) ** power) - printed_eq7(d)
+                 for p, d in zip(points.reshape(-1, 3), d_obs)]
+        np.testing.assert_allclose(energy.ravel(), truth, rtol=0.0, atol=1e-9)
+
+
+def test_field_rows_take_their_own_targets_and_cap_empty_distances():
+    scene = load_scene(default_scene_path())
+    rng = np.random.default_rng(12)
+    points = rng.uniform([0.0, -4.0, -3.0], [22.0, 6.0, 4.0], (3, 25, 3))
+    targets = rng.uniform([15.0, -2.0, -1.0], [22.0, 2.0, 1.0], (3, 3))
+    energy, d_obs = energy_rows(scene, points, targets, 'squared', 'paper')
+    for row, target in enumerate(targets):
+        alone = PotentialField(scene, target).evaluate(points[row])
+        assert np.array_equal(energy[row], alone[0]) and np.array_equal(d_obs[row], alone[1])
+    # No obstacles and no walls: d_obs is inf, E stays finite (f(d) = d beyond 2.5).
+    empty = Scene(obstacles=(), walls=(), start=np.zeros(3), straight_length=7.0,
+                  goal=np.array([20.0, 0.0, 0.0]))
+    energy, d_obs = PotentialField(empty, np.array([20.0, 0.0, 0.0])).evaluate(points[0])
+    assert np.isinf(d_obs).all()
+    d_aim = np.sum((points[0] - [20.0, 0.0, 0.0]) ** 2, axis=1)
+    np.testing.assert_allclose(energy, [printed_eq7(d) - D_OBS_CAP for d in d_aim], atol=1e-9)

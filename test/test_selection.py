@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from mpemda_ros import selection
+from mpemda_ros.planners.mpemda.search import patch_local, REFINE_CANDIDATES, REFINE_ROUNDS
 
 PSI = math.radians(40.0)
 L = 2.0
@@ -113,3 +114,23 @@ def test_cap_directions_cover_the_cap_evenly():
     worst = np.max(np.min(np.arccos(np.clip(probe @ dirs.T, -1, 1)), axis=1))
     area = 2 * math.pi * (1 - math.cos(half))
     assert worst < 2.0 * math.sqrt(area / 240)
+
+
+@pytest.mark.parametrize('half', [math.radians(20.0), 0.7, math.pi])
+def test_refinement_patches_cover_the_grid_cell_of_a_candidate(half):
+    """The first refinement patch reaches every direction whose nearest candidate is +Z.
+
+    So refining about the best grid candidate searches its whole Voronoi cell; the patches
+    are unit directions about +Z, each round a third of the radius of the last.
+    """
+    count = 240
+    patches = patch_local(half, count).reshape(REFINE_ROUNDS, REFINE_CANDIDATES, 3)
+    assert np.allclose(np.linalg.norm(patches, axis=2), 1.0)
+    reach = np.arccos(np.clip(patches[..., 2], -1.0, 1.0)).max(axis=1)
+    assert np.allclose(reach[1:] * 3.0, reach[:-1], rtol=0.05)
+    # The grid's covering radius, measured: the farthest direction of the cap from its
+    # nearest candidate.
+    grid = selection.cap_local(half, count)
+    probe = selection.cap_local(half, 20000)
+    worst = np.max(np.min(np.arccos(np.clip(probe @ grid.T, -1.0, 1.0)), axis=1))
+    assert reach[0] >= worst

@@ -69,7 +69,7 @@ from mpemda_ros import selection
 from mpemda_ros.planners.mpemda.batch import (
     EqualStepBatch, PSI_LOW_MARGIN_DEG, VariableStepBatch, vertex_deflections)
 from mpemda_ros.planners.mpemda.field import PotentialField
-from mpemda_ros.planners.mpemda.walk import LOOKAHEAD_HORIZON, run_walk
+from mpemda_ros.planners.mpemda.walk import junction_in_range, LOOKAHEAD_HORIZON, run_walk
 from mpemda_ros.problem import (
     assemble_path, CancelCallback, PlanningProblem, PlanResult, PlanStatus)
 
@@ -220,9 +220,6 @@ def _junction_ok(problem: PlanningProblem, path: np.ndarray, n: Optional[float],
     if index + 1 >= len(path):
         return True
     delta = path[index + 1] - knee
-    norm = np.linalg.norm(delta)
-    if norm < 1e-12:
-        return True
     n_first = n if n is not None else 1.0
     limit = float(selection.first_point_angle(n_first, walk.psi_max))
-    return float(delta[0] / norm) >= math.cos(limit) - 1e-9
+    return bool(junction_in_range(delta[0], np.linalg.norm(delta), math.cos(limit)))

@@ -28,10 +28,10 @@ from mpemda_ros.planners.mpemda.field import energy_of, energy_rows
 from mpemda_ros.planners.mpemda.search import (
     advance, ahead_steps, norms, search_caps_steps, serve, SPECULATE_PATCHES, surfaces)
 from mpemda_ros.planners.mpemda.walk import (
-    CANCELLED, CIRCLED, closing_in_range, closing_masks, COLLIDING, collides, circled,
-    equal_steps, in_endgame, length_budget, near_radius, near_target, over_budget, OVER_BUDGET,
-    patience, progressed, STALLED, STEP_CAP, turn_angle, turning_radius, VariableStepWalk,
-    walk_setup, within_reach)
+    CANCELLED, CIRCLED, circled, closing_in_range, closing_masks, COLLIDING, collides,
+    equal_steps, exact_first_direction, in_endgame, length_budget, near_radius, near_target,
+    over_budget, OVER_BUDGET, patience, progressed, STALLED, STEP_CAP, turn_angle,
+    turning_radius, VariableStepWalk, walk_setup, within_reach)
 from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanStatus
 
 #: The vertex-event deflection a walk has fixed, minus this, bounds its max psi from below
@@ -195,7 +195,7 @@ class EqualStepBatch:
             length, gamma, axis0[w], half0 = equal_steps(n, psi_max, cfg.link_length,
                                                          first_axis)
             if exact and first_axis is not None:
-                exact_axes[w] = np.asarray(first_axis, float) / np.linalg.norm(first_axis)
+                exact_axes[w] = exact_first_direction(first_axis)
             halves[0].append(half0)
             halves[1].append(gamma)
             self.n[w] = n

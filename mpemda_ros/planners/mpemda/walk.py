@@ -137,8 +137,25 @@ def closing_in_range(delta: np.ndarray, axis: np.ndarray, cos_half: np.ndarray,
     close = remaining < 1e-12
     safe = np.where(close, 1.0, remaining)
     final_in = close | (np.einsum('jk,jk->j', delta / safe[:, None], axis) >= cos_half - 1e-9)
-    junction_in = close | (-delta[:, 0] / safe >= cos_junction - 1e-9)
-    return final_in & junction_in
+    return final_in & junction_in_range(-delta[:, 0], remaining, cos_junction)
+
+
+def junction_in_range(x_component, length, cos_junction):
+    """Return whether first planned steps (seen forward, from the knee) are in range.
+
+    A step of length ``length`` and x component ``x_component`` must lie within the first
+    point's range 2 psi_max / (n + 1) about +X, the straight feed's direction (arccos
+    ``cos_junction``; -inf: no junction); a zero step counts as in range. Plain numbers or
+    arrays.
+    """
+    close = length < 1e-12
+    return close | (x_component / np.where(close, 1.0, length) >= cos_junction - 1e-9)
+
+
+def exact_first_direction(first_axis: np.ndarray) -> np.ndarray:
+    """Return the unit direction of an exact first step (``first_direction_mode``)."""
+    axis = np.asarray(first_axis, float)
+    return axis / np.linalg.norm(axis)
 
 
 def closing_masks(point: np.ndarray, candidates: np.ndarray, target: np.ndarray,
@@ -276,8 +293,7 @@ class Walk:
         travelled = 0.0
         budget = length_budget(self.problem, self.target - self.origin)
         if exact_first and first_axis is not None:
-            axis = np.asarray(first_axis, float)
-            axis = axis / np.linalg.norm(axis)
+            axis = exact_first_direction(first_axis)
             length = self.first_length()
             nxt = point + length * axis
             self.points.append(nxt)
