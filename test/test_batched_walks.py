@@ -252,32 +252,38 @@ def test_cancel_stops_every_unfinished_vs_walk():
     assert {r.steps for r in results} == {0}
 
 
-def test_union_search_of_lone_caps_is_the_search_of_each_cap():
-    """A group of one cap searches that cap alone; a group's choice is its best cap's."""
+def test_union_search_is_the_search_of_its_best_cap():
+    """A union of one cap searches that cap; a union's choice is its best cap's own."""
     problem = paper_problem()
     rng = np.random.default_rng(5)
-    count = problem.config.candidates
     halves = [0.3, 0.6, math.pi, 0.2, 0.45]
     origin = np.tile(problem.knee + [2.0, 0.5, 0.0], (len(halves), 1))
     axis = rng.normal(size=(len(halves), 3))
     length = rng.uniform(0.8, 2.0, len(halves))
-    local, patch, cos_limit = surfaces(halves, count)
+    local, patch, cos_limit = surfaces(halves, problem.config.candidates)
     field = PotentialField(problem.scene, problem.goal)
-    args = (problem.config.clearance, origin, axis, length, local, patch, cos_limit)
 
-    def search(groups, speculate=False):
-        return serve(search_caps_steps(*args, None, speculate, groups),
+    def search(rows, union, speculate=False):
+        return serve(search_caps_steps(problem.config.clearance, origin[rows], axis[rows],
+                                       length[rows], local[rows], patch[rows],
+                                       cos_limit[rows], None, speculate, union),
                      lambda points, rows: field.evaluate(points), problem.scene.distance)
-    alone = search(None)
-    for speculate in (False, True):
-        lone = search(np.arange(len(halves)), speculate)
-        for a, b in zip(alone, lone):
-            assert np.array_equal(a, b)
-    # Two groups: the choice of each is that of one of its caps searched alone (the cap
-    # of the group's best grid candidate; no segment fallback in this open space).
-    joint = search(np.array([0, 0, 0, 1, 1]))
-    for g, members in enumerate(([0, 1, 2], [3, 4])):
-        cap = joint[5][g]
-        assert cap in members and alone[4][cap]
+    alone = search(np.arange(len(halves)), False)
+    for k in range(len(halves)):
+        for speculate in (False, True):
+            lone = search(np.array([k]), True, speculate)
+            assert lone[5].tolist() == [0]
+            for a, b in zip(alone[:5], lone[:5]):
+                assert np.array_equal(a[k], b[0])
+
+    def grid_minimum(k):
+        dirs = selection.cap_directions(axis[k], halves[k], problem.config.candidates)
+        energy, d_obs = field.evaluate(origin[k] + length[k] * dirs)
+        return np.where(d_obs > problem.config.clearance, energy, np.inf).min()
+    # The cap of the union's best grid candidate (no segment fallback in this open space).
+    for members in ([0, 1, 2], [3, 4], [4, 2, 0]):
+        joint = search(np.array(members), True)
+        cap = members[int(joint[5][0])]
+        assert cap == min(members, key=grid_minimum) and alone[4][cap]
         for a, b in zip(joint[:5], alone[:5]):
-            assert np.array_equal(a[g], b[cap])
+            assert np.array_equal(a[0], b[cap])

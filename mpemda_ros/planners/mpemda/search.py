@@ -22,7 +22,6 @@ of all its walks into one search.
 
 import functools
 import math
-from typing import Optional
 
 import numpy as np
 
@@ -158,7 +157,7 @@ def segments_clear_steps(origins: np.ndarray, ends: np.ndarray, clearance: float
 def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
                       length: np.ndarray, local: np.ndarray, patch: np.ndarray,
                       cos_limit: np.ndarray, prefer=None, speculate: bool = False,
-                      groups: Optional[np.ndarray] = None):
+                      union: bool = False):
     """Return the choice of each of J caps: grid, refinement, segment checks (module doc).
 
     A search generator (:func:`serve`): the candidates of all caps are evaluated in one
@@ -189,17 +188,16 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
         the patch evaluation, so that the segment checks need no request of their own:
         the same samples, hence the same choice, one ``scene.distance`` call fewer per
         step (worth it for a few caps, where the calls' fixed cost dominates).
-    groups : ndarray of int, shape (J,), optional
-        Search the union of each group's caps (runs of consecutive rows) instead of each
-        cap alone: the grid candidates of a group compete together, and the refinement and
-        segment checks run on the cap of the best one (VS's greedy rule). No ``prefer``
-        row may be in a group of several caps.
+    union : bool
+        Search the union of the caps instead of each cap alone: their grid candidates
+        compete together, and the refinement and segment checks run on the cap of the best
+        one (VS's greedy rule; without ``prefer``).
 
     Returns
     -------
     tuple of ndarray
         point (S, 3), direction (S, 3), E (S,), d_obs (S,), free (S,) and the cap (S,) of
-        each search's choice: one search per cap (S = J), or per group.
+        each search's choice: one search per cap (S = J), or one (S = 1) for the union.
     """
     rows = np.arange(len(origin))
     # 1. The grid candidates of every cap.
@@ -215,20 +213,19 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
             has = preferred.any(axis=1)
             free[end[has]] = preferred[has]
             preferring[end[has]] = True
-    # From here on one row per search: a cap, or a group's union of caps.
+    # From here on one row per search: each cap, or the union of all.
     cap = rows
-    if groups is not None:
-        member, points, dirs, energy, d_obs, free = _union_rows(
-            groups, points, dirs, energy, d_obs, free)
+    if union:
+        width = points.shape[1]
+        points, dirs = points.reshape(1, -1, 3), dirs.reshape(1, -1, 3)
+        energy, d_obs, free = energy.reshape(1, -1), d_obs.reshape(1, -1), free.reshape(1, -1)
     any_free = free.any(axis=1)
     masked = np.where(free | ~any_free[:, None], energy, np.inf)
-    if groups is not None:
-        masked[member < 0] = np.inf
     best = masked.argmin(axis=1)
     search = np.arange(len(best))
-    if groups is not None:
+    if union:
         # The rest of a union search runs on the cap of its best grid candidate.
-        cap = member[search, best]
+        cap = best // width
         origin, axis, length = origin[cap], axis[cap], length[cap]
         patch, cos_limit, preferring = patch[cap], cos_limit[cap], preferring[cap]
     grid_point, grid_dir = points[search, best], dirs[search, best]
@@ -278,25 +275,6 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
             yield from fallback_steps(clearance, choice, fallback, origin, points, dirs,
                                       energy, d_obs, masked, best)
     return tuple(choice) + (cap,)
-
-
-def _union_rows(groups: np.ndarray, points, dirs, energy, d_obs, free):
-    """Join the grid rows of each group of caps into one row (a union search per group).
-
-    ``groups`` (J,) numbers the groups, each a run of consecutive rows. Returns the row
-    (cap) of each joined candidate, -1 for the padding of groups with fewer caps, and the
-    joined arrays, shape (G, R * M, ...); padding candidates are not free.
-    """
-    starts = np.flatnonzero(np.concatenate([[True], groups[1:] != groups[:-1]]))
-    sizes = np.diff(np.concatenate([starts, [len(groups)]]))
-    caps = np.arange(int(sizes.max()))
-    member = np.where(caps < sizes[:, None], starts[:, None] + caps, -1)     # (G, R)
-    source = np.maximum(member, 0)
-    width = points.shape[1]
-    joined = [a[source].reshape(len(starts), -1, *a.shape[2:])
-              for a in (points, dirs, energy, d_obs)]
-    free = (free[source] & (member >= 0)[:, :, None]).reshape(len(starts), -1)
-    return (np.repeat(member, width, axis=1), *joined, free)
 
 
 def take(choice, rows, points, dirs, energy, d_obs, picks) -> None:

@@ -110,7 +110,13 @@ def near_target(distance, near: float):
 
 
 def turn_angle(cosine):
-    """Return the heading change (rad) of two unit steps whose dot product is ``cosine``."""
+    """Return the heading change (rad) of two unit steps whose dot product is ``cosine``.
+
+    A plain number (a walk, once a step) with ``math``, several times faster there than
+    numpy's scalar path; an array (a batch) with numpy.
+    """
+    if isinstance(cosine, float):
+        return math.acos(min(max(cosine, -1.0), 1.0))
     return np.arccos(np.clip(cosine, -1.0, 1.0))
 
 
@@ -374,10 +380,6 @@ class Walk:
                                      np.array([math.cos(half_angle)]),
                                      np.array([self.cos_junction]))[0])
 
-    def endgame(self, remaining: float, longest_step: float) -> bool:
-        """Return whether the end game's closing preference applies to this step."""
-        return self.cfg.final_connection == 'endgame' and in_endgame(remaining, longest_step)
-
 
 class EqualStepWalk(Walk):
     """MPE-MDA-ES (Eq. 10-14) walked alone: :meth:`Walk.walk_steps` with the ES step.
@@ -431,7 +433,8 @@ class EqualStepWalk(Walk):
         axis, started = state
         local, patch, cos_limit = self._surfaces[started]
         prefer = None
-        if self.endgame(_norm(self.target - point), self.length):
+        if self.cfg.final_connection == 'endgame' and \
+                in_endgame(_norm(self.target - point), self.length):
             prefer = (np.zeros(1, int), lambda rows, candidates: closing_masks(
                 point[None], candidates, self.target[None], self._length,
                 np.array([math.cos(self.gamma)]), np.array([self.cos_junction])))
@@ -549,11 +552,11 @@ class VariableStepWalk(Walk):
         rule = self.cfg.vs_rule
         longest = max(c.length for c in caps)
         remaining = float(np.linalg.norm(self.target - point))
-        closing = self.endgame(remaining, longest)
+        closing = self.cfg.final_connection == 'endgame' and in_endgame(remaining, longest)
         near = remaining <= LOOKAHEAD_HORIZON * longest
         if (rule == 'greedy' or (rule == 'lookahead' and near)) and not closing:
             # The paper's literal rule: minimum E over the union of the caps.
-            found = yield from self._search(point, caps, None, np.zeros(len(caps), int))
+            found = yield from self._search(point, caps, None, union=True)
             choice = Choice(found[0][0], found[1][0], float(found[2][0]), float(found[3][0]),
                             caps[int(found[5][0])], bool(found[4][0]))
             next_state = self.next_state(choice, choice.cap)
@@ -617,7 +620,7 @@ class VariableStepWalk(Walk):
                 return self._closing_masks(point, candidates, reach[lookup[rows]],
                                            cos_half[lookup[rows]])
             prefer = (with_pref, mask)
-        found = yield from self._search(point, caps, prefer, None)
+        found = yield from self._search(point, caps, prefer)
         hits = np.zeros(size, bool)
         if prefer is not None:
             rows = with_pref[found[4][with_pref]]
@@ -627,7 +630,7 @@ class VariableStepWalk(Walk):
                           cap, bool(found[4][k])) for k, cap in enumerate(caps)]
         return choices, hits.tolist()
 
-    def _search(self, point: np.ndarray, caps: List[Cap], prefer, groups):
+    def _search(self, point: np.ndarray, caps: List[Cap], prefer, union: bool = False):
         """Return :func:`.search.search_caps_steps` on ``caps`` from ``point``.
 
         One request for the search of each cap alone: a batch runs those of all its walks
@@ -643,8 +646,8 @@ class VariableStepWalk(Walk):
         search = (self.cfg.clearance, np.tile(point, (len(caps), 1)),
                   np.array([cap.axis for cap in caps], float),
                   np.array([cap.length for cap in caps]), stacks[0], stacks[1], stacks[2],
-                  prefer, self.speculate, groups)
-        if groups is not None:
+                  prefer, self.speculate, union)
+        if union:
             # A union search runs inline, its requests answered with the walk's others:
             # the batch's rounds, hence the order in which walks end, stay as they were.
             return (yield from search_caps_steps(*search))
