@@ -26,8 +26,7 @@ import numpy as np
 from mpemda_ros import selection
 from mpemda_ros.planners.mpemda.field import PotentialField
 from mpemda_ros.planners.mpemda.search import (
-    Cap, Choice, norms, search_caps_steps, serve, SPECULATE_PATCHES,
-    surfaces)
+    Cap, Choice, norms, search_caps_steps, serve, SPECULATE_PATCHES, surfaces)
 from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanStatus
 
 #: Candidates per cap in the VS look-ahead step.
