@@ -1,13 +1,15 @@
 """The ES and VS walks run in lockstep batches: every batch reproduces the single walks."""
 
+import math
 import os
 
 import numpy as np
 import pytest
 
+from mpemda_ros.planners.mpemda import plan_mpemda, plan_mpemda_batch, PotentialField
+from mpemda_ros.planners.mpemda.search import search_caps_steps, serve, surfaces
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
-from mpemda_ros.planners.mpemda import _result, _walk_for, plan_mpemda, plan_mpemda_batch
-from mpemda_ros.scene import load_scene, Pose, Scene, Sphere
+from mpemda_ros.scene import Cuboid, load_scene, Pose, Scene, Sphere
 from mpemda_ros import selection
 
 PAPER = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'config',
@@ -33,6 +35,9 @@ def plain_problem(goal, obstacles=(), **changes):
 
 
 BLOB = Sphere(radius=6.0, pose=Pose.from_xyz_rpy([8.0, 0.0, 0.0], [0, 0, 0]), name='blob')
+BALL = Sphere(radius=3.0, pose=Pose.from_xyz_rpy([13.0, 0.0, 0.0], [0, 0, 0]), name='ball')
+WALL = Cuboid(size=(1.0, 16.0, 16.0), pose=Pose.from_xyz_rpy([12.0, 0.0, 0.0], [0, 0, 0]),
+              name='wall')
 SCENES = {
     'paper': lambda: paper_problem(),
     'paper_exact_first': lambda: paper_problem(first_direction_mode='exact'),
@@ -41,6 +46,14 @@ SCENES = {
     'empty': lambda: plain_problem((20.0, 0.0, 0.0)),
     'empty_in_range': lambda: plain_problem((8.0, 2.5, 0.0), final_connection='in_range'),
     'blob': lambda: plain_problem((20.0, 0.0, 0.0), (BLOB,)),
+    # A wall across the way: a short feed reach ends walks over the length budget, a long
+    # one with the weaker euclidean attraction stalls them in front of it; a ball before
+    # the goal makes them circle it.
+    'wall_budget': lambda: plain_problem((20.0, 0.0, 0.0), (WALL,), num_links=4),
+    'wall_stall': lambda: plain_problem((20.0, 0.0, 0.0), (WALL,), aim_distance='euclidean',
+                                        num_links=30),
+    'ball_stall': lambda: plain_problem((20.0, 0.0, 0.0), (BALL,), aim_distance='euclidean',
+                                        num_links=30),
 }
 
 
@@ -49,7 +62,7 @@ def assert_same(single, batched):
     assert batched.reason == single.reason
     assert batched.steps == single.steps
     assert batched.path.shape == single.path.shape
-    assert np.allclose(batched.path, single.path, rtol=0.0, atol=1e-9)
+    assert np.array_equal(batched.path, single.path)      # to the bit
     for key in ('junction_ok', 'final_ok', 'forward', 'discrete_points', 'chosen_n'):
         assert batched.info[key] == single.info[key], key
 
@@ -77,6 +90,27 @@ def test_special_scenes_end_as_expected():
     problem = SCENES['blob']()
     results = plan_mpemda_batch(problem, [('ES1', 1.0), ('ES3', 1.5)])
     assert results[0].status is PlanStatus.COLLISION
+
+
+def test_the_scenes_reach_every_end_test():
+    """Every end test of the walk ends some walk of the ES scenes (so all are compared)."""
+    reasons = set()
+    for name in ('paper', 'paper_step_cap', 'empty_in_range', 'wall_budget', 'wall_stall',
+                 'ball_stall'):
+        problem = SCENES[name]()
+        specs = [(variant, float(n)) for variant in ES for n in problem.config.n_grid()]
+        reasons.update(result.reason.split(' ')[0] + ' ' + result.status.name
+                       for result in plan_mpemda_batch(problem, specs))
+    assert {'step COLLISION', 'path NO_PATH', 'no LOCAL_MINIMUM', 'circling ORBITING',
+            ' SUCCEEDED'} <= reasons
+    texts = set()
+    for name in ('empty_in_range', 'ball_stall', 'paper_step_cap'):
+        problem = SCENES[name]()
+        specs = [(variant, float(n)) for variant in ES for n in problem.config.n_grid()]
+        texts.update(result.reason[:40] for result in plan_mpemda_batch(problem, specs))
+    assert any(text.startswith('circling the target: turned') for text in texts)
+    assert any(text.startswith('circling the target: no progress') for text in texts)
+    assert any(text.startswith('step cap') for text in texts)
 
 
 def test_mixed_batch_keeps_the_order_and_runs_vs_alone():
@@ -139,9 +173,8 @@ def test_batched_frames_equal_the_single_frame():
 
 
 def single_vs(problem, variant, n):
-    """The VS walk run alone (no batch), as a raw PlanResult."""
-    walk, forward = _walk_for(problem, variant, n, None)
-    return _result(problem, variant, n, walk, forward)
+    """The VS walk run alone (:mod:`mpemda_ros.planners.mpemda.walk`), as a raw PlanResult."""
+    return plan_mpemda(problem, variant, n)
 
 
 VS_SCENES = {
@@ -149,6 +182,10 @@ VS_SCENES = {
     'paper_endgame': lambda rule: paper_problem(vs_rule=rule, final_connection='endgame'),
     'empty_in_range': lambda rule: plain_problem((8.0, 2.5, 0.0), final_connection='in_range',
                                                  vs_rule=rule),
+    'wall_budget': lambda rule: plain_problem((20.0, 0.0, 0.0), (WALL,), num_links=4,
+                                              vs_rule=rule),
+    'wall_stall': lambda rule: plain_problem((20.0, 0.0, 0.0), (WALL,), aim_distance='euclidean',
+                                             num_links=30, vs_rule=rule),
 }
 
 
@@ -162,7 +199,6 @@ def test_batch_of_vs_walks_equals_single_walks(name, rule):
     for (variant, n), result in zip(specs, batched):
         assert (result.variant, result.n) == (variant, n)
         assert_same(single_vs(problem, variant, n), result)
-        assert_same(plan_mpemda(problem, variant, n), result)
     if name == 'empty_in_range':
         assert {r.status for r in batched} == {PlanStatus.ORBITING}
 
@@ -214,3 +250,40 @@ def test_cancel_stops_every_unfinished_vs_walk():
     results = plan_mpemda_batch(problem, specs, lambda: True)
     assert {r.status for r in results} == {PlanStatus.CANCELLED}
     assert {r.steps for r in results} == {0}
+
+
+def test_union_search_is_the_search_of_its_best_cap():
+    """A union of one cap searches that cap; a union's choice is its best cap's own."""
+    problem = paper_problem()
+    rng = np.random.default_rng(5)
+    halves = [0.3, 0.6, math.pi, 0.2, 0.45]
+    origin = np.tile(problem.knee + [2.0, 0.5, 0.0], (len(halves), 1))
+    axis = rng.normal(size=(len(halves), 3))
+    length = rng.uniform(0.8, 2.0, len(halves))
+    local, patch, cos_limit = surfaces(halves, problem.config.candidates)
+    field = PotentialField(problem.scene, problem.goal)
+
+    def search(rows, union, speculate=False):
+        return serve(search_caps_steps(problem.config.clearance, origin[rows], axis[rows],
+                                       length[rows], local[rows], patch[rows],
+                                       cos_limit[rows], None, speculate, union),
+                     lambda points, rows: field.evaluate(points), problem.scene.distance)
+    alone = search(np.arange(len(halves)), False)
+    for k in range(len(halves)):
+        for speculate in (False, True):
+            lone = search(np.array([k]), True, speculate)
+            assert lone[5].tolist() == [0]
+            for a, b in zip(alone[:5], lone[:5]):
+                assert np.array_equal(a[k], b[0])
+
+    def grid_minimum(k):
+        dirs = selection.cap_directions(axis[k], halves[k], problem.config.candidates)
+        energy, d_obs = field.evaluate(origin[k] + length[k] * dirs)
+        return np.where(d_obs > problem.config.clearance, energy, np.inf).min()
+    # The cap of the union's best grid candidate (no segment fallback in this open space).
+    for members in ([0, 1, 2], [3, 4], [4, 2, 0]):
+        joint = search(np.array(members), True)
+        cap = members[int(joint[5][0])]
+        assert cap == min(members, key=grid_minimum) and alone[4][cap]
+        for a, b in zip(joint[:5], alone[:5]):
+            assert np.array_equal(a[0], b[cap])
