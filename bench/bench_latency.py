@@ -126,7 +126,7 @@ def no_full_collections():
     Measured: a few 20-45 ms full collections of the client per 200 updates, which were
     timed as the node's latency. The node does the same (docs/interface.md, Timers).
     """
-    from mpemda_ros.node import GC_NO_AUTOMATIC_FULL
+    from mpemda_ros.node.worker import GC_NO_AUTOMATIC_FULL
     thresholds = gc.get_threshold()
     gc.collect()
     gc.set_threshold(thresholds[0], thresholds[1], GC_NO_AUTOMATIC_FULL)
@@ -317,15 +317,16 @@ class _Client(common.RosClient):
 def node_stages(scene, ca, cb, repeats: int) -> dict:
     """Time, in this process, the steps the node takes for one obstacle update (A -> B).
 
-    The same calls as PlannerNode._handle/_accept, in its order. Before the path is
-    published: the validity check of the current plan (path clearance; the whole-body
-    clearance on <= 120 frames only when the path itself is clear, as in the node),
-    plan(), the published motion (feed step 0.02), the invariant check and the path
-    message. After it: the cable displacements, the body clearance of the new motion and
-    the trajectory and marker messages. The garbage collector is frozen as in the node's
-    process (``node.main``).
+    The same calls as the node's Pipeline.handle (mpemda_ros.node.planning), in its
+    order. Before the path is published: the validity check of the current plan (path
+    clearance; the whole-body clearance on <= 120 frames only when the path itself is
+    clear, as in the node), plan(), the published motion (feed step 0.02), the invariant
+    check and the path message. After it: the cable displacements, the body clearance of
+    the new motion and the trajectory and marker messages. The garbage collector is
+    frozen as in the node's process (``mpemda_ros.node.main``).
     """
-    from mpemda_ros import cables, conversions, evaluation, follow, invariants, node, sweep
+    from mpemda_ros import cables, conversions, evaluation, follow, invariants, sweep
+    from mpemda_ros.node import planning as node_planning
     from mpemda_ros.planners import plan
     sa, sb = _with_sphere(scene, ca), _with_sphere(scene, cb)
     # As the node plans: without the whole-body clearance, which follows the path.
@@ -333,19 +334,20 @@ def node_stages(scene, ca, cb, repeats: int) -> dict:
     pb = common.problem_for(sb, variant=VARIANT, n=1.5, body_clearance=False)
     arm = follow.ArmModel()
     ra = plan(pa)
-    motion_a = follow.compute_motion(ra.path, arm, pa.straight_length, feed_step=node.FEED_STEP)
+    motion_a = follow.compute_motion(ra.path, arm, pa.straight_length,
+                                     feed_step=node_planning.FEED_STEP)
     holder = {}
 
     def check():
         if evaluation.path_min_distance(sb, ra.path) >= CLEARANCE:
-            node.PlannerNode._body_clearance(sb, motion_a)
+            node_planning.body_clearance(sb, motion_a)
 
     def planning():
         holder['r'] = plan(pb)
 
     def motion():
         holder['m'] = follow.compute_motion(holder['r'].path, arm, pb.straight_length,
-                                            feed_step=node.FEED_STEP)
+                                            feed_step=node_planning.FEED_STEP)
 
     def invariant():
         assert not invariants.check_plan(pb, holder['r'], holder['m'])
@@ -358,7 +360,7 @@ def node_stages(scene, ca, cb, repeats: int) -> dict:
         cables.slider_displacements(m.alpha, m.theta, cables.CableModel())
 
     def body():
-        node.PlannerNode._body_clearance(sb, holder['m'])
+        node_planning.body_clearance(sb, holder['m'])
         sweep.sweep_limits(holder['r'].path, arm, pb.straight_length, scene=sb)
 
     def messages():

@@ -1,29 +1,61 @@
-# ROS parameters of the mpemda_planner node (see README, "Interface").
+# ROS parameters of the mpemda_planner node with their defaults (docs/interface.md).
+# Generated from mpemda_ros/node/parameters.py by scripts/generate_planner_yaml.py: edit the
+# table there, not this file (test/test_parameters.py checks that they agree).
 # Use: ros2 run mpemda_ros planner --ros-args --params-file config/planner.yaml
-mpemda_planner:
+# The key /** (every node name and namespace) also reaches a renamed or namespaced node.
+/**:
   ros__parameters:
-    variant: ES3              # ES1 ES2 ES3 VS1 VS2 VS3 APF1 APF2 APF3 APF4 AUTO
-    n: 1.5                    # small links per link (real, >= 1)
-    n_sweep: [1.0, 3.0, 0.1]  # [start, stop, step] of n for AUTO
-    psi_max_deg: 40.0         # psi_max of Eq. 9-17 (design angle)
-    psi_limit_deg: 42.5       # hard limit on every joint deflection
+    # planner: ES1 ES2 ES3 VS1 VS2 VS3 APF1 APF2 APF3 APF4 AUTO
+    variant: ES3
+    # virtual small links per link (real, >= 1), Eq. 10-14
+    n: 1.5
+    # [start, stop, step] of the n grid that AUTO runs
+    n_sweep: [1.0, 3.0, 0.1]
+    # design angle psi_max of the selection ranges (deg), below psi_limit_deg
+    psi_max_deg: 40.0
+    # hard limit on every joint deflection psi_i (deg)
+    psi_limit_deg: 42.5
+    # link length L (m), > 0
     link_length: 2.0
+    # number of links N
     num_links: 8
-    clearance: 0.6            # minimum distance to obstacles
+    # required minimum distance to the obstacles (m)
+    clearance: 0.6
+    # start point [x, y, z] (m); the platform feeds along +X; overrides the scene file
     start: [0.0, 0.0, 0.0]
+    # straight run along +X before the planned part (m); overrides the scene file
     straight_length: 7.0
+    # goal [x, y, z] (m) used before any goal_pose; setting it replans to it
     goal: [20.0, 0.0, 0.0]
-    scene_file: ''            # empty: the installed config/paper_scene.yaml
+    # scene YAML (docs/scene_format.md); empty: the installed config/paper_scene.yaml
+    scene_file: ''
+    # planning frame; messages in another frame are rejected (no tf2)
     frame_id: world
-    replan_policy: on_invalid # on_invalid or always
+    # on_invalid: replan on new obstacles only when they make the path or the arm violate the
+    # clearance; always: on every change
+    replan_policy: on_invalid
+    # use the goal pose x axis as the approach direction (ES2/VS2)
     use_goal_orientation: false
-    aim_distance: squared     # squared (as printed in the paper) or euclidean
+    # d_aim reading: squared (as printed) or euclidean
+    aim_distance: squared
+    # apply the J-optimal refinement to the planned path
     refine: false
+    # radius added around every obstacle_cloud point (m)
     cloud.inflation: 0.1
+    # voxel size for downsampling obstacle_cloud (m); 0: off
     cloud.voxel_size: 0.0
+    # seconds without an obstacle_cloud after which the last cloud is reported stale (WARN, it is
+    # kept); 0: never
+    cloud.timeout: 2.0
+    # cables per link
     cables.per_link: 3
+    # radius of the cable holes on the discs (m), > 0
     cables.radius: 0.15
+    # distance of the guide discs from the joint centre (m), > 0
     cables.disc_offset: 0.1
+    # platform feed speed (m/s) that times the motion, > 0
     feed_speed: 0.5
+    # rate of joint_setpoints and cable_commands (Hz), > 0
     setpoint_rate: 20.0
+    # stream joint_setpoints and cable_commands
     stream_setpoints: true

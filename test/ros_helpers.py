@@ -1,21 +1,245 @@
-"""Shared helpers of the reliability and fuzz tests (issue 8).
+"""Shared helpers of the node tests: a client node, message helpers, an in-process node.
 
-The client node, message helpers and the process wrapper come from the node tests and
-bench/soak.py; this module only adds what those lack: a planner node and a client in a
-private context on a chosen ROS domain, and waiting for a status with a given value.
+The test modules import these (never each other): a client that records everything the
+planner publishes and talks to it through topics, services and the parameter services; a
+planner node and that client in a private context on a chosen ROS domain; waiting for a
+status or a condition. ``bench/`` is put on the path for ``soak``.
 """
 
+import contextlib
 import os
 import sys
+import threading
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path
+import numpy as np
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import GetParameters, SetParameters
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import JointState, PointCloud2
+from std_msgs.msg import Float64MultiArray, Header
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import Marker, MarkerArray
 
-from mpemda_ros import node as node_mod
-from test_node_inprocess import (  # noqa: F401  (re-exported)
-    Client, planner_in_process, TIMEOUT, wait_idle)
+from mpemda_ros import conversions as conv
+from mpemda_ros import evaluation, node as node_mod, resources
+from mpemda_ros import scene as scene_mod
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, 'bench'))
+
+TIMEOUT = 10.0
+NODE = node_mod.NODE_NAME
+
+
+class Client:
+    """A test client node: records everything the planner publishes."""
+
+    def __init__(self, context, namespace=''):
+        self.node = rclpy.create_node('mpemda_test_client', context=context,
+                                      namespace=namespace)
+        self._cond = threading.Condition()
+        self.received = {name: [] for name in ('path', 'trajectory', 'markers', 'setpoints',
+                                               'cables', 'diagnostics')}
+        n = self.node
+        n.create_subscription(Path, 'planned_path', self._store('path'),
+                              node_mod.LATCHED_QOS)
+        n.create_subscription(JointTrajectory, 'joint_trajectory', self._store('trajectory'),
+                              node_mod.LATCHED_QOS)
+        n.create_subscription(MarkerArray, 'planner_markers', self._store('markers'),
+                              node_mod.LATCHED_QOS)
+        n.create_subscription(JointState, 'joint_setpoints', self._store('setpoints'), 10)
+        n.create_subscription(Float64MultiArray, 'cable_commands', self._store('cables'), 10)
+        n.create_subscription(DiagnosticArray, '/diagnostics', self._store('diagnostics'), 10)
+        self.goal_pub = n.create_publisher(PoseStamped, 'goal_pose', node_mod.GOAL_QOS)
+        self.obstacles_pub = n.create_publisher(MarkerArray, 'obstacles', node_mod.LATCHED_QOS)
+        self.cloud_pub = n.create_publisher(PointCloud2, 'obstacle_cloud',
+                                            qos_profile_sensor_data)
+        self.set_client = n.create_client(SetParameters, '/%s/set_parameters' % NODE)
+        self.get_client = n.create_client(GetParameters, '/%s/get_parameters' % NODE)
+        self.replan_client = n.create_client(Trigger, '/%s/replan' % NODE)
+        self.cancel_client = n.create_client(Trigger, '/%s/cancel' % NODE)
+
+    def _store(self, name):
+        def callback(msg):
+            with self._cond:
+                self.received[name].append((time.monotonic(), msg))
+                self._cond.notify_all()
+        return callback
+
+    def count(self, name):
+        """Return how many messages of ``name`` arrived so far."""
+        with self._cond:
+            return len(self.received[name])
+
+    def latest(self, name):
+        """Return the newest message of ``name`` or None."""
+        with self._cond:
+            return self.received[name][-1][1] if self.received[name] else None
+
+    def wait(self, name, after=0, predicate=None, timeout=TIMEOUT):
+        """Return the first message of ``name`` with index >= after matching ``predicate``."""
+        deadline = time.monotonic() + timeout
+        index = after
+        with self._cond:
+            while True:
+                while index < len(self.received[name]):
+                    msg = self.received[name][index][1]
+                    index += 1
+                    if predicate is None or predicate(msg):
+                        return msg
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+
+    def wait_diagnostic(self, after, text, timeout=TIMEOUT):
+        """Return the first planner status after ``after`` whose message contains ``text``."""
+        msg = self.wait('diagnostics', after, lambda m: any(
+            s.name.startswith(NODE) and text in s.message for s in m.status), timeout)
+        return None if msg is None else msg.status[0]
+
+    def wait_matched(self, timeout=TIMEOUT):
+        """Wait until the planner's subscriptions and services are discovered."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.goal_pub.get_subscription_count() and \
+                    self.obstacles_pub.get_subscription_count() and \
+                    self.cloud_pub.get_subscription_count() and \
+                    self.set_client.service_is_ready() and self.replan_client.service_is_ready():
+                return True
+            time.sleep(0.05)
+        return False
+
+    def call(self, client, request, timeout=TIMEOUT):
+        """Call a service and wait for the response (the executor spins elsewhere)."""
+        assert client.wait_for_service(timeout_sec=timeout)
+        future = client.call_async(request)
+        done = threading.Event()
+        future.add_done_callback(lambda _: done.set())
+        assert done.wait(timeout), 'no service response'
+        return future.result()
+
+    def set_parameters(self, **values):
+        """Set parameters through /mpemda_planner/set_parameters; return the results."""
+        request = SetParameters.Request()
+        for name, value in values.items():
+            request.parameters.append(Parameter(name=name.replace('__', '.'),
+                                                value=parameter_value(value)))
+        return self.call(self.set_client, request).results
+
+    def get_parameter(self, name):
+        """Return the current value of one planner parameter."""
+        response = self.call(self.get_client, GetParameters.Request(names=[name]))
+        return from_parameter_value(response.values[0])
+
+    def publish_goal(self, xyz, frame='world', quat=(0.0, 0.0, 0.0, 1.0)):
+        """Publish a goal_pose as RViz's goal tool does."""
+        msg = PoseStamped(header=Header(frame_id=frame))
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in xyz)
+        (msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z,
+         msg.pose.orientation.w) = quat
+        self.goal_pub.publish(msg)
+
+
+def parameter_value(value):
+    """Return the rcl_interfaces ParameterValue of a Python value."""
+    if isinstance(value, bool):
+        return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
+    if isinstance(value, int):
+        return ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+    if isinstance(value, float):
+        return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    if isinstance(value, str):
+        return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
+    return ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY,
+                          double_array_value=[float(v) for v in value])
+
+
+def from_parameter_value(value):
+    """Return the Python value of an rcl_interfaces ParameterValue."""
+    return {ParameterType.PARAMETER_BOOL: lambda v: v.bool_value,
+            ParameterType.PARAMETER_INTEGER: lambda v: v.integer_value,
+            ParameterType.PARAMETER_DOUBLE: lambda v: v.double_value,
+            ParameterType.PARAMETER_STRING: lambda v: v.string_value,
+            ParameterType.PARAMETER_DOUBLE_ARRAY: lambda v: list(v.double_array_value),
+            }[value.type](value)
+
+
+def sphere_marker(mid, xyz, radius, ns='test', frame='world', kind=Marker.SPHERE):
+    """Return an ADD marker of a sphere (scale = diameter)."""
+    m = Marker(header=Header(frame_id=frame), ns=ns, id=mid, type=kind, action=Marker.ADD)
+    m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in xyz)
+    m.pose.orientation.w = 1.0
+    m.scale.x = m.scale.y = m.scale.z = 2.0 * radius
+    return m
+
+
+def path_of(msg):
+    """Return the (K, 3) positions of a nav_msgs/Path."""
+    return conv.path_from_msg(msg)
+
+
+def point_at_x(path, x):
+    """Return the point of a path (increasing in x there) at abscissa x."""
+    k = int(np.searchsorted(path[:, 0], x))
+    a, b = path[k - 1], path[k]
+    return a + (b - a) * (x - a[0]) / (b[0] - a[0])
+
+
+def paper_scene():
+    """Return the installed paper scene."""
+    return scene_mod.load_scene(resources.default_scene_path())
+
+
+def check_plan(path, goal, scene, clearance=0.6):
+    """Assert that a planned path starts at the origin, ends at the goal and keeps clearance."""
+    assert np.allclose(path[0], [0, 0, 0], atol=1e-6)
+    assert np.allclose(path[-1], goal, atol=1e-6)
+    assert evaluation.path_min_distance(scene, path) >= clearance - 1e-6
+
+
+@contextlib.contextmanager
+def planner_in_process(domain_id=None, parameter_overrides=None):
+    """Yield (planner node, client) spinning in one executor thread of a private context.
+
+    ``domain_id`` None uses the environment's ROS domain. The planner's startup plan has
+    been received when this yields.
+    """
+    context = rclpy.Context()
+    rclpy.init(context=context,
+               domain_id=None if domain_id is None else int(domain_id))
+    overrides = [rclpy.parameter.Parameter(name, value=value)
+                 for name, value in (parameter_overrides or {}).items()]
+    planner = node_mod.PlannerNode(context=context, parameter_overrides=overrides)
+    client = Client(context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(planner)
+    executor.add_node(client.node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        assert client.wait_matched(), 'planner not discovered'
+        assert client.wait('path') is not None, 'no startup plan'
+        yield planner, client
+    finally:
+        planner.stop()
+        executor.shutdown(timeout_sec=1.0)
+        planner.destroy_node()
+        client.node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        thread.join(2.0)
+
+
+def wait_idle(planner, timeout=TIMEOUT):
+    """Wait until the planner's worker has nothing left to do (test-side introspection)."""
+    return wait_until(planner.store.idle, timeout)
 
 
 def status_values(status):
@@ -26,7 +250,7 @@ def status_values(status):
 def wait_status(client, after, predicate, timeout=TIMEOUT):
     """Return the first planner DiagnosticStatus after index ``after`` matching ``predicate``."""
     msg = client.wait('diagnostics', after, lambda m: bool(m.status) and m.status[0].name
-                      .startswith(node_mod.NODE_NAME) and predicate(m.status[0]), timeout)
+                      .startswith(NODE) and predicate(m.status[0]), timeout)
     return None if msg is None else msg.status[0]
 
 

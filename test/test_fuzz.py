@@ -1,4 +1,4 @@
-"""Property-based fuzzing of scene loading and of every message conversion (issue 8).
+"""Property-based fuzzing of scene loading and of every message conversion.
 
 Every input is either accepted (and then the result is sane: finite, the right shape,
 usable by the scene) or refused with the specific error of its layer: ``SceneError`` for
@@ -28,8 +28,7 @@ import yaml
 
 from mpemda_ros import conversions as conv, resources
 from mpemda_ros import scene as scene_mod
-from ros_helpers import planner_in_process, status_values, wait_idle, wait_status
-from test_node_inprocess import path_of
+from ros_helpers import path_of, planner_in_process, status_values, wait_idle, wait_status
 
 DOMAIN_ID = 124
 #: Cases run per test, by test name (printed by the last test).
@@ -574,7 +573,7 @@ def test_fuzz_malformed_messages_over_dds(ros, data):
     assert status.level == DiagnosticStatus.WARN
     assert status_values(status)['plan_published'] == 'True'
     time.sleep(0.05)
-    assert planner._worker.is_alive()
+    assert planner.worker_alive()
     assert client.count('path') == paths
     assert np.allclose(path_of(client.latest('path')), before)
 

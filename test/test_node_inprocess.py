@@ -5,189 +5,28 @@ the client talks to the planner only through topics, services and the parameter 
 exactly as any other node would.
 """
 
-import contextlib
+import gc
 import math
 import threading
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PoseStamped
+from diagnostic_msgs.msg import DiagnosticStatus
 from nav_msgs.msg import Path
 import numpy as np
 import pytest
-from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-from rcl_interfaces.srv import GetParameters, SetParameters
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import JointState, PointCloud2
-from std_msgs.msg import Float64MultiArray, Header
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mpemda_ros import conversions as conv
-from mpemda_ros import evaluation, node as node_mod, resources
-from mpemda_ros import scene as scene_mod
+from mpemda_ros import follow, node as node_mod, scene as scene_mod, sweep
+from mpemda_ros.node import core, worker as worker_mod
 from mpemda_ros.planners import PlanResult, PlanStatus
-
-TIMEOUT = 10.0
-NODE = node_mod.NODE_NAME
-
-
-class Client:
-    """A test client node: records everything the planner publishes."""
-
-    def __init__(self, context, namespace=''):
-        self.node = rclpy.create_node('mpemda_test_client', context=context,
-                                      namespace=namespace)
-        self._cond = threading.Condition()
-        self.received = {name: [] for name in ('path', 'trajectory', 'markers', 'setpoints',
-                                               'cables', 'diagnostics')}
-        n = self.node
-        n.create_subscription(Path, 'planned_path', self._store('path'),
-                              node_mod.LATCHED_QOS)
-        n.create_subscription(JointTrajectory, 'joint_trajectory', self._store('trajectory'),
-                              node_mod.LATCHED_QOS)
-        n.create_subscription(MarkerArray, 'planner_markers', self._store('markers'),
-                              node_mod.LATCHED_QOS)
-        n.create_subscription(JointState, 'joint_setpoints', self._store('setpoints'), 10)
-        n.create_subscription(Float64MultiArray, 'cable_commands', self._store('cables'), 10)
-        n.create_subscription(DiagnosticArray, '/diagnostics', self._store('diagnostics'), 10)
-        self.goal_pub = n.create_publisher(PoseStamped, 'goal_pose', node_mod.GOAL_QOS)
-        self.obstacles_pub = n.create_publisher(MarkerArray, 'obstacles', node_mod.LATCHED_QOS)
-        self.cloud_pub = n.create_publisher(PointCloud2, 'obstacle_cloud',
-                                            qos_profile_sensor_data)
-        self.set_client = n.create_client(SetParameters, '/%s/set_parameters' % NODE)
-        self.get_client = n.create_client(GetParameters, '/%s/get_parameters' % NODE)
-        self.replan_client = n.create_client(Trigger, '/%s/replan' % NODE)
-        self.cancel_client = n.create_client(Trigger, '/%s/cancel' % NODE)
-
-    def _store(self, name):
-        def callback(msg):
-            with self._cond:
-                self.received[name].append((time.monotonic(), msg))
-                self._cond.notify_all()
-        return callback
-
-    def count(self, name):
-        """Return how many messages of ``name`` arrived so far."""
-        with self._cond:
-            return len(self.received[name])
-
-    def latest(self, name):
-        """Return the newest message of ``name`` or None."""
-        with self._cond:
-            return self.received[name][-1][1] if self.received[name] else None
-
-    def wait(self, name, after=0, predicate=None, timeout=TIMEOUT):
-        """Return the first message of ``name`` with index >= after matching ``predicate``."""
-        deadline = time.monotonic() + timeout
-        index = after
-        with self._cond:
-            while True:
-                while index < len(self.received[name]):
-                    msg = self.received[name][index][1]
-                    index += 1
-                    if predicate is None or predicate(msg):
-                        return msg
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self._cond.wait(remaining)
-
-    def wait_diagnostic(self, after, text, timeout=TIMEOUT):
-        """Return the first planner status after ``after`` whose message contains ``text``."""
-        msg = self.wait('diagnostics', after, lambda m: any(
-            s.name.startswith(NODE) and text in s.message for s in m.status), timeout)
-        return None if msg is None else msg.status[0]
-
-    def wait_matched(self, timeout=TIMEOUT):
-        """Wait until the planner's subscriptions and services are discovered."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.goal_pub.get_subscription_count() and \
-                    self.obstacles_pub.get_subscription_count() and \
-                    self.cloud_pub.get_subscription_count() and \
-                    self.set_client.service_is_ready() and self.replan_client.service_is_ready():
-                return True
-            time.sleep(0.05)
-        return False
-
-    def call(self, client, request, timeout=TIMEOUT):
-        """Call a service and wait for the response (the executor spins elsewhere)."""
-        assert client.wait_for_service(timeout_sec=timeout)
-        future = client.call_async(request)
-        done = threading.Event()
-        future.add_done_callback(lambda _: done.set())
-        assert done.wait(timeout), 'no service response'
-        return future.result()
-
-    def set_parameters(self, **values):
-        """Set parameters through /mpemda_planner/set_parameters; return the results."""
-        request = SetParameters.Request()
-        for name, value in values.items():
-            request.parameters.append(Parameter(name=name.replace('__', '.'),
-                                                value=parameter_value(value)))
-        return self.call(self.set_client, request).results
-
-    def get_parameter(self, name):
-        """Return the current value of one planner parameter."""
-        response = self.call(self.get_client, GetParameters.Request(names=[name]))
-        return from_parameter_value(response.values[0])
-
-    def publish_goal(self, xyz, frame='world', quat=(0.0, 0.0, 0.0, 1.0)):
-        """Publish a goal_pose as RViz's goal tool does."""
-        msg = PoseStamped(header=Header(frame_id=frame))
-        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in xyz)
-        (msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z,
-         msg.pose.orientation.w) = quat
-        self.goal_pub.publish(msg)
-
-
-def parameter_value(value):
-    """Return the rcl_interfaces ParameterValue of a Python value."""
-    if isinstance(value, bool):
-        return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
-    if isinstance(value, int):
-        return ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
-    if isinstance(value, float):
-        return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-    if isinstance(value, str):
-        return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
-    return ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY,
-                          double_array_value=[float(v) for v in value])
-
-
-def from_parameter_value(value):
-    """Return the Python value of an rcl_interfaces ParameterValue."""
-    return {ParameterType.PARAMETER_BOOL: lambda v: v.bool_value,
-            ParameterType.PARAMETER_INTEGER: lambda v: v.integer_value,
-            ParameterType.PARAMETER_DOUBLE: lambda v: v.double_value,
-            ParameterType.PARAMETER_STRING: lambda v: v.string_value,
-            ParameterType.PARAMETER_DOUBLE_ARRAY: lambda v: list(v.double_array_value),
-            }[value.type](value)
-
-
-def sphere_marker(mid, xyz, radius, ns='test', frame='world', kind=Marker.SPHERE):
-    """Return an ADD marker of a sphere (scale = diameter)."""
-    m = Marker(header=Header(frame_id=frame), ns=ns, id=mid, type=kind, action=Marker.ADD)
-    m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in xyz)
-    m.pose.orientation.w = 1.0
-    m.scale.x = m.scale.y = m.scale.z = 2.0 * radius
-    return m
-
-
-def path_of(msg):
-    """Return the (K, 3) positions of a nav_msgs/Path."""
-    return conv.path_from_msg(msg)
-
-
-def point_at_x(path, x):
-    """Return the point of a path (increasing in x there) at abscissa x."""
-    k = int(np.searchsorted(path[:, 0], x))
-    a, b = path[k - 1], path[k]
-    return a + (b - a) * (x - a[0]) / (b[0] - a[0])
+from ros_helpers import (check_plan, NODE, paper_scene, path_of, planner_in_process,
+                         point_at_x, sphere_marker, TIMEOUT, wait_idle)
 
 
 def use_auto(client):
@@ -195,50 +34,6 @@ def use_auto(client):
     after = client.count('path')
     assert all(r.successful for r in client.set_parameters(variant='AUTO'))
     assert client.wait('path', after, timeout=3 * TIMEOUT) is not None
-
-
-def paper_scene():
-    """Return the installed paper scene."""
-    return scene_mod.load_scene(resources.default_scene_path())
-
-
-def check_plan(path, goal, scene, clearance=0.6):
-    """Assert that a planned path starts at the origin, ends at the goal and keeps clearance."""
-    assert np.allclose(path[0], [0, 0, 0], atol=1e-6)
-    assert np.allclose(path[-1], goal, atol=1e-6)
-    assert evaluation.path_min_distance(scene, path) >= clearance - 1e-6
-
-
-@contextlib.contextmanager
-def planner_in_process(domain_id=None, parameter_overrides=None):
-    """Yield (planner node, client) spinning in one executor thread of a private context.
-
-    ``domain_id`` None uses the environment's ROS domain. The planner's startup plan has
-    been received when this yields.
-    """
-    context = rclpy.Context()
-    rclpy.init(context=context,
-               domain_id=None if domain_id is None else int(domain_id))
-    overrides = [rclpy.parameter.Parameter(name, value=value)
-                 for name, value in (parameter_overrides or {}).items()]
-    planner = node_mod.PlannerNode(context=context, parameter_overrides=overrides)
-    client = Client(context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(planner)
-    executor.add_node(client.node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    try:
-        assert client.wait_matched(), 'planner not discovered'
-        assert client.wait('path') is not None, 'no startup plan'
-        yield planner, client
-    finally:
-        planner.stop()
-        executor.shutdown(timeout_sec=1.0)
-        planner.destroy_node()
-        client.node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        thread.join(2.0)
 
 
 @pytest.fixture(scope='module')
@@ -251,35 +46,25 @@ def ros():
 DEFAULTS = {'replan_policy': 'on_invalid', 'n': 1.5, 'variant': 'ES3', 'refine': False}
 
 
-def wait_idle(planner, timeout=TIMEOUT):
-    """Wait until the planner's worker has nothing left to do (test-side introspection)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with planner._lock:
-            if not planner._planning and not planner._kinds:
-                return True
-        time.sleep(0.02)
-    return False
-
-
 @pytest.fixture
 def fresh(ros):
     """Reset the planner to the paper scene and the default goal before a test."""
     planner, client = ros
     assert wait_idle(planner)
     changed = False
-    if planner._marker_obstacles:
+    store = planner.store
+    if store.markers:
         client.obstacles_pub.publish(MarkerArray(markers=[Marker(action=Marker.DELETEALL)]))
         deadline = time.monotonic() + TIMEOUT
-        while planner._marker_obstacles and time.monotonic() < deadline:
+        while store.markers and time.monotonic() < deadline:
             time.sleep(0.02)
         changed = True
-    if planner._cloud_points is not None:
-        with planner._lock:  # no message clears a cloud (empty clouds are refused)
-            planner._cloud_points = None
+    if store.cloud is not None:
+        store.forget_cloud()  # no message clears a cloud (empty clouds are refused)
         changed = True
     reset = {k: v for k, v in DEFAULTS.items() if planner.get_parameter(k).value != v}
-    if not np.allclose(planner._goal, [20, 0, 0]) or planner._goal_direction is not None:
+    goal, direction = store.goal
+    if not np.allclose(goal, [20, 0, 0]) or direction is not None:
         reset['goal'] = [20.0, 0.0, 0.0]
     after = client.count('path')
     if reset:
@@ -353,7 +138,6 @@ def test_diagnostics_split_the_time_to_the_path(fresh):
     assert 0.0 < to_path < latency_ms and min(stages.values()) >= 0.0
     # The whole-body clearance, computed after the path went out, is the planner's own
     # guaranteed bound of this path (the same sweep, same scene).
-    from mpemda_ros import follow, sweep
     expected = sweep.sweep_limits(path_of(path), follow.ArmModel(), 7.0,
                                   scene=paper_scene()).min_body_clearance
     assert float(values['min_body_clearance']) == pytest.approx(expected, abs=1e-6)  # 6 digits
@@ -483,9 +267,8 @@ def test_best_effort_cloud_replans_around_points(fresh):
 def test_full_garbage_collection_runs_when_idle_after_a_plan(fresh):
     # The worker, not the interpreter, runs the full collections: once it has been idle
     # for IDLE_GC_AFTER after a plan, in its own thread, so that no plan pays for one.
-    import gc
-    from mpemda_ros import node as node_mod
     planner, client = fresh
+    worker = planner.worker
     threads = []
 
     def spy(phase, info):
@@ -493,28 +276,28 @@ def test_full_garbage_collection_runs_when_idle_after_a_plan(fresh):
             threads.append(threading.current_thread())
     # Quiescent first: the idle collection of an earlier plan must not be counted here
     # (it may still be running, its callback before the spy, its count after).
-    deadline = time.monotonic() + node_mod.IDLE_GC_AFTER + TIMEOUT
-    while planner._gc_due and time.monotonic() < deadline:
+    deadline = time.monotonic() + worker_mod.IDLE_GC_AFTER + TIMEOUT
+    while worker.gc_due and time.monotonic() < deadline:
         time.sleep(0.02)
-    time.sleep(2 * node_mod.IDLE_GC_AFTER)
-    assert not planner._gc_due
-    before = planner._full_collections
+    time.sleep(2 * worker_mod.IDLE_GC_AFTER)
+    assert not worker.gc_due
+    before = worker.full_collections
     gc.callbacks.append(spy)
     try:
         after = client.count('path')
         client.publish_goal([19.5, 0.5, 0.5])
         assert client.wait('path', after) is not None
-        deadline = time.monotonic() + node_mod.IDLE_GC_AFTER + TIMEOUT
-        while planner._full_collections == before and time.monotonic() < deadline:
+        deadline = time.monotonic() + worker_mod.IDLE_GC_AFTER + TIMEOUT
+        while worker.full_collections == before and time.monotonic() < deadline:
             time.sleep(0.02)
     finally:
         gc.callbacks.remove(spy)
-    assert planner._full_collections == before + 1
-    assert not planner._gc_due
-    assert planner._worker in threads
+    assert worker.full_collections == before + 1
+    assert not worker.gc_due
+    assert worker.thread in threads
     # Idle with nothing new: no further collections.
-    time.sleep(3 * node_mod.IDLE_GC_AFTER)
-    assert planner._full_collections == before + 1
+    time.sleep(3 * worker_mod.IDLE_GC_AFTER)
+    assert worker.full_collections == before + 1
 
 
 def test_cloud_tree_is_built_once_per_message(fresh):
@@ -524,25 +307,25 @@ def test_cloud_tree_is_built_once_per_message(fresh):
     points = centre + np.random.default_rng(4).normal(scale=0.1, size=(300, 3))
     client.cloud_pub.publish(conv.xyz_to_pointcloud2(points, 'world'))
     deadline = time.monotonic() + TIMEOUT
-    while time.monotonic() < deadline and (planner._cloud_cache is None or
-                                           len(planner._cloud_cache[2].points) != 300):
+    while time.monotonic() < deadline and (planner.pipeline.cloud_cache is None or
+                                           len(planner.pipeline.cloud_cache[2].points) != 300):
         time.sleep(0.02)
     assert wait_idle(planner)
-    first = planner._cloud_cache[2]
+    first = planner.pipeline.cloud_cache[2]
     np.testing.assert_allclose(first.points, points.astype(np.float32), atol=0)
     # A goal-only replan plans with the same cloud object (its KD-tree is not rebuilt).
     after = client.count('path')
     assert client.set_parameters(goal=[20.0, 0.3, 0.0])[0].successful
     assert client.wait('path', after, lambda m: np.allclose(path_of(m)[-1], [20, 0.3, 0]))
     assert wait_idle(planner)
-    assert planner._cloud_cache[2] is first
+    assert planner.pipeline.cloud_cache[2] is first
     # A new message gives a new cloud.
     client.cloud_pub.publish(conv.xyz_to_pointcloud2(points + 0.01, 'world'))
     deadline = time.monotonic() + TIMEOUT
-    while planner._cloud_cache[2] is first and time.monotonic() < deadline:
+    while planner.pipeline.cloud_cache[2] is first and time.monotonic() < deadline:
         time.sleep(0.02)
     assert wait_idle(planner)
-    assert planner._cloud_cache[2] is not first
+    assert planner.pipeline.cloud_cache[2] is not first
 
 
 @pytest.mark.parametrize('values, text', [
@@ -627,8 +410,8 @@ class _BlockingPlanner:
 def test_obstacles_preempt_a_goal_plan_once(fresh, monkeypatch):
     """A new obstacle set preempts a running plan that did not react to obstacles yet."""
     planner, client = fresh
-    fake = _BlockingPlanner(node_mod.planners.plan)
-    monkeypatch.setattr(node_mod.planners, 'plan', fake)
+    fake = _BlockingPlanner(core.plan)
+    monkeypatch.setattr(core, 'plan', fake)
     after = client.count('path')
     client.publish_goal([19.0, 0.0, 0.0])
     assert fake.started.wait(TIMEOUT)
@@ -645,8 +428,8 @@ def test_obstacles_do_not_preempt_a_plan_for_obstacles(fresh, monkeypatch):
     planner, client = fresh
     assert all(r.successful for r in client.set_parameters(replan_policy='always'))
     assert wait_idle(planner)
-    fake = _BlockingPlanner(node_mod.planners.plan, block_s=0.6)
-    monkeypatch.setattr(node_mod.planners, 'plan', fake)
+    fake = _BlockingPlanner(core.plan, block_s=0.6)
+    monkeypatch.setattr(core, 'plan', fake)
     client.obstacles_pub.publish(MarkerArray(markers=[sphere_marker(8, (3, 3, 3), 0.3)]))
     assert fake.started.wait(TIMEOUT)
     for k in range(10):

@@ -22,8 +22,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from mpemda_ros import conversions as conv
 from mpemda_ros import scene as scene_mod
-from test_node_inprocess import (check_plan, Client, paper_scene, path_of, point_at_x,
-                                 sphere_marker)
+from ros_helpers import check_plan, Client, paper_scene, path_of, point_at_x, sphere_marker
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STARTUP_TIMEOUT = 20.0

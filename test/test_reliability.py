@@ -1,4 +1,4 @@
-"""Reliability of the planner node (issue 8): invariant, faults, shutdown, short soak.
+"""Reliability of the planner node: invariant, faults, shutdown, short soak.
 
 * The invariant (mpemda_ros/invariants.py) recomputes clearance and deflection of what
   will be published independently of the planner; a result with falsified metrics is
@@ -22,12 +22,13 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 import yaml
 
-from mpemda_ros import conversions as conv, follow, invariants, node as node_mod, planners
+from mpemda_ros import conversions as conv, follow, invariants, planners
 from mpemda_ros import resources, scene as scene_mod
+from mpemda_ros.node import core, planning
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
-from ros_helpers import planner_in_process, status_values, wait_idle, wait_status, wait_until
+from ros_helpers import (paper_scene, path_of, planner_in_process, point_at_x, sphere_marker,
+                         status_values, wait_idle, wait_status, wait_until)
 import soak
-from test_node_inprocess import paper_scene, path_of, point_at_x, sphere_marker
 
 DOMAIN_ID = 123
 SHUTDOWN_DOMAIN_ID = 125
@@ -44,7 +45,7 @@ def honest():
     result = planners.plan(problem)
     assert result.status is PlanStatus.SUCCEEDED
     motion = follow.compute_motion(result.path, follow.ArmModel(), 7.0,
-                                   feed_step=node_mod.FEED_STEP)
+                                   feed_step=planning.FEED_STEP)
     return problem, result, motion
 
 
@@ -130,7 +131,7 @@ def test_invariant_violation_in_node_is_reported_not_published(ros, monkeypatch)
     assert wait_idle(planner)
     before = path_of(client.latest('path'))
     paths, diag = client.count('path'), client.count('diagnostics')
-    monkeypatch.setattr(node_mod.planners, 'plan', falsified)
+    monkeypatch.setattr(core, 'plan', falsified)
     _replan(client)
     status = wait_status(client, diag, lambda s: 'INVARIANT_VIOLATED' in s.message)
     assert status is not None, 'the falsified result was not reported'
@@ -141,7 +142,7 @@ def test_invariant_violation_in_node_is_reported_not_published(ros, monkeypatch)
     assert client.count('path') == paths, 'a plan breaking its claims was published'
     assert np.allclose(path_of(client.latest('path')), before)
     # The next (honest) request is published again.
-    monkeypatch.setattr(node_mod.planners, 'plan', real_plan)
+    monkeypatch.setattr(core, 'plan', real_plan)
     diag = client.count('diagnostics')
     _replan(client)
     assert client.wait('path', paths) is not None
@@ -159,14 +160,14 @@ def test_planner_exception_is_caught_reported_and_next_request_served(ros, monke
             raise RuntimeError('injected planner fault')
         return real_plan(problem, cancel)
     assert wait_idle(planner)
-    monkeypatch.setattr(node_mod.planners, 'plan', raises_once)
+    monkeypatch.setattr(core, 'plan', raises_once)
     paths, diag = client.count('path'), client.count('diagnostics')
     _replan(client)
     status = wait_status(client, diag, lambda s: 'injected planner fault' in s.message)
     assert status is not None and status.level == DiagnosticStatus.ERROR
     assert status.message.startswith('internal error: RuntimeError')
     assert status_values(status)['plan_published'] == 'True'
-    assert planner._worker.is_alive()
+    assert planner.worker_alive()
     # The next request is planned and published by the same worker.
     client.publish_goal([19.0, 0.5, 0.5])
     msg = client.wait('path', paths, lambda m: np.allclose(path_of(m)[-1], [19.0, 0.5, 0.5]))
@@ -178,7 +179,7 @@ def test_planner_exception_is_caught_reported_and_next_request_served(ros, monke
 
 def _obstacles_of_next_plan(planner, client, diag, action):
     """Run ``action``; return (obstacles drawn by the plan it gives, that plan's status)."""
-    seq = planner._version
+    seq = planner.store.version
     action()
     status = wait_status(client, diag, lambda s: s.message == 'SUCCEEDED' and
                          int(status_values(s).get('plan_input_seq') or 0) > seq)
@@ -247,7 +248,7 @@ def test_stopped_cloud_publisher_gives_stale_warning_and_keeps_cloud(ros):
     for _ in range(3):  # a publisher at 10 Hz, then it stops
         client.cloud_pub.publish(conv.xyz_to_pointcloud2(points, 'world'))
         time.sleep(0.1)
-    assert wait_until(lambda: planner._cloud_points is not None)
+    assert wait_until(lambda: planner.store.cloud is not None)
     status = wait_status(client, diag, lambda s: s.message.startswith('cloud stale'))
     waited = time.monotonic() - sent
     assert status is not None, 'no cloud stale warning'

@@ -1,0 +1,282 @@
+"""The node's ROS parameters: one table of names, defaults, descriptions and ranges.
+
+:data:`PARAMETERS` is the single source of the node's parameters. The defaults of the
+planner's parameters are not written here: they are the field defaults of
+:class:`~mpemda_ros.problem.PlannerConfig` (the paper's values), and those of ``cables.*``
+the field defaults of :class:`~mpemda_ros.cables.CableModel`. ``config/planner.yaml`` is
+generated from the table (:func:`parameters_yaml`, ``scripts/generate_planner_yaml.py``)
+and a test checks that the committed file is that output.
+
+Validation (:func:`validate_settings`, :func:`check_change`) is plain Python; only the
+descriptors are ROS messages (``rcl_interfaces``).
+"""
+
+import dataclasses
+import math
+import textwrap
+from typing import Dict, List, Optional, Sequence, Tuple
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+import yaml
+
+from mpemda_ros import cables, resources
+from mpemda_ros import scene as scene_mod
+from mpemda_ros.node import core
+from mpemda_ros.problem import PlannerConfig
+
+NODE_NAME = 'mpemda_planner'
+REPLAN_POLICIES = ('on_invalid', 'always')
+
+_PLANNER_DEFAULTS = PlannerConfig()
+_CABLE_DEFAULTS = cables.CableModel()
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterSpec:
+    """One parameter: its name, default, description and coarse descriptor ranges.
+
+    The ranges go into the ParameterDescriptor (shown by ``ros2 param describe``, enforced
+    by rclpy); the exact rules are in :func:`validate_settings`.
+    """
+
+    name: str
+    default: object
+    description: str
+    float_range: Optional[Tuple[float, float]] = None
+    int_range: Optional[Tuple[int, int]] = None
+
+
+def _ros_value(value: object) -> object:
+    """Return a default as a ROS parameter value: tuples become lists (arrays)."""
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _planner(name: str) -> object:
+    """Return the default of PlannerConfig field ``name`` (the parameter of that name)."""
+    return _ros_value(getattr(_PLANNER_DEFAULTS, name))
+
+
+def _cables(field: str) -> object:
+    """Return the default of CableModel field ``field`` (parameter ``cables.<field>``)."""
+    return _ros_value(getattr(_CABLE_DEFAULTS, field))
+
+
+#: The node's parameters in declaration order.
+PARAMETERS: Tuple[ParameterSpec, ...] = (
+    ParameterSpec('variant', _planner('variant'), 'planner: ' + ' '.join(core.variant_names())),
+    ParameterSpec('n', _planner('n'), 'virtual small links per link (real, >= 1), Eq. 10-14',
+                  (1.0, 100.0)),
+    ParameterSpec('n_sweep', _planner('n_sweep'),
+                  '[start, stop, step] of the n grid that AUTO runs'),
+    ParameterSpec('psi_max_deg', _planner('psi_max_deg'),
+                  'design angle psi_max of the selection ranges (deg), below psi_limit_deg',
+                  (0.0, 90.0)),
+    ParameterSpec('psi_limit_deg', _planner('psi_limit_deg'),
+                  'hard limit on every joint deflection psi_i (deg)', (0.0, 180.0)),
+    ParameterSpec('link_length', _planner('link_length'), 'link length L (m), > 0',
+                  (0.0, 1000.0)),
+    ParameterSpec('num_links', _planner('num_links'), 'number of links N', None, (1, 1000)),
+    ParameterSpec('clearance', _planner('clearance'),
+                  'required minimum distance to the obstacles (m)', (0.0, 1000.0)),
+    ParameterSpec('start', [0.0, 0.0, 0.0], 'start point [x, y, z] (m); the platform feeds '
+                  'along +X; overrides the scene file'),
+    ParameterSpec('straight_length', 7.0, 'straight run along +X before the planned part '
+                  '(m); overrides the scene file', (0.0, 1000.0)),
+    ParameterSpec('goal', [20.0, 0.0, 0.0], 'goal [x, y, z] (m) used before any goal_pose; '
+                  'setting it replans to it'),
+    ParameterSpec('scene_file', '', 'scene YAML (docs/scene_format.md); empty: the '
+                  'installed config/paper_scene.yaml'),
+    ParameterSpec('frame_id', 'world', 'planning frame; messages in another frame are '
+                  'rejected (no tf2)'),
+    ParameterSpec('replan_policy', REPLAN_POLICIES[0], 'on_invalid: replan on new obstacles '
+                  'only when they make the path or the arm violate the clearance; always: on '
+                  'every change'),
+    ParameterSpec('use_goal_orientation', False, 'use the goal pose x axis as the approach '
+                  'direction (ES2/VS2)'),
+    ParameterSpec('aim_distance', _planner('aim_distance'),
+                  'd_aim reading: squared (as printed) or euclidean'),
+    ParameterSpec('refine', _planner('refine'),
+                  'apply the J-optimal refinement to the planned path'),
+    ParameterSpec('cloud.inflation', 0.1, 'radius added around every obstacle_cloud point '
+                  '(m)', (0.0, 100.0)),
+    ParameterSpec('cloud.voxel_size', 0.0, 'voxel size for downsampling obstacle_cloud (m); '
+                  '0: off', (0.0, 100.0)),
+    ParameterSpec('cloud.timeout', 2.0, 'seconds without an obstacle_cloud after which the '
+                  'last cloud is reported stale (WARN, it is kept); 0: never', (0.0, 3600.0)),
+    ParameterSpec('cables.per_link', _cables('per_link'), 'cables per link', None, (1, 64)),
+    ParameterSpec('cables.radius', _cables('radius'),
+                  'radius of the cable holes on the discs (m), > 0', (0.0, 100.0)),
+    ParameterSpec('cables.disc_offset', _cables('disc_offset'),
+                  'distance of the guide discs from the joint centre (m), > 0', (0.0, 100.0)),
+    ParameterSpec('feed_speed', 0.5, 'platform feed speed (m/s) that times the motion, > 0',
+                  (0.0, 1000.0)),
+    ParameterSpec('setpoint_rate', 20.0, 'rate of joint_setpoints and cable_commands (Hz), '
+                  '> 0', (0.0, 1000.0)),
+    ParameterSpec('stream_setpoints', True, 'stream joint_setpoints and cable_commands'),
+)
+NAMES: Tuple[str, ...] = tuple(spec.name for spec in PARAMETERS)
+DEFAULTS: Dict[str, object] = {spec.name: spec.default for spec in PARAMETERS}
+
+
+def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
+    """Return the ParameterDescriptor of one parameter (description and ranges)."""
+    msg = ParameterDescriptor(name=spec.name, description=spec.description, read_only=False)
+    if spec.float_range is not None:
+        low, high = spec.float_range
+        msg.floating_point_range = [FloatingPointRange(from_value=float(low),
+                                                       to_value=float(high), step=0.0)]
+    if spec.int_range is not None:
+        low, high = spec.int_range
+        msg.integer_range = [IntegerRange(from_value=int(low), to_value=int(high), step=1)]
+    return msg
+
+
+def declare(node: object) -> Dict[str, object]:
+    """Declare every parameter on ``node`` (an rclpy Node); return the resulting values.
+
+    The values are the defaults unless overridden (``--ros-args -p``, a params file).
+    """
+    for spec in PARAMETERS:
+        node.declare_parameter(spec.name, spec.default, descriptor(spec))
+    return {name: node.get_parameter(name).value for name in NAMES}
+
+
+def _finite_vector(value: object, length: int) -> Optional[Tuple[float, ...]]:
+    try:
+        vector = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        return None
+    if len(vector) != length or not all(math.isfinite(v) for v in vector):
+        return None
+    return vector
+
+
+def planner_config(settings: Dict[str, object]) -> PlannerConfig:
+    """Return the PlannerConfig of a full set of parameter values."""
+    return PlannerConfig(
+        variant=str(settings['variant']), n=float(settings['n']),
+        n_sweep=tuple(float(v) for v in settings['n_sweep']),
+        psi_max_deg=float(settings['psi_max_deg']),
+        psi_limit_deg=float(settings['psi_limit_deg']),
+        link_length=float(settings['link_length']), num_links=int(settings['num_links']),
+        clearance=float(settings['clearance']), aim_distance=str(settings['aim_distance']),
+        refine=bool(settings['refine']),
+        # The whole-body clearance is not part of what the path claims: computed once the
+        # path is out (planning.Pipeline), ~2.5 ms off the replanning latency.
+        body_clearance=False)
+
+
+def cable_model(settings: Dict[str, object]) -> cables.CableModel:
+    """Return the CableModel of a full set of parameter values."""
+    return cables.CableModel(per_link=int(settings['cables.per_link']),
+                             radius=float(settings['cables.radius']),
+                             disc_offset=float(settings['cables.disc_offset']))
+
+
+def validate_settings(settings: Dict[str, object]) -> Optional[str]:
+    """Return None when a full set of parameter values is valid, else the reason.
+
+    The whole resulting configuration is checked (e.g. psi_max_deg against the current
+    psi_limit_deg), through :meth:`PlannerConfig.validate` plus the node's own parameters.
+    """
+    for name in ('start', 'goal', 'n_sweep'):
+        if _finite_vector(settings[name], 3) is None:
+            return '%s must be 3 finite numbers, got %r' % (name, list(settings[name]))
+    for name in ('n', 'psi_max_deg', 'psi_limit_deg', 'link_length', 'clearance',
+                 'straight_length', 'cloud.inflation', 'cloud.voxel_size', 'cloud.timeout',
+                 'cables.radius', 'cables.disc_offset', 'feed_speed', 'setpoint_rate'):
+        if not math.isfinite(float(settings[name])):
+            return '%s must be finite, got %r' % (name, settings[name])
+    reason = planner_config(settings).validate()
+    if reason:
+        return reason
+    for name in ('cables.radius', 'cables.disc_offset', 'feed_speed', 'setpoint_rate'):
+        if float(settings[name]) <= 0.0:
+            return '%s must be positive, got %g' % (name, settings[name])
+    for name in ('straight_length', 'cloud.inflation', 'cloud.voxel_size', 'cloud.timeout'):
+        if float(settings[name]) < 0.0:
+            return '%s must be >= 0, got %g' % (name, settings[name])
+    if int(settings['cables.per_link']) < 1:
+        return 'cables.per_link must be >= 1, got %d' % settings['cables.per_link']
+    if settings['replan_policy'] not in REPLAN_POLICIES:
+        return 'replan_policy must be on_invalid or always, got %r' % (
+            settings['replan_policy'],)
+    if not str(settings['frame_id']):
+        return 'frame_id must not be empty'
+    return None
+
+
+def load_base_scene(scene_file: str) -> scene_mod.Scene:
+    """Load ``scene_file`` or, when it is empty, the installed paper scene."""
+    return scene_mod.load_scene(scene_file or resources.default_scene_path())
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterChange:
+    """A validated parameter change, ready to apply.
+
+    Attributes
+    ----------
+    settings : dict
+        The full set of parameter values after the change.
+    names : frozenset of str
+        The parameters the request set (a goal set to its current value still counts).
+    base_scene : Scene or None
+        The scene of ``scene_file`` when the request set it (loaded to validate it).
+    """
+
+    settings: Dict[str, object]
+    names: frozenset
+    base_scene: Optional[scene_mod.Scene] = None
+
+
+def check_change(settings: Dict[str, object], changes: Sequence[Tuple[str, object]]
+                 ) -> Tuple[Optional[ParameterChange], str, bool]:
+    """Validate setting ``changes`` (name, value) on top of the full ``settings``.
+
+    Returns ``(change, '', False)`` when valid, else ``(None, reason, logged)`` where
+    ``logged`` says whether the node logs the refusal (not for an unknown name: another
+    part of a node may own that parameter). Setting ``scene_file`` (even to the same value)
+    loads the file: a file that is missing or invalid now is refused.
+    """
+    new = dict(settings)
+    for name, value in changes:
+        if name not in DEFAULTS:
+            return None, 'unknown parameter %s' % name, False
+        new[name] = value
+    try:
+        reason = validate_settings(new)
+    except (TypeError, ValueError) as error:
+        reason = str(error)
+    names = frozenset(name for name, _ in changes)
+    base_scene = None
+    if reason is None and 'scene_file' in names:
+        try:
+            base_scene = load_base_scene(str(new['scene_file']))
+        except (OSError, ValueError) as error:
+            reason = 'cannot load scene_file %r: %s' % (new['scene_file'], error)
+    if reason:
+        return None, reason, True
+    return ParameterChange(settings=new, names=names, base_scene=base_scene), '', False
+
+
+#: Header of the generated config/planner.yaml.
+YAML_HEADER = '''\
+# ROS parameters of the mpemda_planner node with their defaults (docs/interface.md).
+# Generated from mpemda_ros/node/parameters.py by scripts/generate_planner_yaml.py: edit the
+# table there, not this file (test/test_parameters.py checks that they agree).
+# Use: ros2 run mpemda_ros planner --ros-args --params-file config/planner.yaml
+# The key /** (every node name and namespace) also reaches a renamed or namespaced node.
+'''
+
+
+def parameters_yaml() -> str:
+    """Return the text of config/planner.yaml: every parameter with its default."""
+    lines: List[str] = [YAML_HEADER.rstrip('\n'), '/**:', '  ros__parameters:']
+    for spec in PARAMETERS:
+        lines.extend('    # ' + line for line in textwrap.wrap(spec.description, 93))
+        # Arrays in flow style ([x, y, z]), scalars plain.
+        flow = None if isinstance(spec.default, list) else False
+        lines.append('    ' + yaml.safe_dump({spec.name: spec.default}, sort_keys=False,
+                                             default_flow_style=flow).strip())
+    return '\n'.join(lines) + '\n'

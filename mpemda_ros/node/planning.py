@@ -1,0 +1,421 @@
+"""From the inputs to what the node publishes: plain code, testable without DDS.
+
+:class:`Pipeline` turns one request of the worker (what changed, an input
+:class:`~mpemda_ros.node.inputs.Snapshot`) into its outcome: the validity check of the
+published plan (``replan_policy: on_invalid``), the goal check, the plan
+(:func:`mpemda_ros.node.core.plan`), its follow-the-leader motion, the invariant check
+(:mod:`mpemda_ros.invariants`), the late-obstacle check, then the path, the cable
+displacements and the :class:`Plan` that the trajectory, the markers and the setpoint
+stream are made of, and the diagnostics values. It hands them to an :class:`Output`: the
+node's publishers and logger (``shell.py`` builds the messages with
+:mod:`mpemda_ros.conversions`), or a recorder in the tests.
+
+Order: the path goes out first, as soon as the plan and its motion pass the invariant
+check (the replanning latency is measured to it); the body clearance, the cables, the
+trajectory and the markers follow, then the status.
+"""
+
+import dataclasses
+import math
+import time
+from typing import Dict, List, Optional, Set
+
+import numpy as np
+
+from mpemda_ros import cables, evaluation, follow, invariants, sweep
+from mpemda_ros import scene as scene_mod
+from mpemda_ros.node import core, parameters
+from mpemda_ros.node.inputs import InputStore, Snapshot
+from mpemda_ros.problem import PlanningProblem, PlanResult, PlanStatus
+
+#: Feed step of the published motion (metres of platform travel between two points).
+FEED_STEP = 0.02
+#: At most this many motion frames enter the whole-body clearance check of on_invalid.
+BODY_CHECK_FRAMES = 120
+#: A goal at least this far from every obstacle and wall (scene.distance) is not inside
+#: one; nearer goals are checked obstacle by obstacle (m).
+GOAL_FREE_DISTANCE = 1e-9
+
+
+@dataclasses.dataclass
+class Plan:
+    """A published (good) plan and what streaming and the validity check need."""
+
+    result: PlanResult
+    problem: PlanningProblem
+    motion: follow.Motion
+    displacements: np.ndarray      # (F, N, C)
+    times: np.ndarray              # (F,)
+    body_clearance: float          # on the BODY_CHECK_FRAMES subsample
+    input_seq: int = 0             # input sequence number (version) planned with
+    input_stamp_ns: int = 0        # stamp of the newest input planned with
+    goal_stamp_ns: int = 0         # stamp of the goal planned to
+    planning_started_ns: int = 0   # node clock when the worker took its input snapshot
+
+
+def body_clearance(scene: scene_mod.Scene, motion: follow.Motion) -> float:
+    """Return the whole-body clearance of ``motion`` on at most BODY_CHECK_FRAMES frames."""
+    joints = np.asarray(motion.joints)
+    step = max(1, int(math.ceil(len(joints) / BODY_CHECK_FRAMES)))
+    frames = np.concatenate([joints[::step], joints[-1:]])
+    return float(follow.body_clearance(scene, frames))
+
+
+def violation(plan: Plan, scene: scene_mod.Scene, clearance: float) -> Optional[str]:
+    """Return why ``plan`` violates ``clearance`` in ``scene`` (path, then arm), or None."""
+    d_path = evaluation.path_min_distance(scene, plan.result.path)
+    if d_path < clearance - 1e-9:
+        return 'new obstacles: path clearance %.3f < %.3f' % (d_path, clearance)
+    d_body = body_clearance(scene, plan.motion)
+    limit = min(clearance, plan.body_clearance) - 1e-6
+    if d_body < limit:
+        return 'new obstacles: arm clearance %.3f < %.3f' % (d_body, limit + 1e-6)
+    return None
+
+
+def goal_problem(scene: scene_mod.Scene, goal: np.ndarray) -> Optional[str]:
+    """Return why the goal cannot be planned to (inside an obstacle or a wall), or None."""
+    if float(scene.distance(goal.reshape(1, 3))[0]) > GOAL_FREE_DISTANCE:
+        return None  # clear of everything: one stacked evaluation, no names needed
+    distances = scene.distances_by_obstacle(goal.reshape(1, 3))[0]
+    names = [getattr(o, 'name', '') or type(o).__name__ for o in scene.obstacles] + \
+        [getattr(w, 'name', '') or 'wall %d' % i for i, w in enumerate(scene.walls)]
+    inside = [names[i] for i in np.flatnonzero(distances <= 0.0)]
+    if not inside:
+        return None
+    walls = set(names[len(scene.obstacles):])
+    where = 'outside the walls' if inside[0] in walls else 'inside an obstacle'
+    return 'goal %s is %s (%s)' % (np.round(goal, 4).tolist(), where, ', '.join(inside))
+
+
+def setpoint_index(times: np.ndarray, elapsed: float) -> int:
+    """Return the motion frame to stream ``elapsed`` s after the start; the last one after."""
+    return int(np.clip(np.searchsorted(times, elapsed, side='right') - 1, 0, len(times) - 1))
+
+
+def diagnostic_values(result: Optional[PlanResult], plan: Optional[Plan], cloud_stale: bool,
+                      scene_warning: str = '', input_warning: str = '',
+                      timing: Optional[Dict[str, float]] = None) -> Dict[str, object]:
+    """Return the key -> value pairs of the node's status (docs/interface.md, /diagnostics).
+
+    ``result`` is the attempt the status reports (the published plan's when None).
+    """
+    if result is None and plan is not None:
+        result = plan.result
+    values: Dict[str, object] = {'status': '', 'reason': '', 'variant': '', 'n': '',
+                                 'P_long': '', 'max_psi_deg': '', 'min_d_obs': '',
+                                 'J': '', 'J100': '', 'planning_ms': ''}
+    if result is not None:
+        values.update(status=result.status.value, reason=result.reason,
+                      variant=result.variant, n=result.n, planning_ms=result.planning_ms)
+        if result.metrics is not None:
+            m = result.metrics
+            values.update(P_long=m.P_long, max_psi_deg=m.max_psi_deg,
+                          min_d_obs=m.min_d_obs, J=m.J, J100=m.J100,
+                          min_body_clearance=m.min_body_clearance)
+        if 'J_before' in result.info:
+            # The J-optimal refinement (refine: true): J x 100 before and after it.
+            values.update(J100_before_refine=result.info['J_before'],
+                          J100_after_refine=result.info['J_after'],
+                          refine_ms=result.info.get('refine_ms', ''),
+                          refine_reason=result.info.get('refine_reason', ''))
+    values['plan_published'] = plan is not None
+    if plan is not None:
+        # Which inputs the published plan answers.
+        values.update(plan_input_seq=plan.input_seq,
+                      plan_input_stamp_ns=plan.input_stamp_ns,
+                      plan_planning_started_ns=plan.planning_started_ns,
+                      plan_goal_stamp_ns=plan.goal_stamp_ns)
+    values['cloud_stale'] = cloud_stale
+    if scene_warning:
+        values['scene_warning'] = scene_warning
+    if input_warning:
+        values['input_warning'] = input_warning
+    if timing:
+        # Where the node's time went for this plan (ms, worker clock): from accepting
+        # the input to the published path, and each stage (docs/interface.md).
+        values['input_to_path_ms'] = timing.get('input_to_path', '')
+        values['stages_ms'] = ', '.join('%s %.2f' % (k, v) for k, v in timing.items()
+                                        if k != 'input_to_path')
+    return values
+
+
+class Output:
+    """Where the pipeline's results go: the node's publishers and logger, or a recorder.
+
+    Subclasses implement :meth:`log`, :meth:`diagnostics`, :meth:`publish_path` and
+    :meth:`publish_plan`; :meth:`report` and :meth:`reject` are built on them.
+    """
+
+    def __init__(self, store: InputStore) -> None:
+        self.store = store
+
+    def log(self, level: str, text: str) -> None:
+        """Log ``text`` at ``level`` ('debug', 'info', 'warning' or 'error')."""
+        raise NotImplementedError
+
+    def diagnostics(self, level: str, message: str, values: Dict[str, object]) -> None:
+        """Publish the node's status (level 'OK', 'WARN' or 'ERROR')."""
+        raise NotImplementedError
+
+    def publish_path(self, path: np.ndarray, frame_id: str, stamp_ns: int) -> None:
+        """Publish the planned path, stamped with the newest input it answers."""
+        raise NotImplementedError
+
+    def publish_plan(self, plan: Plan, frame_id: str) -> None:
+        """Publish the trajectory and the markers of a plan whose path is published."""
+        raise NotImplementedError
+
+    def report(self, level: str, message: str, result: Optional[PlanResult] = None,
+               input_warning: str = '', timing: Optional[Dict[str, float]] = None) -> None:
+        """Publish a status with the values of ``result`` and of the published plan."""
+        store = self.store
+        self.diagnostics(level, message, diagnostic_values(
+            result, store.plan, store.cloud_stale, store.scene_warning, input_warning,
+            timing))
+
+    def reject(self, what: str, reason: str, level: str = 'WARN') -> None:
+        """Log a rejected input and report it on /diagnostics; the plan stays as it is."""
+        self.log('warning', '%s rejected: %s' % (what, reason))
+        self.report(level, '%s rejected: %s' % (what, reason), input_warning=reason)
+
+
+class Pipeline:
+    """The worker's side of the node: one request in, its outcome out (worker thread only).
+
+    Parameters
+    ----------
+    store : InputStore
+        The inputs (snapshots, staleness, requeueing, the published plan).
+    output : Output
+        Where paths, plans, statuses and log lines go.
+    """
+
+    def __init__(self, store: InputStore, output: Output) -> None:
+        self.store = store
+        self.output = output
+        self.last_attempt_ok = False      # the last request ended with a published plan
+        self.timing: Dict[str, float] = {}  # stage times of the last plan (ms)
+        self._last_mark = 0.0             # perf_counter of the last stage mark
+        self._deferred_log = ''           # an info line to log after the path
+        self.cloud_cache: Optional[tuple] = None    # (settings key, points, PointCloud)
+
+    # ------------------------------------------------------------------ helpers
+    def flush_log(self) -> None:
+        """Log the message deferred until the path is published."""
+        text, self._deferred_log = self._deferred_log, ''
+        if text:
+            self.output.log('info', text)
+
+    def _mark(self, stage: str) -> None:
+        """Record the time since the previous mark as ``stage`` (ms)."""
+        now = time.perf_counter()
+        self.timing[stage] = self.timing.get(stage, 0.0) + (now - self._last_mark) * 1e3
+        self._last_mark = now
+
+    def report_internal_error(self, error: Exception) -> None:
+        """Report an exception of :meth:`handle`; the last plan stays published."""
+        try:
+            self.output.log('error', 'planning failed unexpectedly: %r; the last plan stays '
+                            'published' % (error,))
+            self.last_attempt_ok = False
+            self.output.report('ERROR', 'internal error: %r' % (error,))
+        except Exception:  # noqa: B902  never let a report kill the worker
+            pass
+
+    def cloud_obstacle(self, points: np.ndarray, settings: dict) -> scene_mod.PointCloud:
+        """Return the PointCloud of a received cloud, built (KD-tree) once per message.
+
+        Goal-only replans and the late-obstacle check reuse it.
+        """
+        key = (float(settings['cloud.inflation']), float(settings['cloud.voxel_size']))
+        cached = self.cloud_cache
+        if cached is not None and cached[0] == key and cached[1] is points:
+            return cached[2]
+        cloud = scene_mod.PointCloud(points=points, inflation=key[0], voxel_size=key[1],
+                                     name='obstacle_cloud')
+        self.cloud_cache = (key, points, cloud)
+        return cloud
+
+    def build_scene(self, snap: Snapshot) -> scene_mod.Scene:
+        """Return the scene of a snapshot: base scene, markers, cloud, start and goal."""
+        settings = snap.settings
+        base = snap.base_scene
+        obstacles = tuple(base.obstacles) + tuple(snap.markers)
+        if snap.cloud is not None:
+            obstacles += (self.cloud_obstacle(snap.cloud, settings),)
+        return base.replace(obstacles=obstacles, start=np.array(settings['start'], float),
+                            straight_length=float(settings['straight_length']),
+                            goal=snap.goal, frame_id=str(settings['frame_id']))
+
+    def _reload_scene_file(self, snap: Snapshot) -> None:
+        """Reload scene_file for ``~/replan``; a missing or invalid file keeps the last scene."""
+        name = str(snap.settings['scene_file'])
+        try:
+            base = parameters.load_base_scene(name)
+        except (OSError, ValueError) as error:
+            reason = 'cannot reload scene_file %r: %s; the last good scene is kept' % (
+                name, error)
+            self.store.scene_failed(reason)
+            self.output.reject('scene_file', reason)
+            return
+        self.store.scene_reloaded(name, base)
+        snap.base_scene = base
+
+    # ------------------------------------------------------------------ one request
+    def handle(self, kinds: Set[str], snap: Snapshot) -> None:
+        """Answer one request: ``kinds`` changed since the last one, ``snap`` the inputs."""
+        store, output = self.store, self.output
+        preempt, settings = snap.preempt, snap.settings
+        self.timing = {'wake': (snap.woken - snap.received) * 1e3}
+        self._last_mark = snap.woken
+        if 'replan' in kinds:
+            self._reload_scene_file(snap)
+        scene = self.build_scene(snap)
+        goal = snap.goal
+        if store.stale(preempt):
+            store.requeue(kinds)
+            return
+        plan = store.plan
+        if kinds == {'obstacles'} and settings['replan_policy'] == 'on_invalid' and \
+                plan is not None and self.last_attempt_ok:
+            reason = violation(plan, scene, float(settings['clearance']))
+            self._mark('check')
+            if reason is None:
+                output.report('OK', 'SUCCEEDED: plan still valid for the new obstacles',
+                              result=plan.result)
+                return
+            # Logged once the path is out (or the attempt ended): logging costs ~1 ms.
+            self._deferred_log = 'replanning: %s' % reason
+        reason = goal_problem(scene, goal)
+        if reason:
+            self.flush_log()
+            store.restore_goal(snap.version)
+            self.last_attempt_ok = store.plan is not None
+            output.reject('goal', reason, level='ERROR')
+            return
+        problem = PlanningProblem(scene=scene, start=np.array(settings['start'], float),
+                                  goal=goal, straight_length=float(settings['straight_length']),
+                                  config=parameters.planner_config(settings),
+                                  goal_direction=snap.goal_direction)
+        self._mark('prepare')
+        result = core.plan(problem, lambda: store.stale(preempt))
+        self._mark('plan')
+        if not result.succeeded:
+            self.flush_log()  # before the outcome's own log lines
+        if store.stopped:
+            return
+        if store.preempted(preempt):
+            store.requeue(kinds)  # a newer goal, parameter or replan: drop, plan again
+            return
+        if result.status is PlanStatus.CANCELLED or store.cancel_requested:
+            self.flush_log()
+            self.last_attempt_ok = False
+            output.log('warning', 'plan cancelled; the last plan stays published')
+            output.report('WARN', 'CANCELLED: cancelled by ~/cancel', result=result)
+            return
+        if not result.succeeded:
+            self.last_attempt_ok = False
+            if 'goal' in kinds:
+                store.restore_goal(snap.version)
+            output.log('warning', 'plan %s: %s; the last plan stays published' % (
+                result.status.value, result.reason))
+            output.report('ERROR', '%s: %s' % (result.status.value, result.reason),
+                          result=result)
+            return
+        self._accept(problem, result, snap, kinds)
+
+    def _accept(self, problem: PlanningProblem, result: PlanResult, snap: Snapshot,
+                kinds: Set[str]) -> None:
+        """Check and publish a SUCCEEDED result (path first), or drop it with the reason."""
+        store, output, settings = self.store, self.output, snap.settings
+        config = problem.config
+        arm = follow.ArmModel(num_links=config.num_links, link_length=config.link_length)
+        try:
+            motion = follow.compute_motion(result.path, arm, problem.straight_length,
+                                           feed_step=FEED_STEP)
+        except ValueError as error:
+            self.flush_log()
+            output.log('error', 'no motion for the planned path: %s' % error)
+            motion = None
+        self._mark('motion')
+        # The invariant: what will be published keeps the limits the result claims,
+        # recomputed independently of the planner (mpemda_ros.invariants).
+        violations = invariants.check_plan(problem, result, motion)
+        self._mark('invariants')
+        if violations:
+            self._invariant_violated(result, snap, kinds, violations)
+            return
+        if store.changed_since(snap.version) and not store.preempted(snap.preempt):
+            # Obstacles arrived while planning: the result must also clear the newest ones.
+            newest = self.build_scene(dataclasses.replace(store.snapshot(),
+                                                          goal=problem.goal))
+            late = invariants.check_plan(dataclasses.replace(problem, scene=newest), result,
+                                         motion)
+            if late:
+                self.flush_log()
+                output.log('info', 'replanning: the plan violates obstacles that arrived '
+                           'while planning: %s' % '; '.join(late))
+                store.requeue(kinds | {'obstacles'})
+                return
+        if store.preempted(snap.preempt) and not store.stopped:
+            store.requeue(kinds)  # stale while post-processing
+            return
+        # The path first: it is what clients wait for (and what the replanning latency is
+        # measured to); the streaming arrays, the body clearance kept for the next validity
+        # check, the trajectory and the markers follow. Once the path is out the plan is
+        # finished even if a newer input arrives meanwhile (the worker then plans that), so
+        # that joint_trajectory and planner_markers always match planned_path.
+        frame_id = str(settings['frame_id'])
+        output.publish_path(result.path, frame_id, int(snap.input_stamp_ns))
+        self._mark('path')
+        self.timing['input_to_path'] = (self._last_mark - snap.received) * 1e3
+        self.flush_log()
+        metrics = result.metrics
+        if metrics is not None and math.isnan(metrics.min_body_clearance):
+            # The guaranteed whole-body clearance of the plan (for /diagnostics), now that
+            # the path is out: the same evaluation plan() makes with body_clearance.
+            try:
+                body = sweep.sweep_limits(result.path, arm, problem.straight_length,
+                                          scene=problem.scene).min_body_clearance
+            except ValueError:      # cannot happen for a path whose motion was computed
+                body = math.nan
+            result.metrics = dataclasses.replace(metrics, min_body_clearance=float(body))
+        plan = make_plan(problem, result, motion, settings, snap)
+        output.publish_plan(plan, frame_id)
+        store.accept_plan(plan, problem.goal, problem.goal_direction, plan.goal_stamp_ns)
+        self.last_attempt_ok = True
+        m = result.metrics
+        output.log('info', 'plan %s: variant %s, n %s, P_long %.3f m, max psi %.2f deg, '
+                   'min d_obs %.3f m, J x 100 %.3f, %.1f ms' % (
+                       result.status.value, result.variant,
+                       'n/a' if result.n is None else '%g' % result.n, m.P_long,
+                       m.max_psi_deg, m.min_d_obs, m.J100, result.planning_ms))
+        self._mark('after_path')
+        output.report('OK', 'SUCCEEDED', result=result, timing=self.timing)
+
+    def _invariant_violated(self, result: PlanResult, snap: Snapshot, kinds: Set[str],
+                            violations: List[str]) -> None:
+        """Report a result that breaks its own claims; it is never published."""
+        self.flush_log()
+        self.last_attempt_ok = False
+        if 'goal' in kinds:
+            self.store.restore_goal(snap.version)
+        text = '; '.join(violations)
+        self.output.log('error', 'plan %s by %s NOT published: invariant violated: %s; the '
+                        'last plan stays published' % (result.status.value, result.variant,
+                                                       text))
+        self.output.report('ERROR', 'INVARIANT_VIOLATED: %s' % text, result=result)
+
+
+def make_plan(problem: PlanningProblem, result: PlanResult, motion: follow.Motion,
+              settings: Dict[str, object], snap: Snapshot) -> Plan:
+    """Return the Plan of an accepted result: cable displacements, setpoint times, bounds."""
+    displacements = np.asarray(cables.slider_displacements(
+        motion.alpha, motion.theta, parameters.cable_model(settings)))
+    times = np.asarray(motion.time_from_start(float(settings['feed_speed'])), float)
+    return Plan(result=result, problem=problem, motion=motion, displacements=displacements,
+                times=times, body_clearance=body_clearance(problem.scene, motion),
+                input_seq=int(snap.version), input_stamp_ns=int(snap.input_stamp_ns),
+                planning_started_ns=int(snap.planning_started_ns),
+                goal_stamp_ns=int(snap.goal_stamp_ns))
