@@ -1,6 +1,8 @@
 """The ament_python package layout: package.xml, setup files, installed data and launcher."""
 
 import configparser
+import importlib.metadata
+import importlib.util
 import os
 import stat
 import subprocess
@@ -8,6 +10,7 @@ import sys
 import xml.etree.ElementTree as ElementTree
 
 import pytest
+import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARE = os.path.join(sys.prefix, 'share', 'mpemda_ros')
@@ -59,6 +62,28 @@ def test_installed_data_files_and_launcher():
     # The launcher that `ros2 run` would start runs the node module with this venv's python.
     text = open(launcher).read()
     assert '-m mpemda_ros.node' in text and '../../bin/python3' in text
+
+
+def test_entry_point_and_module_run_the_node_package_main():
+    """``planner = mpemda_ros.node:main`` and ``python -m mpemda_ros.node`` start one main."""
+    from mpemda_ros import node
+    from mpemda_ros.node import shell
+    assert node.main is shell.main
+    assert importlib.util.find_spec('mpemda_ros.node.__main__') is not None
+    scripts = [e for e in importlib.metadata.entry_points(group='console_scripts')
+               if e.name == 'planner']
+    if not scripts:
+        pytest.skip('package not installed into this environment')
+    assert [e.value for e in scripts] == ['mpemda_ros.node:main']
+
+
+def test_launch_file_passes_the_wildcard_params_file():
+    """The launch file passes planner.yaml, whose /** key reaches any node name or namespace."""
+    text = open(os.path.join(ROOT, 'launch', 'planner.launch.py')).read()
+    assert 'parameters=[params_file]' in text
+    assert "os.path.join(share, 'config', 'planner.yaml')" in text
+    with open(os.path.join(ROOT, 'config', 'planner.yaml')) as fh:
+        assert list(yaml.safe_load(fh)) == ['/**']
 
 
 def test_ament_index_finds_the_installed_share_directory():

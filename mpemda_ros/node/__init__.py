@@ -28,5 +28,3 @@ Modules, from the inputs to the messages:
 from mpemda_ros.node.planning import FEED_STEP  # noqa: F401  (re-exported)
 from mpemda_ros.node.shell import (  # noqa: F401  (re-exported)
     GOAL_QOS, LATCHED_QOS, main, NODE_NAME, PlannerNode, STREAM_QOS)
-from mpemda_ros.node.worker import (  # noqa: F401  (re-exported)
-    GC_NO_AUTOMATIC_FULL, IDLE_GC_AFTER)

@@ -93,8 +93,9 @@ class _NodeOutput(planning.Output):
         Publishing on a shut-down context raises rclpy's RCLError ("publisher's context is
         invalid", e.g. ros-visualization/interactive_markers issue 88). It happens here
         when :func:`main` shuts rclpy down while a worker that did not stop within
-        WORKER_JOIN_TIMEOUT still finishes a plan, or when an embedding process shuts the
-        context down from another thread.
+        WORKER_JOIN_TIMEOUT still finishes a plan, and when the node runs in a process whose
+        context is shut down from another thread (rclpy's own signal handlers, if that
+        process installed them; see :func:`main`).
         """
         try:
             publisher.publish(msg)
@@ -375,12 +376,14 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
     """
     # Signals. rclpy.init installs SIGINT/SIGTERM handlers that only wake a helper thread,
     # which then shuts down every initialized context (ros2/rclpy pull request 844, "Shutdown
-    # asynchronously when sigint is received"; described in pull request 1331): the context
-    # goes away while the executor waits on it or a callback or the worker publishes. That
-    # teardown races the executor's own use of its wait set and guard conditions (e.g.
-    # ros2/rclpy issue 968) and on Jazzy occasionally crashed this process with SIGSEGV.
-    # So rclpy installs no handlers (SignalHandlerOptions.NO); Python handlers only record
-    # the signal and the spin loop below notices it within SPIN_PERIOD.
+    # asynchronously when sigint is received"; the mechanism is described in pull request
+    # 1331): the context goes away while the executor waits on it or a callback or the
+    # worker publishes. Such a teardown from another thread races the executor's use of
+    # its wait set and guard conditions (one race of the kind, between Executor.shutdown's
+    # cleanup and a wait in progress, is ros2/rclpy issue 968); on Jazzy it occasionally
+    # crashed this process with SIGSEGV. So rclpy installs no handlers
+    # (SignalHandlerOptions.NO); Python handlers only record the signal, and the spin loop
+    # below notices it within SPIN_PERIOD and shuts down in this thread.
     del _STOP_SIGNALS[:]
     previous = {signum: signal.signal(signum, _on_stop_signal)
                 for signum in (signal.SIGINT, signal.SIGTERM)}
@@ -426,13 +429,13 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
         rclpy.try_shutdown()
         for signum, handler in previous.items():
             signal.signal(signum, handler)
-    # Exit. Everything is shut down; finalizing the interpreter would now run the exit
-    # destructors of the DDS library's static objects (Fast DDS tears its participant
-    # factory down at exit, cf. ros2/rmw_fastrtps issue 761) and a last full collection:
-    # 0.3-1 s on a loaded machine. It would also run beside an abandoned worker still
-    # inside a non-cancellable computation, and a daemon thread that wakes during
-    # finalization can crash the process (python/cpython issue 84058). So the process
-    # ends here, after flushing its output.
+    # Exit. Everything is shut down; finalizing the interpreter would now run a last full
+    # collection and the static destructors of the DDS library (Fast DDS releases its
+    # participant factory and transports in them; what still refers to those at that point
+    # fails, ros2/rmw_fastrtps issue 761): 0.3-1 s on a loaded machine. It would also run
+    # beside an abandoned worker still inside a non-cancellable computation, and a daemon
+    # thread that wakes during finalization can crash the process (python/cpython issue
+    # 84058). So the process ends here, after flushing its output.
     sys.stdout.flush()
     sys.stderr.flush()
     if exit_process:
