@@ -38,6 +38,19 @@ TIMEOUT = 10.0
 NODE = node_mod.NODE_NAME
 
 
+def extra_domain(k):
+    """Return the k-th (1 or 2) extra ROS domain of this test session.
+
+    Concurrent sessions on one machine are kept apart by their ROS_DOMAIN_ID (conftest.py
+    sets one when it is unset); a module that runs node processes beside its in-process
+    planner needs further domains, ``(3 d + k) mod 233`` for session domain d: distinct
+    from the extra domains of any session whose domain differs from this one by less than
+    78 (3 is invertible mod 233).
+    """
+    assert k in (1, 2)
+    return (3 * int(os.environ['ROS_DOMAIN_ID']) + k) % 233
+
+
 class Client:
     """A test client node: records everything the planner publishes."""
 
@@ -231,10 +244,12 @@ def planner_in_process(domain_id=None, parameter_overrides=None):
     finally:
         planner.stop()
         executor.shutdown(timeout_sec=1.0)
+        # The spin thread may still be in a callback (rclpy 7.1's shutdown does not wait):
+        # let it finish before the node's publishers are destroyed.
+        thread.join(2.0)
         planner.destroy_node()
         client.node.destroy_node()
         rclpy.try_shutdown(context=context)
-        thread.join(2.0)
 
 
 def wait_idle(planner, timeout=TIMEOUT):

@@ -30,7 +30,6 @@ from mpemda_ros import conversions as conv, resources
 from mpemda_ros import scene as scene_mod
 from ros_helpers import path_of, planner_in_process, status_values, wait_idle, wait_status
 
-DOMAIN_ID = 124
 #: Cases run per test, by test name (printed by the last test).
 CASES = collections.Counter()
 FUZZ = settings(max_examples=150, deadline=None, database=None,
@@ -509,8 +508,8 @@ def test_fuzz_diagnostics_message(level, message, values):
 # ------------------------------------------------------------------------- over DDS
 @pytest.fixture(scope='module')
 def ros():
-    """Yield (planner node, client) on this module's domain."""
-    with planner_in_process(DOMAIN_ID) as pair:
+    """Yield (planner node, client) on the session's domain."""
+    with planner_in_process() as pair:
         yield pair
 
 

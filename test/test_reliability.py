@@ -26,13 +26,14 @@ from mpemda_ros import conversions as conv, follow, invariants, planners
 from mpemda_ros import resources, scene as scene_mod
 from mpemda_ros.node import core, planning
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
-from ros_helpers import (paper_scene, path_of, planner_in_process, point_at_x, sphere_marker,
-                         status_values, wait_idle, wait_status, wait_until)
+from ros_helpers import (extra_domain, paper_scene, path_of, planner_in_process, point_at_x,
+                         sphere_marker, status_values, wait_idle, wait_status, wait_until)
 import soak
 
-DOMAIN_ID = 123
-SHUTDOWN_DOMAIN_ID = 125
-SOAK_DOMAIN_ID = 126
+# The in-process planner (on the session's domain) lives until the end of the module: the
+# node processes of the shutdown runs and of the soak run on domains of their own.
+SHUTDOWN_DOMAIN_ID = extra_domain(1)
+SOAK_DOMAIN_ID = extra_domain(2)
 
 
 # ------------------------------------------------------------------ invariant (pure)
@@ -104,8 +105,8 @@ def sphere_obstacle(xyz, radius):
 # ------------------------------------------------------------------ node in process
 @pytest.fixture(scope='module')
 def ros():
-    """Yield (planner, client) on this module's domain, cloud.timeout 0.5 s."""
-    with planner_in_process(DOMAIN_ID, {'cloud.timeout': 0.5}) as pair:
+    """Yield (planner, client) on the session's domain, cloud.timeout 0.5 s."""
+    with planner_in_process(None, {'cloud.timeout': 0.5}) as pair:
         yield pair
 
 
