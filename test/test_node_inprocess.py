@@ -26,7 +26,7 @@ from mpemda_ros import follow, node as node_mod, scene as scene_mod, sweep
 from mpemda_ros.node import core, worker as worker_mod
 from mpemda_ros.planners import PlanResult, PlanStatus
 from ros_helpers import (check_plan, NODE, paper_scene, path_of, planner_in_process,
-                         point_at_x, sphere_marker, TIMEOUT, wait_idle)
+                         point_at_x, sphere_marker, TIMEOUT, wait_idle, wait_until)
 
 
 def use_auto(client):
@@ -174,10 +174,12 @@ def test_stream_setpoints_off_and_on_and_a_new_rate(fresh):
         time.sleep(0.3)
         assert client.count('setpoints') == before
         assert client.set_parameters(stream_setpoints=True)[0].successful
-        time.sleep(0.1)
+        # Streaming again, at the new rate: the timer's period (messages per second would
+        # be a timing assert).
+        assert not planner._stream_timer.is_canceled()
+        assert planner._stream_timer.timer_period_ns == 25_000_000  # 40 Hz
         start = client.count('setpoints')
-        time.sleep(1.0)
-        assert 25 <= client.count('setpoints') - start <= 50  # 40 Hz
+        assert wait_until(lambda: client.count('setpoints') - start >= 10)
     finally:
         reset = client.set_parameters(stream_setpoints=True, setpoint_rate=20.0)
         assert all(r.successful for r in reset)
@@ -186,8 +188,7 @@ def test_stream_setpoints_off_and_on_and_a_new_rate(fresh):
 def test_setpoints_and_cable_commands_stream(fresh):
     _, client = fresh
     after_sp, after_cc = client.count('setpoints'), client.count('cables')
-    time.sleep(0.5)
-    assert client.count('setpoints') - after_sp >= 5  # 20 Hz
+    assert wait_until(lambda: client.count('setpoints') - after_sp >= 5)
     setpoint = client.wait('setpoints', after_sp)
     assert len(setpoint.name) == 17 and len(setpoint.position) == 17
     assert setpoint.name[0] == 'base_feed' and setpoint.name[-1] == 'link8_pitch'
