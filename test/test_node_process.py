@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mpemda_ros import conversions as conv
@@ -232,28 +233,25 @@ def test_process_bad_params_file_value_exits_cleanly(tmp_path):
 
 def test_process_sigint_while_planning_exits_within_a_second(client):
     # AUTO sweeps the whole n grid: the stop must cancel it, not wait for it.
-    # 3 x 1001 ES walks: planning lasts many seconds however fast the planner gets.
+    # 3 x 1001 ES walks: planning lasts seconds however fast the planner gets.
     sweep = [1.0, 3.0, 0.002]
     process = PlannerProcess('--ros-args', '-p', 'variant:=AUTO',
                              '-p', 'n_sweep:=[%s]' % ', '.join(str(v) for v in sweep))
     try:
-        assert client.wait_matched(STARTUP_TIMEOUT), 'node process not discovered'
-        # Discovery may still list an earlier process: wait until this one answers (its
-        # executor spins, so its worker is planning the startup request).
-        deadline = time.monotonic() + STARTUP_TIMEOUT
-        while time.monotonic() < deadline and process.process.poll() is None:
-            value = client.get_parameter('n_sweep')
-            if value is not None and np.allclose(list(value), sweep):
-                break
-            time.sleep(0.1)
-        else:
-            pytest.fail('the node process never answered its parameter service')
+        # The startup plan (the same sweep) first: the plan the signal must cancel then
+        # starts when ~/replan asks for it, however long discovery took.
+        _startup(client, process)
+        assert np.allclose(list(client.get_parameter('n_sweep')), sweep)
+        paths = client.count('path')
+        assert client.call(client.replan_client, Trigger.Request()).success
         time.sleep(0.2)
         code, seconds = process.stop(signal.SIGINT)
     finally:
         process.kill()
     print('SIGINT while planning: exit code %s after %.3f s' % (code, seconds))
-    assert 'plan SUCCEEDED' not in process.stderr, 'the plan ended before the signal'
+    summaries = [line for line in process.stderr.splitlines() if 'plan SUCCEEDED' in line]
+    assert len(summaries) == 1, 'the replanned sweep ended before the signal'
+    assert client.count('path') == paths
     assert code == 0, process.stderr
     assert seconds < 1.0
     assert 'Traceback' not in process.stderr, process.stderr
