@@ -23,11 +23,16 @@ LAYERS = (
     ('pipeline', ('pipeline',)),
     ('shell', ('cli', 'plotting', 'conversions', 'node', 'node.*')),
 )
-# Of the shell, only these talk to ROS.
-ROS_SHELL = ('conversions', 'node', 'node.*')
 ROS_MODULES = ('rclpy', 'rcl_interfaces', 'builtin_interfaces', 'std_msgs', 'std_srvs',
                'geometry_msgs', 'nav_msgs', 'sensor_msgs', 'trajectory_msgs',
-               'visualization_msgs', 'diagnostic_msgs', 'shape_msgs')
+               'visualization_msgs', 'diagnostic_msgs', 'shape_msgs', 'lifecycle_msgs')
+# Of the shell, only these talk to ROS, each to the packages listed: the message conversion,
+# the rclpy shell of the node and its parameter table (descriptors are rcl_interfaces
+# messages). The node's other parts (inputs, planning, worker) are plain Python.
+ROS_SHELL = {'conversions': ROS_MODULES, 'node.shell': ROS_MODULES,
+             'node.parameters': ('rcl_interfaces',)}
+# The node reaches the planning core through this one module only.
+NODE_DOOR = 'node.core'
 # The only imports inside functions: (module, imported module), each for start-up time or an
 # optional dependency, and said so by a comment starting '# Imported here' at most three lines
 # above it. Never to dodge an import cycle (the layers have none).
@@ -67,8 +72,9 @@ def layer_of(module):
     return None
 
 
-def _is_ros_shell(module):
-    return any(fnmatch.fnmatchcase(module, pattern) for pattern in ROS_SHELL)
+def _ros_allowed(module, shell=ROS_SHELL):
+    """Return the ROS packages that ``module`` may import (none outside the ROS shell)."""
+    return shell.get(module, ())
 
 
 def imports_of(module, source, is_package, known):
@@ -133,17 +139,27 @@ def layer_violations(sources):
     return found
 
 
-def ros_violations(sources):
-    """Return the imports of ROS outside the ROS shell, as messages."""
+def ros_violations(sources, shell=ROS_SHELL):
+    """Return the imports of ROS outside the ROS shell (or beyond its packages), as messages."""
     known = set(sources)
     found = []
     for module, (source, is_package) in sorted(sources.items()):
-        if _is_ros_shell(module):
-            continue
+        allowed = _ros_allowed(module, shell)
         for imported, line, _ in imports_of(module, source, is_package, known):
-            if imported.split('.')[0] in ROS_MODULES:
+            top = imported.split('.')[0]
+            if top in ROS_MODULES and top not in allowed:
                 found.append('%s:%d imports %s' % (module, line, imported))
     return found
+
+
+def core_importers(sources):
+    """Return the node modules that import the planning core (planners, pipeline)."""
+    known = set(sources)
+    return sorted(
+        module for module, (source, is_package) in sources.items()
+        if fnmatch.fnmatchcase(module, 'node.*') and any(
+            imported == 'pipeline' or imported.split('.')[0] == 'planners'
+            for imported, _, _ in imports_of(module, source, is_package, known)))
 
 
 def function_import_violations(sources, allowed=FUNCTION_LEVEL_IMPORTS):
@@ -182,6 +198,11 @@ def test_only_the_ros_shell_imports_ros(sources):
     assert ros_violations(sources) == []
 
 
+def test_the_node_calls_the_planning_core_through_one_module(sources):
+    """Only node/core.py imports the pipeline or the planners (one line to move them)."""
+    assert core_importers(sources) == [NODE_DOOR]
+
+
 def test_function_level_imports_are_exactly_the_allowed_ones(sources):
     assert function_import_violations(sources) == []
 
@@ -212,10 +233,16 @@ def test_the_layer_check_can_fail():
 def test_the_ros_check_can_fail(sources):
     core = _synthetic(pipeline='import numpy\nfrom rclpy.node import Node\n')
     assert ros_violations(core) == ['pipeline:2 imports rclpy.node']
-    assert ros_violations(_synthetic(node='import rclpy\n')) == []
+    assert ros_violations(_synthetic(**{'node.shell': 'import rclpy\n'})) == []
+    assert ros_violations(_synthetic(**{'node.parameters': 'import rclpy\n'})) == [
+        'node.parameters:1 imports rclpy']
+    assert ros_violations(_synthetic(**{'node.planning': 'import rclpy\n'})) == [
+        'node.planning:1 imports rclpy']
     # And on the real shell: the check sees its ROS imports once the shell is not exempt.
-    node = {'pipeline': sources['node']}
+    node = {'pipeline': sources['node.shell']}
     assert any('rclpy' in found for found in ros_violations(node))
+    assert core_importers(dict(sources, **{'node.worker': (
+        'from mpemda_ros.pipeline import plan\n', False)})) == [NODE_DOOR, 'node.worker']
 
 
 def test_the_function_import_check_can_fail():

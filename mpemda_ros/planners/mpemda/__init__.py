@@ -79,7 +79,7 @@ __all__ = ['LOOKAHEAD_HORIZON', 'plan_mpemda', 'plan_mpemda_batch', 'PotentialFi
 
 def plan_mpemda(problem: PlanningProblem, variant: str, n: Optional[float] = None,
                 cancel: Optional[CancelCallback] = None) -> PlanResult:
-    """Plan with one MPE-MDA variant (no evaluation; see :func:`mpemda_ros.planners.plan`).
+    """Plan with one MPE-MDA variant (no evaluation; see :func:`mpemda_ros.pipeline.plan`).
 
     Parameters
     ----------
@@ -120,7 +120,7 @@ def plan_mpemda_batch(problem: PlanningProblem, specs: Sequence[Tuple[str, Optio
         Checked once per lockstep step of the ES walks (every unfinished one is then
         CANCELLED), and once per lockstep round of the VS walks (each unfinished one
         then ends CANCELLED at the start of its next step).
-    bound : mpemda_ros.evaluation.CompletionBound, optional
+    bound : mpemda_ros.bounds.CompletionBound, optional
         Walks that cannot beat its ``best_J`` any more end NO_PATH before their next
         step, with ``info['pruned'] = True`` (AUTO's early stop).
     on_end : callable, optional

@@ -12,7 +12,7 @@ whose fixed cost dominates the small candidate sets of a step.
   (:meth:`.walk.Walk.walk_steps` as a search generator), and a round answers the pending
   requests of all walks together.
 
-With a bound (:class:`mpemda_ros.evaluation.CompletionBound`, AUTO's early stop) both
+With a bound (:class:`mpemda_ros.bounds.CompletionBound`, AUTO's early stop) both
 batches end a walk before its next step once no completion of it can score a J above the
 best J found so far; for that they raise each walk's lower bound of max psi from the
 vertex events its steps fix (:func:`vertex_deflections`).
@@ -67,7 +67,7 @@ def vertex_deflections(polylines: np.ndarray, vertex: np.ndarray, direction: np.
     the angle between them, the deflection of the joint at n1 when a joint is at p. The
     sweep of the evaluation samples it at every vertex of the path (an event), so for a
     walk it is a lower bound of the max psi of every completion once the pair lies within
-    the planned part (:class:`mpemda_ros.evaluation.CompletionBound`).
+    the planned part (:class:`mpemda_ros.bounds.CompletionBound`).
 
     Parameters
     ----------
@@ -163,7 +163,7 @@ class EqualStepBatch:
     evaluates the candidates of every active walk in one ``scene.distance`` call, then the
     refinement patches in one, then the segment checks in one (plus one per fallback
     round, rare). ``cancel`` is checked once per lock-step step and stops every unfinished
-    walk with CANCELLED. With a ``bound`` (:class:`mpemda_ros.evaluation.CompletionBound`),
+    walk with CANCELLED. With a ``bound`` (:class:`mpemda_ros.bounds.CompletionBound`),
     walks that cannot beat its ``best_J`` any more are abandoned (NO_PATH, ``pruned``)
     before their next step.
     """

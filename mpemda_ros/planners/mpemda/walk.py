@@ -268,7 +268,7 @@ class Walk:
         self.steps = 0
         self.final_ok = True
         self.chosen_n: List[float] = []
-        # AUTO's early stop (mpemda_ros.evaluation.CompletionBound): set by a batch.
+        # AUTO's early stop (mpemda_ros.bounds.CompletionBound): set by a batch.
         self.bound = None
         self.pruned = False
         self.min_d_obs = math.inf        # smallest d_obs at the chosen points
