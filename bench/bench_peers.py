@@ -5,22 +5,22 @@ without it the benchmark says so and writes a result that records the skip).
 
 The problem is the paper's: the planned part starts at the end of the straight feed
 (7, 0, 0) and ends at the goal (20, 0, 0), in the free box x in [7, 21], y in [-4, 6],
-z in [-3, 4] (the walls). OMPL plans in RealVectorStateSpace(3) with a StateValidityChecker
-that is our exact ``scene.distance(point) > clearance`` (0.6, and 0.95 as in issue 7's
-reference: a margin that leaves room for J) and a motion-check resolution of
-``RESOLUTION`` of the space's extent (~4.7 cm: a segment between two valid states 4.7 cm apart
-dips at most h^2 / (8 c) ~ 0.5 mm below the clearance). RRTConnect stops at its first
-solution, BIT* runs its full budget (1 s; and shorter budgets to find the time BIT* needs
-to reach our J). Every solution goes through OMPL's PathSimplifier (simplifyMax, then
-smoothBSpline); then the straight feed from the start point (0, 0, 0) is prepended and the
-whole path is evaluated with OUR follow-the-leader metrics
-(``evaluate_path(problem, path, body=True)``: P_long, max psi over the motion, min d_obs
-along all segments, J of Eq. 8). The OMPL RNG is seeded once (``RNG.setSeed``) so that a run
-of the whole benchmark repeats the same sample sequence (BIT* stops on a time budget, so its
-iteration count still depends on the machine's load). Our time is ``plan()``'s with the
-node's configuration (the path with its Eq. 8 metrics; ``common.NODE_CONFIG``), like the
-peers' solve + simplify time without our evaluation; the whole-body clearance of every path,
-ours included, is computed outside the timing. Writes ``bench/results/peers.json``.
+z in [-3, 4] (the walls). The OMPL set-up is bench/ompl_peers.py's, which bench_scenes.py
+shares: RealVectorStateSpace(3), a state is valid when our exact
+``scene.distance(point) > c`` (c = 0.6, and 0.95 as in issue 7's reference: a margin that
+leaves room for J), a motion is valid when sphere tracing on that exact distance never
+comes within ``ompl_peers.SPHERE_EPS`` of c (no sampling gap: d_obs >= c along the whole
+segment). RRTConnect stops at its first solution, BIT* runs its full budget (1 s; and
+shorter budgets to find the time BIT* needs to reach our J). Every solution goes through
+OMPL's PathSimplifier (simplifyMax, then smoothBSpline); then the straight feed from the
+start point (0, 0, 0) is prepended and the whole path is evaluated with OUR
+follow-the-leader metrics (``common.evaluate``: P_long, max psi over the motion, min d_obs
+along all segments, J of Eq. 8). The OMPL RNG is seeded once (``RNG.setSeed``) so that a
+run of the whole benchmark repeats the same sample sequence (BIT* stops on a time budget,
+so its iteration count still depends on the machine's load). Our time is ``plan()``'s with
+the node's configuration (the path with its Eq. 8 metrics; ``common.NODE_CONFIG``), like
+the peers' solve + simplify time without our evaluation; the whole-body clearance of every
+path, ours included, is computed outside the timing. Writes ``bench/results/peers.json``.
 """
 
 import os
@@ -28,103 +28,24 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
-
-import time  # noqa: E402
+import ompl_peers  # noqa: E402,I100
 
 import numpy as np  # noqa: E402
 
-BOUNDS = ((7.0, 21.0), (-4.0, 6.0), (-3.0, 4.0))
-KNEE = (7.0, 0.0, 0.0)
-GOAL = (20.0, 0.0, 0.0)
-#: Motion validation resolution, a fraction of the state space's maximum extent (18.6 m).
-RESOLUTION = 0.0025
+#: The OMPL RNG seed (set once per process: OMPL seeds each planner's RNG from it).
 SEED = 1
+#: RRTConnect stops at its first solution; this caps its solve.
 RRT_TIMEOUT_S = 10.0
 
 
-def ompl_modules():
-    """Return (base, geometric, util) of OMPL, or None when it is not installed."""
-    try:
-        from ompl import base as ob, geometric as og, util as ou
-    except ImportError:
-        return None
-    return ob, og, ou
-
-
-class Checker:
-    """Our exact distance as OMPL's validity check; counts the calls and their time."""
-
-    def __init__(self, scene, clearance: float) -> None:
-        self.scene = scene
-        self.clearance = float(clearance)
-        self.calls = 0
-
-    def __call__(self, state) -> bool:
-        """Return whether ``scene.distance(state) > clearance``."""
-        self.calls += 1
-        p = np.array([[state[0], state[1], state[2]]])
-        return bool(self.scene.distance(p)[0] > self.clearance)
-
-
-def solve_once(modules, scene, planner: str, clearance: float, budget_s: float) -> dict:
-    """Plan once with OMPL (``planner`` 'RRTConnect' or 'BITstar') and simplify the path.
-
-    Returns the OMPL times (ms), the validity-check count and the whole path (start point
-    prepended), or ``path`` None when no exact solution was found.
-    """
-    ob, og, _ou = modules
-    space = ob.RealVectorStateSpace(3)
-    bounds = ob.RealVectorBounds(3)
-    for i, (low, high) in enumerate(BOUNDS):
-        bounds.setLow(i, low)
-        bounds.setHigh(i, high)
-    space.setBounds(bounds)
-    setup = og.SimpleSetup(space)
-    checker = Checker(scene, clearance)
-    setup.setStateValidityChecker(checker)
-    info = setup.getSpaceInformation()
-    info.setStateValidityCheckingResolution(RESOLUTION)
-    start, goal = space.allocState(), space.allocState()
-    for i in range(3):
-        start[i], goal[i] = KNEE[i], GOAL[i]
-    setup.setStartAndGoalStates(start, goal)
-    setup.setPlanner(og.RRTConnect(info) if planner == 'RRTConnect' else og.BITstar(info))
-    t0 = time.perf_counter()
-    setup.solve(budget_s)
-    t1 = time.perf_counter()
-    solve_checks = checker.calls
-    out = {'solve_ms': (t1 - t0) * 1e3, 'solve_checks': solve_checks, 'path': None}
-    if not setup.haveExactSolutionPath():
-        out.update(simplify_ms=float('nan'), total_ms=out['solve_ms'], checks=checker.calls)
-        return out
-    path = setup.getSolutionPath()
-    raw_length = path.length()
-    simplifier = setup.getPathSimplifier()
-    t2 = time.perf_counter()
-    simplifier.simplifyMax(path)
-    simplifier.smoothBSpline(path)
-    t3 = time.perf_counter()
-    states = np.array([[path.getState(i)[j] for j in range(3)]
-                       for i in range(path.getStateCount())])
-    start_point = np.asarray(scene.start, float).reshape(1, 3)
-    out.update(simplify_ms=(t3 - t2) * 1e3, total_ms=(t3 - t0) * 1e3, checks=checker.calls,
-               raw_length=raw_length, path=np.vstack([start_point, states]))
-    return out
-
-
-def run_peer(modules, scene, problem, planner: str, clearance: float, budget_s: float,
+def run_peer(mods, problem, planner: str, clearance: float, budget_s: float,
              repeats: int) -> dict:
     """Run one OMPL configuration ``repeats`` times; return times, metrics and counts."""
-    from mpemda_ros.evaluation import evaluate_path
     runs = []
     for _ in range(repeats):
-        r = solve_once(modules, scene, planner, clearance, budget_s)
-        if r['path'] is not None:
-            m = evaluate_path(problem, r['path'], body=True)
-            r['metrics'] = m.as_dict()
-        else:
-            r['metrics'] = None
-        r.pop('path')
+        r = ompl_peers.solve_once(mods, problem, planner, clearance, budget_s)
+        m = common.evaluate(problem, r.pop('path'))
+        r['metrics'] = None if m is None else m.as_dict()
         runs.append(r)
     solved = [r for r in runs if r['metrics'] is not None]
     feasible = [r for r in solved if r['metrics']['feasible']]
@@ -150,24 +71,22 @@ def run_peer(modules, scene, problem, planner: str, clearance: float, budget_s: 
 
 def run_ours(scene, repeats: int) -> dict:
     """Time AUTO (and AUTO+refine when available) on the same scene."""
-    from mpemda_ros.evaluation import evaluate_path
-    from mpemda_ros.planners import plan
     cases = [('AUTO', {'variant': 'AUTO'})]
     if common.refine_available():
         cases.append(('AUTO+refine', {'variant': 'AUTO', 'refine': True}))
     out = {}
     for label, config in cases:
         problem = common.problem_for(scene, **config)
-        result = plan(problem)
+        result = common.plan(problem)
         times = []
         for _ in range(repeats):
-            result = plan(problem)
+            result = common.plan(problem)
             times.append(result.planning_ms)
         metrics = result.metrics
         if metrics is not None and len(result.path) >= 2:
             # The whole-body clearance, as for the peers' paths (not timed: the node
             # computes it after publishing the path).
-            metrics = evaluate_path(problem, result.path, body=True)
+            metrics = common.evaluate(problem, result.path)
         out[label] = {'planning_ms': common.stats(times), 'status': result.status.value,
                       'variant': result.variant, 'n': result.n,
                       'metrics': None if metrics is None else metrics.as_dict()}
@@ -257,19 +176,17 @@ def run(repeats: int, quick: bool) -> dict:
     scene = common.paper_scene()
     problem = common.problem_for(scene, variant='AUTO')
     ours = run_ours(scene, repeats)
-    modules = ompl_modules()
-    if modules is None:
+    mods = ompl_peers.modules()
+    if mods is None:
         return {'ours': ours, 'peers': None}
-    _ob, _og, ou = modules
-    ou.setLogLevel(ou.LogLevel.LOG_ERROR)
-    ou.RNG.setSeed(SEED)
+    ompl_peers.quiet(mods[2], SEED)
     configs = [('RRTConnect', 0.6, RRT_TIMEOUT_S), ('RRTConnect', 0.95, RRT_TIMEOUT_S),
                ('BITstar', 0.6, 1.0), ('BITstar', 0.95, 1.0)]
     if not quick:
         configs += [('BITstar', 0.95, 0.1), ('BITstar', 0.95, 0.25)]
     peers = []
     for planner, clearance, budget in configs:
-        row = run_peer(modules, scene, problem, planner, clearance, budget, repeats)
+        row = run_peer(mods, problem, planner, clearance, budget, repeats)
         peers.append(row)
         print('%-40s total median %7.0f ms feasible %d/%d J x 100 median %.2f' % (
             peer_label(row), row['total_ms']['median'], row['feasible'], row['runs'],
@@ -298,15 +215,17 @@ def main() -> None:
         'constraints of Eq. 8 (max psi < 42.5 deg, min d_obs > 0.6, 20 < P_long < 23) under '
         'our follow-the-leader evaluation; J x 100 (median) is over the solved runs (0 for '
         'an infeasible path). c is the clearance of the OMPL validity check; every path is '
-        'evaluated against the paper clearance 0.6. Motion check resolution %.4f of the '
-        'extent (~%.0f mm). The OMPL time is dominated by our Python validity callback '
-        '(scene.distance on one point, ~0.1 ms a call): OMPL spends %.3f-%.3f ms per check '
-        'in all, so a C++ collision checker would make OMPL many times faster; the check '
-        'counts are in the JSON.\n\n' % (
-            repeats, RESOLUTION, RESOLUTION * 18.6e3, min(checks), max(checks))
+        'evaluated against the paper clearance 0.6. Motions are checked by sphere tracing on '
+        'the exact distance (a step of d - c, invalid when d - c < %g m). The OMPL time is '
+        'dominated by our Python distance callback (scene.distance on one point per state '
+        'check or trace step): OMPL spends %.3f-%.3f ms per distance evaluation in all, so '
+        'a C++ collision checker would make OMPL many times faster; the evaluation counts '
+        'are in the JSON.\n\n' % (
+            repeats, ompl_peers.SPHERE_EPS, min(checks), max(checks))
     ) + time_to_match(peers, ours)
-    common.report('peers', title, text, {'ompl': common.machine_info()['ompl'],
-                                         'resolution': RESOLUTION, 'seed': SEED,
+    common.report('peers', title, text, {'ompl': ompl_peers.version(),
+                                         'motion_check': 'sphere tracing',
+                                         'sphere_eps': ompl_peers.SPHERE_EPS, 'seed': SEED,
                                          'ours': ours, 'peers': peers}, notes)
     # OMPL's nanobind bindings report leaked instances at interpreter exit (harmless but
     # alarming in the bench log): leave without the interpreter teardown.

@@ -36,7 +36,7 @@ if ROOT not in sys.path:
 RESULTS_DIR = os.path.join(ROOT, 'bench', 'results')
 PAPER_SCENE = os.path.join(ROOT, 'config', 'paper_scene.yaml')
 #: The order of the sections in the combined README.
-ORDER = ('planning', 'peers', 'latency', 'cloud', 'scaling', 'profile', 'distance')
+ORDER = ('planning', 'peers', 'scenes', 'latency', 'cloud', 'scaling', 'profile', 'distance')
 
 
 # ---------------------------------------------------------------------------------------
@@ -202,11 +202,29 @@ def problem_for(scene, **config):
 
     The config starts from :data:`NODE_CONFIG`.
     """
-    from mpemda_ros.planners import PlannerConfig, PlanningProblem
-    return PlanningProblem(scene=scene, start=np.asarray(scene.start, float),
-                           goal=np.asarray(scene.goal, float),
-                           straight_length=float(scene.straight_length),
-                           config=PlannerConfig(**dict(NODE_CONFIG, **config)))
+    from mpemda_ros.problem import PlannerConfig, PlanningProblem
+    return PlanningProblem.from_scene(scene, PlannerConfig(**dict(NODE_CONFIG, **config)))
+
+
+def plan(problem):
+    """Plan a problem with the package's one entry point; return its PlanResult.
+
+    The one place the benches name that entry point (``mpemda_ros.planners.plan``).
+    """
+    from mpemda_ros.planners import plan as plan_entry
+    return plan_entry(problem)
+
+
+def evaluate(problem, path):
+    """Return the honest PathMetrics of a whole path with the whole-body clearance.
+
+    ``evaluate_path(problem, path, body=True)``: Eq. 8 over the follow-the-leader motion;
+    None when there is no path (None or fewer than two points).
+    """
+    from mpemda_ros.evaluation import evaluate_path
+    if path is None or len(path) < 2:
+        return None
+    return evaluate_path(problem, np.asarray(path, float), body=True)
 
 
 # ---------------------------------------------------------------------------------------
