@@ -6,10 +6,10 @@ our exact ``scene.distance(state) > c`` (c: the clearance margin of the run, at 
 paper's 0.6). A motion is checked by sphere tracing on that exact distance
 (:class:`SphereTracingValidator`), not by samples at a fixed resolution: d_obs is
 1-Lipschitz, so the ball of radius d - c around a point of the segment holds no point closer
-than c to an obstacle, and the trace steps by d - c until the segment's end; a motion is
-invalid as soon as d - c < :data:`SPHERE_EPS`, which also bounds the step from below (no
-endless crawl along a surface at distance c). A valid motion thus keeps d_obs >= c along
-its whole length, with no sampling gap.
+than c to an obstacle, and the trace steps by d - c, from both ends in turn, until the
+fronts meet; a motion is invalid as soon as d - c < :data:`SPHERE_EPS`, which also bounds
+the step from below (no endless crawl along a surface at distance c). A valid motion thus
+keeps d_obs >= c along its whole length, with no sampling gap.
 
 Every solution goes through OMPL's PathSimplifier (simplifyMax, then smoothBSpline, whose
 motions the same validator checks); the straight feed from the problem's start point is
@@ -56,8 +56,12 @@ def version() -> str:
 
 
 def quiet(ou, seed: Optional[int] = None) -> None:
-    """Silence OMPL's log below errors and seed its RNG once (``RNG.setSeed``)."""
-    ou.setLogLevel(ou.LogLevel.LOG_ERROR)
+    """Silence OMPL's log and seed its RNG once (``RNG.setSeed``).
+
+    Its errors too: a start or goal within the clearance margin (RRTConnect's 'start tree
+    could not be initialized') is a result, a run without a path.
+    """
+    ou.setLogLevel(ou.LogLevel.LOG_NONE)
     if seed is not None:
         ou.RNG.setSeed(int(seed))
 
@@ -121,22 +125,33 @@ def trace_segment(distance, a: np.ndarray, b: np.ndarray, clearance: float,
                   eps: float = SPHERE_EPS) -> tuple:
     """Sphere-trace the segment a -> b; return (valid, distance evaluations).
 
-    From t = 0, with d = ``distance(point at t)`` (a 1-Lipschitz lower bound of d_obs, here
-    the exact d_obs): invalid when d - clearance < eps, valid when the point is the end b,
-    else t advances by d - clearance (clamped to the end, which is traced too).
+    ``distance`` is a 1-Lipschitz lower bound of d_obs (here the exact d_obs). The trace
+    advances from both ends in turn: at the current point, with d = ``distance(point)``,
+    the motion is invalid when d - clearance < eps, else the ball of radius d - clearance
+    around the point is clear and the front moves by that much toward the other front;
+    the motion is valid when the fronts meet. Both ends are traced, so a valid motion has
+    d_obs >= clearance along its whole length. From both ends, a motion through an
+    obstacle near either end is rejected early (OMPL's discrete validator checks the
+    middle first for the same reason).
     """
     length = float(np.linalg.norm(b - a))
     direction = (b - a) / length if length > 0.0 else np.zeros(3)
-    t = 0.0
+    low, high = 0.0, length     # the fronts from a and from b, as distances from a
     steps = 0
+    forward = True
     while True:
         steps += 1
-        step = float(distance((a + t * direction)[None, :])[0]) - clearance
+        at = low if forward else high
+        step = float(distance((a + at * direction)[None, :])[0]) - clearance
         if step < eps:
             return False, steps
-        if t >= length:
+        if forward:
+            low += step
+        else:
+            high -= step
+        if low >= high and steps >= 2:
             return True, steps
-        t = min(t + step, length)
+        forward = not forward
 
 
 def validator_class(ob):
