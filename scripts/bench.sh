@@ -1,17 +1,17 @@
 #!/usr/bin/env bash
 # The benchmarks of issue 7 in one command: set up, then run every bench/bench_*.py and
 # write bench/results/*.json and the combined bench/results/README.md (tables + machine).
-#   bash scripts/bench.sh            full run (~10 min on 2 cores)
-#   bash scripts/bench.sh --quick    fewer repeats and smaller cases (~3 min)
+#   bash scripts/bench.sh            full run (~10 min on 2 cores, and ~30 min of scene families)
+#   bash scripts/bench.sh --quick    fewer repeats and smaller cases (~3 min, and ~5 min)
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 bash "$root/scripts/bootstrap.sh"
 cd "$root"
 py=.venv/bin/python
-# OMPL is an optional bench dependency (the peers benchmark skips it when missing).
+# OMPL is an optional bench dependency (bench_peers and bench_scenes skip it when missing).
 if ! "$py" -c 'import ompl.geometric' >/dev/null 2>&1; then
   "$py" -m pip install --disable-pip-version-check -q ompl ||
-    echo 'bench.sh: pip install ompl failed; bench_peers will report the skip' >&2
+    echo 'bench.sh: pip install ompl failed; bench_peers and bench_scenes will report the skip' >&2
 fi
 export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-$(( ($$ % 50) + 150 ))}
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
@@ -26,7 +26,7 @@ done
 echo "ROS_DOMAIN_ID=$ROS_DOMAIN_ID; load average: $(cut -d' ' -f1-3 /proc/loadavg)"
 status=0
 started=$(date +%s)
-for name in distance planning peers latency cloud scaling profile; do
+for name in distance planning peers scenes latency cloud scaling profile; do
   echo
   echo "=== bench/bench_$name.py ${args[*]:-} ==="
   t0=$(date +%s)
