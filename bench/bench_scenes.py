@@ -398,6 +398,8 @@ def main() -> None:
     parser.add_argument('--jobs', type=int, default=2, help='worker processes (default 2)')
     parser.add_argument('--families', default=','.join(FAMILIES),
                         help='comma-separated families (default: all)')
+    parser.add_argument('--note', default='',
+                        help='a sentence the notes start with (e.g. where the scenes came from)')
     args = parser.parse_args()
     scenes = args.scenes or (QUICK_SCENES if args.quick else SCENES)
     families = [f for f in args.families.split(',') if f]
@@ -419,6 +421,8 @@ def main() -> None:
     summary = summarize(rows, labels)
     text = markdown(summary, labels)
     notes = notes_text(summary, rows, scenes, args.jobs, elapsed)
+    if args.note:
+        notes = args.note.strip() + '\n\n' + notes
     common.report('scenes', title, text, {
         'families': families, 'scenes': scenes, 'jobs': args.jobs, 'elapsed_s': elapsed,
         'budgets_s': BUDGETS_S, 'ompl': ompl_peers.version(), 'ompl_clearances':
