@@ -21,8 +21,9 @@ when that time is <= b (an anytime method, BIT*, reports the solution it had at 
   (sphere tracing on the exact distance), simplified and evaluated as in bench_peers
   (bench/ompl_peers.py); their time is solve + simplification.
 
-Writes ``bench/results/scenes.json``, ``bench/results/scenes.md`` and the plot of the
-share solved against the budget ``bench/results/scenes_budget.png``.
+Writes ``bench/results/scenes.json`` (summary), ``bench/results/scenes_rows.jsonl`` (every
+scene and method, one scene a line), ``bench/results/scenes.md`` and the plot of the share
+solved against the budget ``bench/results/scenes_budget.png``.
 """
 
 import os
@@ -35,6 +36,7 @@ import ompl_peers  # noqa: E402,I100
 import dataclasses  # noqa: E402
 import functools  # noqa: E402
 import importlib.util  # noqa: E402
+import json  # noqa: E402
 import multiprocessing  # noqa: E402
 import time  # noqa: E402
 import traceback  # noqa: E402
@@ -59,6 +61,8 @@ SEED = 1
 GOAL_TOLERANCE = 1e-6
 #: The new pipeline's complete stage, problem -> PlanResult; None until it is connected.
 PIPELINE_STAGE = None
+#: The metrics kept of each solution in the per-scene rows (rounded to 4 decimals).
+METRIC_KEYS = ('P_long', 'max_psi_deg', 'min_d_obs', 'J100', 'min_body_clearance')
 
 
 # ---------------------------------------------------------------------------------------
@@ -157,7 +161,8 @@ def judge(problem, solutions) -> dict:
         metrics = common.evaluate(problem, path) if reached else None
         rows.append({'time_s': float(seconds), 'reached': bool(reached),
                      'feasible': bool(metrics is not None and metrics.feasible),
-                     'metrics': None if metrics is None else metrics.as_dict()})
+                     'metrics': None if metrics is None else {
+                         k: round(float(getattr(metrics, k)), 4) for k in METRIC_KEYS}})
     feasible = [r for r in rows if r['feasible']]
     return {'solved': bool(feasible),
             'time_s': feasible[0]['time_s'] if feasible else None,
@@ -428,7 +433,12 @@ def main() -> None:
         'budgets_s': BUDGETS_S, 'ompl': ompl_peers.version(), 'ompl_clearances':
         OMPL_CLEARANCES, 'rrt_cap_s': RRT_CAP_S, 'bit_budget_s': BIT_BUDGET_S,
         'bit_checkpoints_s': BIT_CHECKPOINTS_S, 'sphere_eps': ompl_peers.SPHERE_EPS,
-        'seed': SEED, 'summary': summary, 'rows': rows}, notes)
+        'seed': SEED, 'summary': summary,
+        'rows': 'bench/results/scenes_rows.jsonl (one scene a line)'}, notes)
+    with open(os.path.join(common.RESULTS_DIR, 'scenes_rows.jsonl'), 'w') as fh:
+        for row in rows:
+            fh.write(json.dumps(row, separators=(',', ':'), default=common._json_default) +
+                     '\n')
     with open(os.path.join(common.RESULTS_DIR, 'scenes.md'), 'w') as fh:
         fh.write('# %s\n\nMachine: %s\n\n%s\n\n%s\n' % (
             title, common.machine_line(common.machine_info()), text, notes))
