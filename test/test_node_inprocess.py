@@ -15,6 +15,7 @@ from nav_msgs.msg import Path
 import numpy as np
 import pytest
 import rclpy
+import rclpy.executors
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
@@ -484,13 +485,20 @@ def test_late_joiner_gets_last_plan(ros):
                              node_mod.LATCHED_QOS)
     late.create_subscription(MarkerArray, 'planner_markers', keep('markers'),
                              node_mod.LATCHED_QOS)
-    planner.executor.add_node(late)
+    # The late joiner spins in an executor of its own: removing a node from the planner's
+    # executor while its spin thread waits raced with that wait on a loaded machine and
+    # left the planner deaf to later requests.
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(late)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
     try:
         for key, event in events.items():
             assert event.wait(TIMEOUT), 'late joiner got no %s' % key
         assert np.allclose(path_of(got['path']), path_of(latest))
     finally:
-        planner.executor.remove_node(late)
+        executor.shutdown(timeout_sec=TIMEOUT)
+        spinner.join(TIMEOUT)
         late.destroy_node()
 
 
