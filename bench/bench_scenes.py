@@ -80,7 +80,7 @@ def _timed(stage, problem) -> tuple:
 
 def plan_variant(problem, **config) -> tuple:
     """Plan with ``common.plan`` and the problem's configuration changed by ``config``."""
-    changed = dataclasses.replace(problem, config=dataclasses.replace(problem.config, **config))
+    changed = dataclasses.replace(problem, config=problem.config.replace(**config))
     return _timed(common.plan, changed)
 
 

@@ -203,7 +203,8 @@ def problem_for(scene, **config):
     The config starts from :data:`NODE_CONFIG`.
     """
     from mpemda_ros.problem import PlannerConfig, PlanningProblem
-    return PlanningProblem.from_scene(scene, PlannerConfig(**dict(NODE_CONFIG, **config)))
+    return PlanningProblem.from_scene(scene,
+                                      PlannerConfig.from_flat(**dict(NODE_CONFIG, **config)))
 
 
 def plan(problem):

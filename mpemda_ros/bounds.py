@@ -42,7 +42,7 @@ def J_upper_bound(problem: PlanningProblem, path: np.ndarray,
     P_long = path_length(path)
     min_d = path_min_distance(problem.scene, path) if min_d_obs is None else float(min_d_obs)
     J, _, _, _ = objective_J(P_long, max_psi_lower, min_d, problem.length_bounds,
-                             cfg.psi_limit_deg, cfg.clearance)
+                             cfg.robot.psi_limit_deg, cfg.robot.clearance)
     return J
 
 
@@ -75,8 +75,8 @@ class CompletionBound:
         self.best_J = 0.0
         self._feed = float(np.linalg.norm(problem.knee - np.asarray(problem.start, float)))
         self._low, self._high = problem.length_bounds
-        self._psi_limit = float(cfg.psi_limit_deg)
-        self._clearance = float(cfg.clearance)
+        self._psi_limit = float(cfg.robot.psi_limit_deg)
+        self._clearance = float(cfg.robot.clearance)
 
     def upper(self, travelled: np.ndarray, remaining: np.ndarray,
               min_d_obs: np.ndarray, max_psi_low: Any = 0.0) -> np.ndarray:

@@ -108,7 +108,7 @@ def make_problem(scene, variant: str, n: float, args: argparse.Namespace) -> Pla
                    potential_join=args.join, clearance=args.clearance, refine=args.refine)
     if args.n_sweep is not None:
         changes['n_sweep'] = tuple(args.n_sweep)
-    config = PlannerConfig(**changes)
+    config = PlannerConfig.from_flat(**changes)
     return PlanningProblem(scene=scene, start=np.asarray(scene.start, float),
                            goal=np.asarray(scene.goal, float),
                            straight_length=float(scene.straight_length), config=config)
@@ -187,8 +187,8 @@ def result_json(result: PlanResult, problem: PlanningProblem, motion: bool,
         data['refine'] = {key: result.info.get(key) for key in (
             'J_before', 'J_after', 'refine_ms', 'refined', 'refine_reason')}
     if motion and len(result.path) >= 2:
-        arm = follow.ArmModel(num_links=problem.config.num_links,
-                              link_length=problem.config.link_length)
+        arm = follow.ArmModel(num_links=problem.config.robot.num_links,
+                              link_length=problem.config.robot.link_length)
         full = follow.compute_motion(result.path, arm, problem.straight_length,
                                      scene=problem.scene)
         data['motion'] = cables.motion_to_dict(full, cables.CableModel(), feed_speed)

@@ -123,8 +123,8 @@ def paths_min_distance(scene, paths: Sequence[np.ndarray], spacing: float = PATH
 
 def arm_model(problem: PlanningProblem) -> 'follow.ArmModel':
     """Return the follow-the-leader arm of a problem."""
-    return follow.ArmModel(num_links=problem.config.num_links,
-                           link_length=problem.config.link_length)
+    return follow.ArmModel(num_links=problem.config.robot.num_links,
+                           link_length=problem.config.robot.link_length)
 
 
 def evaluate_path(problem: PlanningProblem, path: np.ndarray,
@@ -161,7 +161,8 @@ def evaluate_path(problem: PlanningProblem, path: np.ndarray,
     min_d = path_min_distance(problem.scene, path) if min_d_obs is None else float(min_d_obs)
     if not with_motion:
         J, _, clearance_ok, length_ok = objective_J(
-            P_long, 0.0, min_d, problem.length_bounds, cfg.psi_limit_deg, cfg.clearance)
+            P_long, 0.0, min_d, problem.length_bounds, cfg.robot.psi_limit_deg,
+            cfg.robot.clearance)
         return PathMetrics(P_long=P_long, max_psi_deg=float('nan'), min_d_obs=min_d, J=0.0,
                            J100=0.0, psi_ok=False, clearance_ok=clearance_ok,
                            length_ok=length_ok, feasible=False, platform_ok=False)
@@ -177,7 +178,8 @@ def evaluate_path(problem: PlanningProblem, path: np.ndarray,
             motion = None
     max_psi = float('inf') if motion is None else float(motion.max_psi_deg)
     J, psi_ok, clearance_ok, length_ok = objective_J(
-        P_long, max_psi, min_d, problem.length_bounds, cfg.psi_limit_deg, cfg.clearance)
+        P_long, max_psi, min_d, problem.length_bounds, cfg.robot.psi_limit_deg,
+        cfg.robot.clearance)
     body_clearance = float(motion.min_body_clearance) if body and motion is not None \
         else float('nan')
     return PathMetrics(P_long=P_long, max_psi_deg=max_psi, min_d_obs=min_d, J=J,

@@ -131,7 +131,7 @@ def check_plan(problem, result, motion: Optional[object]) -> List[str]:
     upper = problem.length_bounds[1]
     if length >= upper + GEOMETRY_TOLERANCE:
         problems.append('path length %.4f m >= the feed reach %.4f m' % (length, upper))
-    clearance = float(config.clearance)
+    clearance = float(config.robot.clearance)
     bound = evaluation.path_min_distance(problem.scene, path)
     if not bound >= clearance:
         problems.append('path clearance (lower bound) %.4f m < required %.4f m'
@@ -152,10 +152,10 @@ def check_plan(problem, result, motion: Optional[object]) -> List[str]:
         return problems
     # The largest psi is the arccos of the smallest cosine (arccos decreases): one arccos.
     links, cosines = _link_cosines(joints)
-    worst = float(np.max(np.abs(links - float(config.link_length))))
+    worst = float(np.max(np.abs(links - float(config.robot.link_length))))
     if worst > GEOMETRY_TOLERANCE:
         problems.append('a link of the motion is %.6f m off its length %.4f m'
-                        % (worst, config.link_length))
+                        % (worst, config.robot.link_length))
     tip = float(np.linalg.norm(joints[-1, -1] - np.asarray(problem.goal, float)))
     if tip > GEOMETRY_TOLERANCE:
         problems.append('the motion ends with the tip %.6f m from the goal' % tip)
@@ -163,9 +163,9 @@ def check_plan(problem, result, motion: Optional[object]) -> List[str]:
         psi = float('nan')
     else:
         psi = float(_degrees(min(cosines.min(), _angle_cosines(positions).min())))
-    if not psi < float(config.psi_limit_deg):
+    if not psi < float(config.robot.psi_limit_deg):
         problems.append('motion max psi %.3f deg >= limit %.3f deg'
-                        % (psi, config.psi_limit_deg))
+                        % (psi, config.robot.psi_limit_deg))
     if not psi <= float(metrics.max_psi_deg) + PSI_TOLERANCE_DEG:
         problems.append('motion max psi %.3f deg > claimed %.3f deg'
                         % (psi, metrics.max_psi_deg))

@@ -95,7 +95,7 @@ def sweep(problem: PlanningProblem, variant: str, n_values: Optional[List[float]
     Parameters
     ----------
     problem : PlanningProblem
-        The request (its ``config.n_sweep`` gives the grid when ``n_values`` is None).
+        The request (its ``config.search.n_sweep`` gives the grid when ``n_values`` is None).
     variant : str
         An MPE-MDA variant (``variants(MPE_MDA)``; for VS, n is the first step's n_1).
     n_values : list of float, optional
@@ -128,7 +128,7 @@ def plan_auto(problem: PlanningProblem, cancel: Optional[CancelCallback] = None)
     """
     started = time.perf_counter()
     results = _run_grid(problem, list(variants(MPE_MDA)), None, cancel, prune=True,
-                        vs_values=sorted(set(problem.config.vs_n_set)))
+                        vs_values=sorted(set(problem.config.search.vs_n_set)))
     best = _select(problem, results, started)
     if best.variant:
         best.info = dict(best.info, auto=True)
@@ -170,9 +170,10 @@ def _mark_violation(problem: PlanningProblem, result: PlanResult) -> None:
     failed = []
     if not metrics.psi_ok:
         failed.append('max psi %.2f deg >= %.2f' % (
-            metrics.max_psi_deg, problem.config.psi_limit_deg))
+            metrics.max_psi_deg, problem.config.robot.psi_limit_deg))
     if not metrics.clearance_ok:
-        failed.append('min d_obs %.3f <= %.3f' % (metrics.min_d_obs, problem.config.clearance))
+        failed.append('min d_obs %.3f <= %.3f' % (metrics.min_d_obs,
+                                                  problem.config.robot.clearance))
     if not metrics.length_ok:
         low, high = problem.length_bounds
         failed.append('P_long %.3f outside (%.3f, %.3f)' % (metrics.P_long, low, high))
@@ -237,7 +238,7 @@ def _run_grid(problem: PlanningProblem, variant_names, n_values, cancel,
 
     Skipped and abandoned candidates carry the cheap metrics and ``info['pruned'] = True``.
     """
-    grid = problem.config.n_grid() if n_values is None else np.asarray(n_values, float)
+    grid = problem.config.search.n_grid() if n_values is None else np.asarray(n_values, float)
     specs = [(variant, None if n is None else float(n)) for variant in variant_names
              for n in (grid if variant.startswith('ES') or vs_values is None else vs_values)]
     # Every walk of the grid runs in one batch: the ES walks in lockstep, then the VS
@@ -352,8 +353,8 @@ def _violation(problem: PlanningProblem, result: PlanResult) -> float:
     m = result.metrics
     cfg = problem.config
     low, high = problem.length_bounds
-    excess = max(0.0, m.max_psi_deg - cfg.psi_limit_deg) / cfg.psi_limit_deg
-    excess += max(0.0, cfg.clearance - m.min_d_obs) / max(cfg.clearance, 1e-9)
+    excess = max(0.0, m.max_psi_deg - cfg.robot.psi_limit_deg) / cfg.robot.psi_limit_deg
+    excess += max(0.0, cfg.robot.clearance - m.min_d_obs) / max(cfg.robot.clearance, 1e-9)
     excess += max(0.0, m.P_long - high) / max(high - low, 1e-9)
     excess += max(0.0, low - m.P_long) / max(high - low, 1e-9)
     return excess

@@ -9,7 +9,7 @@ bad problem and never hangs (step cap, cancel callback checked at every step).
 import dataclasses
 import enum
 import math
-from typing import Callable, Optional, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import numpy as np
 
@@ -35,20 +35,11 @@ class PlanStatus(enum.Enum):
 
 
 @dataclasses.dataclass(frozen=True)
-class PlannerConfig:
-    """Parameters of every planner (defaults: the paper's values).
+class RobotConfig:
+    """The arm and the constraints of the problem (Eq. 8, 9; the paper's values).
 
     Attributes
     ----------
-    variant : str
-        The name of a registered planner (:func:`mpemda_ros.pipeline.variants`; the
-        pipeline checks it, this type does not know the registry).
-    n : float
-        Number of virtual small links per link (real, >= 1), Eq. 10-14.
-    n_sweep : tuple of float
-        ``(start, stop, step)`` of the n grid that AUTO and ``--sweep`` run (stop included).
-    vs_n_set : tuple of float
-        The values of n_{w+1} that the variable-step planners choose from (Eq. 15-17).
     psi_max_deg : float
         psi_max of Eq. 9-17 in degrees: the design angle of the selection ranges.
     psi_limit_deg : float
@@ -59,88 +50,21 @@ class PlannerConfig:
         N, the number of links.
     clearance : float
         The required minimum distance to the obstacles (0.6 in the paper).
-    aim_distance : str
-        ``'squared'`` (d_aim as printed in Section II.C) or ``'euclidean'``.
-    max_steps : int
-        Step cap of the point-by-point planners.
-    candidates : int
-        Candidates spread evenly over one selection surface before the refinement.
-    first_direction : tuple of float
-        The fixed first direction of ES2/VS2 (the paper's (0, 0, 1)).
-    first_direction_mode : str
-        ``'cap'``: the first selection cap is centred on ``first_direction``;
-        ``'exact'``: the first step is taken exactly along it (docs/paper_notes.md, point 7).
-    backward_target : str
-        Where the backward planners (ES2, ES3, VS2, VS3) are attracted to: ``'knee'``
-        (the end of the straight feed, (7, 0, 0) in the paper) or ``'start'``.
-    refine : bool
-        Apply the J-optimal refinement to the planned path.
-    body_clearance : bool
-        Compute the whole-body clearance in the evaluation of :func:`plan`
-        (``PathMetrics.min_body_clearance``, beyond Eq. 8; nan when False). The node plans
-        without it and computes it once the path is published.
-    potential_join : str
-        ``'paper'`` keeps the jump of Eq. 7 at d = 0.8, ``'continuous'`` removes it
-        (:mod:`mpemda_ros.potential`).
-    final_connection : str
-        ``'paper'``: stop when the target is within one step and join it straight
-        (Section III); ``'in_range'``: join only when that closing segment lies inside the
-        selection range (and, for backward plans, meets the straight feed within the
-        first point's range), else keep stepping (docs/paper_notes.md, point 5);
-        ``'endgame'``: near the target, prefer the candidates from which that in-range
-        closing is possible at the next step, then join as ``'paper'`` does.
-    vs_rule : str
-        How VS picks n_{w+1} (docs/paper_notes.md, point 6): ``'greedy'`` (minimum E over the
-        union of the caps: collapses to n = 1), ``'rate'`` (largest potential decrease per
-        unit step length) or ``'lookahead'`` (the same over two steps).
     """
 
-    variant: str = 'ES3'
-    n: float = 1.5
-    n_sweep: Tuple[float, float, float] = (1.0, 3.0, 0.1)
-    vs_n_set: Tuple[float, ...] = (1.0, 2.0, 3.0)
     psi_max_deg: float = 40.0
     psi_limit_deg: float = 42.5
     link_length: float = 2.0
     num_links: int = 8
     clearance: float = 0.6
-    aim_distance: str = 'squared'
-    max_steps: int = 400
-    candidates: int = 240
-    first_direction: Tuple[float, float, float] = (0.0, 0.0, 1.0)
-    first_direction_mode: str = 'cap'
-    backward_target: str = 'knee'
-    refine: bool = False
-    body_clearance: bool = True
-    potential_join: str = 'paper'
-    final_connection: str = 'paper'
-    vs_rule: str = 'lookahead'
 
     def validate(self) -> Optional[str]:
-        """Return None when the configuration is valid, else the reason it is not.
-
-        Whether a planner is registered as ``variant`` is the registry's question
-        (:func:`mpemda_ros.pipeline.unknown_variant`), asked by the pipeline and the shells.
-        """
-        if not isinstance(self.variant, str):
-            return 'variant must be a string, got %r' % (self.variant,)
-        numbers = {
-            'n': self.n, 'psi_max_deg': self.psi_max_deg, 'psi_limit_deg': self.psi_limit_deg,
-            'link_length': self.link_length, 'clearance': self.clearance}
+        """Return None when the values are valid, else the reason they are not."""
+        numbers = {'psi_max_deg': self.psi_max_deg, 'psi_limit_deg': self.psi_limit_deg,
+                   'link_length': self.link_length, 'clearance': self.clearance}
         for name, value in numbers.items():
             if not isinstance(value, (int, float)) or not math.isfinite(value):
                 return '%s must be a finite number, got %r' % (name, value)
-        if self.n < 1.0:
-            return 'n must be >= 1, got %g' % self.n
-        if len(self.n_sweep) != 3 or not all(math.isfinite(v) for v in self.n_sweep):
-            return 'n_sweep must be [start, stop, step] with finite values'
-        start, stop, step = self.n_sweep
-        if start < 1.0 or stop < start or step <= 0.0:
-            return 'n_sweep needs 1 <= start <= stop and step > 0, got %s' % (self.n_sweep,)
-        if (stop - start) / step > 1000:
-            return 'n_sweep has more than 1000 values'
-        if not self.vs_n_set or min(self.vs_n_set) < 1.0:
-            return 'vs_n_set must hold values >= 1'
         if not 0.0 < self.psi_max_deg < 90.0:
             return 'psi_max_deg must be in (0, 90), got %g' % self.psi_max_deg
         if self.psi_max_deg >= self.psi_limit_deg:
@@ -154,12 +78,98 @@ class PlannerConfig:
             return 'num_links must be an integer >= 1, got %r' % (self.num_links,)
         if self.clearance < 0.0:
             return 'clearance must be >= 0, got %g' % self.clearance
-        if self.aim_distance not in AIM_DISTANCES:
-            return 'aim_distance must be squared or euclidean, got %r' % (self.aim_distance,)
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchConfig:
+    """How much the planners search: the n grids, step caps and candidate counts.
+
+    Attributes
+    ----------
+    n_sweep : tuple of float
+        ``(start, stop, step)`` of the n grid that AUTO and ``--sweep`` run (stop included).
+    vs_n_set : tuple of float
+        The values of n_{w+1} that the variable-step planners choose from (Eq. 15-17).
+    max_steps : int
+        Step cap of the point-by-point planners.
+    candidates : int
+        Candidates spread evenly over one selection surface before the refinement.
+    """
+
+    n_sweep: Tuple[float, float, float] = (1.0, 3.0, 0.1)
+    vs_n_set: Tuple[float, ...] = (1.0, 2.0, 3.0)
+    max_steps: int = 400
+    candidates: int = 240
+
+    def validate(self) -> Optional[str]:
+        """Return None when the values are valid, else the reason they are not."""
+        if len(self.n_sweep) != 3 or not all(math.isfinite(v) for v in self.n_sweep):
+            return 'n_sweep must be [start, stop, step] with finite values'
+        start, stop, step = self.n_sweep
+        if start < 1.0 or stop < start or step <= 0.0:
+            return 'n_sweep needs 1 <= start <= stop and step > 0, got %s' % (self.n_sweep,)
+        if (stop - start) / step > 1000:
+            return 'n_sweep has more than 1000 values'
+        if not self.vs_n_set or min(self.vs_n_set) < 1.0:
+            return 'vs_n_set must hold values >= 1'
         if self.max_steps < 1:
             return 'max_steps must be >= 1'
         if not isinstance(self.candidates, int) or not 8 <= self.candidates <= 100000:
             return 'candidates must be an integer in [8, 100000]'
+        return None
+
+    def n_grid(self) -> np.ndarray:
+        """Return the n values of ``n_sweep``, stop included, shape (K,)."""
+        start, stop, step = self.n_sweep
+        count = int(math.floor((stop - start) / step + 1e-9)) + 1
+        return np.round(start + step * np.arange(count), 10)
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperReadings:
+    """How the package reads the parts of the paper that are ambiguous (docs/paper_notes.md).
+
+    Attributes
+    ----------
+    aim_distance : str
+        ``'squared'`` (d_aim as printed in Section II.C) or ``'euclidean'`` (point 1).
+    potential_join : str
+        ``'paper'`` keeps the jump of Eq. 7 at d = 0.8, ``'continuous'`` removes it
+        (point 3, :mod:`mpemda_ros.potential`).
+    vs_rule : str
+        How VS picks n_{w+1} (point 6): ``'greedy'`` (minimum E over the union of the caps:
+        collapses to n = 1), ``'rate'`` (largest potential decrease per unit step length)
+        or ``'lookahead'`` (the same over two steps).
+    first_direction : tuple of float
+        The fixed first direction of ES2/VS2 (the paper's (0, 0, 1); point 7).
+    first_direction_mode : str
+        ``'cap'``: the first selection cap is centred on ``first_direction``;
+        ``'exact'``: the first step is taken exactly along it (point 7).
+    backward_target : str
+        Where the backward planners (ES2, ES3, VS2, VS3) are attracted to: ``'knee'``
+        (the end of the straight feed, (7, 0, 0) in the paper) or ``'start'`` (point 7).
+    final_connection : str
+        ``'paper'``: stop when the target is within one step and join it straight
+        (Section III); ``'in_range'``: join only when that closing segment lies inside the
+        selection range (and, for backward plans, meets the straight feed within the
+        first point's range), else keep stepping (point 5); ``'endgame'``: near the
+        target, prefer the candidates from which that in-range closing is possible at the
+        next step, then join as ``'paper'`` does.
+    """
+
+    aim_distance: str = 'squared'
+    potential_join: str = 'paper'
+    vs_rule: str = 'lookahead'
+    first_direction: Tuple[float, float, float] = (0.0, 0.0, 1.0)
+    first_direction_mode: str = 'cap'
+    backward_target: str = 'knee'
+    final_connection: str = 'paper'
+
+    def validate(self) -> Optional[str]:
+        """Return None when the values are valid, else the reason they are not."""
+        if self.aim_distance not in AIM_DISTANCES:
+            return 'aim_distance must be squared or euclidean, got %r' % (self.aim_distance,)
         direction = np.asarray(self.first_direction, dtype=float)
         if direction.shape != (3,) or not np.all(np.isfinite(direction)) or \
                 np.linalg.norm(direction) < 1e-9:
@@ -176,11 +186,117 @@ class PlannerConfig:
             return 'final_connection must be paper, in_range or endgame'
         return None
 
-    def n_grid(self) -> np.ndarray:
-        """Return the n values of ``n_sweep``, stop included, shape (K,)."""
-        start, stop, step = self.n_sweep
-        count = int(math.floor((stop - start) / step + 1e-9)) + 1
-        return np.round(start + step * np.arange(count), 10)
+
+#: The groups of :class:`PlannerConfig`: attribute name -> type.
+CONFIG_GROUPS = {'robot': RobotConfig, 'search': SearchConfig, 'readings': PaperReadings}
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Parameters of every planner (defaults: the paper's values), in three groups.
+
+    Build one from flat names with :meth:`from_flat` (``PlannerConfig.from_flat(
+    variant='AUTO', clearance=0.8)``) and change one with :meth:`replace`; the node's
+    parameters and the CLI's options use the same flat names (:meth:`flat`).
+
+    Attributes
+    ----------
+    variant : str
+        The name of a registered planner (:func:`mpemda_ros.pipeline.variants`; the
+        pipeline checks it, this type does not know the registry).
+    n : float
+        Number of virtual small links per link (real, >= 1), Eq. 10-14.
+    refine : bool
+        Apply the J-optimal refinement to the planned path.
+    body_clearance : bool
+        Compute the whole-body clearance in the evaluation of the pipeline's ``plan``
+        (``PathMetrics.min_body_clearance``, beyond Eq. 8; nan when False). The node plans
+        without it and computes it once the path is published.
+    robot : RobotConfig
+        The arm and the constraints of the problem.
+    search : SearchConfig
+        How much the planners search.
+    readings : PaperReadings
+        The readings of the ambiguous parts of the paper.
+    """
+
+    variant: str = 'ES3'
+    n: float = 1.5
+    refine: bool = False
+    body_clearance: bool = True
+    robot: RobotConfig = RobotConfig()
+    search: SearchConfig = SearchConfig()
+    readings: PaperReadings = PaperReadings()
+
+    @classmethod
+    def from_flat(cls, **values: Any) -> 'PlannerConfig':
+        """Return the default configuration with fields changed by their flat names."""
+        return cls().replace(**values)
+
+    def replace(self, **values: Any) -> 'PlannerConfig':
+        """Return a copy with fields changed by their flat names (``clearance=0.8``).
+
+        A group may also be given whole (``robot=RobotConfig(...)``).
+
+        Raises
+        ------
+        TypeError
+            For a name that is no field of the configuration or of its groups.
+        """
+        top: Dict[str, Any] = {}
+        groups: Dict[str, Dict[str, Any]] = {}
+        for name, value in values.items():
+            group = _GROUP_OF.get(name)
+            if group is None:
+                raise TypeError('PlannerConfig has no field %r' % name)
+            if group:
+                groups.setdefault(group, {})[name] = value
+            else:
+                top[name] = value
+        for group, changes in groups.items():
+            top[group] = dataclasses.replace(top.get(group, getattr(self, group)), **changes)
+        return dataclasses.replace(self, **top)
+
+    def flat(self) -> Dict[str, Any]:
+        """Return every field by its flat name (the groups' fields in place of the groups)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                  if f.name not in CONFIG_GROUPS}
+        for group in CONFIG_GROUPS:
+            part = getattr(self, group)
+            values.update({f.name: getattr(part, f.name) for f in dataclasses.fields(part)})
+        return values
+
+    def validate(self) -> Optional[str]:
+        """Return None when the configuration is valid, else the reason it is not.
+
+        Whether a planner is registered as ``variant`` is the registry's question
+        (:func:`mpemda_ros.pipeline.unknown_variant`), asked by the pipeline and the shells.
+        """
+        if not isinstance(self.variant, str):
+            return 'variant must be a string, got %r' % (self.variant,)
+        if not isinstance(self.n, (int, float)) or not math.isfinite(self.n):
+            return 'n must be a finite number, got %r' % (self.n,)
+        if self.n < 1.0:
+            return 'n must be >= 1, got %g' % self.n
+        for group, kind in CONFIG_GROUPS.items():
+            part = getattr(self, group)
+            if not isinstance(part, kind):
+                return '%s must be a %s, got %r' % (group, kind.__name__, part)
+            reason = part.validate()
+            if reason:
+                return reason
+        return None
+
+
+def _group_of_fields() -> Dict[str, str]:
+    """Return flat field name -> its group ('' for PlannerConfig's own fields)."""
+    names = {f.name: '' for f in dataclasses.fields(PlannerConfig)}
+    for group, kind in CONFIG_GROUPS.items():
+        names.update({f.name: group for f in dataclasses.fields(kind)})
+    return names
+
+
+_GROUP_OF = _group_of_fields()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,7 +317,7 @@ class PlanningProblem:
         Planner parameters.
     goal_direction : ndarray, shape (3,), optional
         Approach direction at the goal (the goal pose's x axis) for ES2/VS2; None uses
-        ``config.first_direction``.
+        ``config.readings.first_direction``.
     """
 
     scene: Scene
@@ -223,9 +339,9 @@ class PlanningProblem:
         config : PlannerConfig, optional
             Base configuration (default ``PlannerConfig()``).
         **changes
-            PlannerConfig fields to override, e.g. ``variant='AUTO'``.
+            PlannerConfig fields to override by their flat names, e.g. ``variant='AUTO'``.
         """
-        config = dataclasses.replace(config or PlannerConfig(), **changes)
+        config = (config or PlannerConfig()).replace(**changes)
         return cls(scene=scene, start=np.asarray(scene.start, float),
                    goal=np.asarray(scene.goal, float),
                    straight_length=float(scene.straight_length), config=config)
@@ -243,7 +359,7 @@ class PlanningProblem:
         platform past its straight feed before the tip reaches the goal.
         """
         lower = float(np.linalg.norm(np.asarray(self.goal, float) - np.asarray(self.start, float)))
-        upper = self.straight_length + self.config.num_links * self.config.link_length
+        upper = self.straight_length + self.config.robot.num_links * self.config.robot.link_length
         return lower, upper
 
     def validate(self) -> Optional[str]:

@@ -219,8 +219,8 @@ class _Surrogate:
         self.n_x = 3 * (count - 1)
         self.P0 = prefix_length
         self.P_min, self.P_max = problem.length_bounds
-        self.psi_limit = math.radians(cfg.psi_limit_deg)
-        self.clearance = cfg.clearance
+        self.psi_limit = math.radians(cfg.robot.psi_limit_deg)
+        self.clearance = cfg.robot.clearance
         self.prefix_min_d = prefix_min_d
         # Windows of three points at fractional vertex indices s, s + m, s + 2m (vertices
         # and segment midpoints); each point is a constant blend of two vertices (rows of
@@ -449,7 +449,7 @@ def _refine_feasible(problem, path_in, before, cancel, max_iter, time_limit_ms, 
     chord = float(np.linalg.norm(planned[-1] - planned[0]))
     if planned_length <= 1e-9 or chord <= 1e-9:
         return keep('not refined: no planned part after the straight feed', before)
-    h_target = cfg.link_length / steps
+    h_target = cfg.robot.link_length / steps
     count = max(int(round(planned_length / h_target)), 2 * steps)
     interior0 = _resample(planned, count)[1:-1]
     prefix_min_d = float(np.min(problem.scene.segment_distance(prefix[:-1], prefix[1:], 0.01))) \
@@ -503,11 +503,11 @@ def _refine_feasible(problem, path_in, before, cancel, max_iter, time_limit_ms, 
         z = z0 + factor * (z_best - z0)
         candidate = np.vstack([prefix, sur.path(z)[1:]])
         quick = evaluate_path(problem, candidate, body=False)
-        reason = _acceptable(before, quick, cfg.clearance, body=False)
+        reason = _acceptable(before, quick, cfg.robot.clearance, body=False)
         if reason is not None:
             continue
         after = evaluate_path(problem, candidate, body=True)
-        reason = _acceptable(before, after, cfg.clearance)
+        reason = _acceptable(before, after, cfg.robot.clearance)
         if reason is None:
             backed = '' if factor == 1.0 else '; backed off to %g' % factor
             how = '%s; %d segments of %.3f%s' % (note, count, z[sur.n_x] / count, backed)

@@ -18,7 +18,8 @@ test that replays the file quick.
 Only the planner API that the reference commit already has is used (``planners.plan``,
 ``PlannerConfig``, ``PlanningProblem.from_scene``, ``scene.load_scene``).
 test/test_reference_paths.py replays the cases with the current code (the problem from
-``PlanningProblem.from_scene(scene, PlannerConfig(**config))``, as here).
+``PlanningProblem.from_scene(scene, PlannerConfig.from_flat(**config))``: the flat names
+of the reference commit's PlannerConfig are the flat names of today's groups).
 """
 
 import argparse

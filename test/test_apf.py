@@ -230,7 +230,7 @@ def test_apf4_is_deterministic_and_keeps_clearance(paper_scene, problem_for):
     assert first.info['iterations'] == second.info['iterations']
     assert first.info['tree_size'] == second.info['tree_size']
     # Every edge is checked with the clearance: the planned part keeps it.
-    assert _planned_min_distance(paper_scene, first) > problem.config.clearance
+    assert _planned_min_distance(paper_scene, first) > problem.config.robot.clearance
     # The shortcut never lengthens the tree path.
     assert first.info['path_length'] <= first.info['tree_path_length'] + 1e-12
     other = apf.plan_apf4(problem, None, apf.ApfParams(seed=7))

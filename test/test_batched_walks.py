@@ -24,14 +24,14 @@ def paper_problem(**changes):
     scene = load_scene(PAPER)
     return PlanningProblem(scene=scene, start=np.asarray(scene.start, float),
                            goal=np.asarray(scene.goal, float), straight_length=7.0,
-                           config=PlannerConfig(**changes))
+                           config=PlannerConfig.from_flat(**changes))
 
 
 def plain_problem(goal, obstacles=(), **changes):
     scene = Scene(obstacles=tuple(obstacles), walls=(), start=np.zeros(3), straight_length=7.0,
                   goal=np.asarray(goal, float))
     return PlanningProblem(scene=scene, start=np.zeros(3), goal=scene.goal,
-                           straight_length=7.0, config=PlannerConfig(**changes))
+                           straight_length=7.0, config=PlannerConfig.from_flat(**changes))
 
 
 BLOB = Sphere(radius=6.0, pose=Pose.from_xyz_rpy([8.0, 0.0, 0.0], [0, 0, 0]), name='blob')
@@ -71,7 +71,7 @@ def assert_same(single, batched):
 def test_batch_of_all_es_walks_equals_single_walks(name):
     """All three ES variants over the whole n grid in one batch (63 walks)."""
     problem = SCENES[name]()
-    specs = [(variant, float(n)) for variant in ES for n in problem.config.n_grid()]
+    specs = [(variant, float(n)) for variant in ES for n in problem.config.search.n_grid()]
     batched = plan_mpemda_batch(problem, specs)
     assert len(batched) == len(specs)
     for (variant, n), result in zip(specs, batched):
@@ -85,7 +85,7 @@ def test_special_scenes_end_as_expected():
                 'empty_in_range': {PlanStatus.ORBITING}}
     for name, statuses in expected.items():
         problem = SCENES[name]()
-        specs = [(variant, float(n)) for variant in ES for n in problem.config.n_grid()]
+        specs = [(variant, float(n)) for variant in ES for n in problem.config.search.n_grid()]
         assert {r.status for r in plan_mpemda_batch(problem, specs)} == statuses, name
     problem = SCENES['blob']()
     results = plan_mpemda_batch(problem, [('ES1', 1.0), ('ES3', 1.5)])
@@ -98,7 +98,7 @@ def test_the_scenes_reach_every_end_test():
     for name in ('paper', 'paper_step_cap', 'empty_in_range', 'wall_budget', 'wall_stall',
                  'ball_stall'):
         problem = SCENES[name]()
-        specs = [(variant, float(n)) for variant in ES for n in problem.config.n_grid()]
+        specs = [(variant, float(n)) for variant in ES for n in problem.config.search.n_grid()]
         reasons.update(result.reason.split(' ')[0] + ' ' + result.status.name
                        for result in plan_mpemda_batch(problem, specs))
     assert {'step COLLISION', 'path NO_PATH', 'no LOCAL_MINIMUM', 'circling ORBITING',
@@ -106,7 +106,7 @@ def test_the_scenes_reach_every_end_test():
     texts = set()
     for name in ('empty_in_range', 'ball_stall', 'paper_step_cap'):
         problem = SCENES[name]()
-        specs = [(variant, float(n)) for variant in ES for n in problem.config.n_grid()]
+        specs = [(variant, float(n)) for variant in ES for n in problem.config.search.n_grid()]
         texts.update(result.reason[:40] for result in plan_mpemda_batch(problem, specs))
     assert any(text.startswith('circling the target: turned') for text in texts)
     assert any(text.startswith('circling the target: no progress') for text in texts)
@@ -126,7 +126,7 @@ def test_mixed_batch_keeps_the_order_and_runs_vs_alone():
 
 def test_cancel_stops_every_unfinished_walk_of_a_batch():
     problem = paper_problem()
-    specs = [(variant, float(n)) for variant in ES for n in problem.config.n_grid()]
+    specs = [(variant, float(n)) for variant in ES for n in problem.config.search.n_grid()]
     calls = [0]
 
     def cancel():
@@ -260,11 +260,11 @@ def test_union_search_is_the_search_of_its_best_cap():
     origin = np.tile(problem.knee + [2.0, 0.5, 0.0], (len(halves), 1))
     axis = rng.normal(size=(len(halves), 3))
     length = rng.uniform(0.8, 2.0, len(halves))
-    local, patch, cos_limit = surfaces(halves, problem.config.candidates)
+    local, patch, cos_limit = surfaces(halves, problem.config.search.candidates)
     field = PotentialField(problem.scene, problem.goal)
 
     def search(rows, union, speculate=False):
-        return serve(search_caps_steps(problem.config.clearance, origin[rows], axis[rows],
+        return serve(search_caps_steps(problem.config.robot.clearance, origin[rows], axis[rows],
                                        length[rows], local[rows], patch[rows],
                                        cos_limit[rows], None, speculate, union),
                      lambda points, rows: field.evaluate(points), problem.scene.distance)
@@ -277,9 +277,9 @@ def test_union_search_is_the_search_of_its_best_cap():
                 assert np.array_equal(a[k], b[0])
 
     def grid_minimum(k):
-        dirs = selection.cap_directions(axis[k], halves[k], problem.config.candidates)
+        dirs = selection.cap_directions(axis[k], halves[k], problem.config.search.candidates)
         energy, d_obs = field.evaluate(origin[k] + length[k] * dirs)
-        return np.where(d_obs > problem.config.clearance, energy, np.inf).min()
+        return np.where(d_obs > problem.config.robot.clearance, energy, np.inf).min()
     # The cap of the union's best grid candidate (no segment fallback in this open space).
     for members in ([0, 1, 2], [3, 4], [4, 2, 0]):
         joint = search(np.array(members), True)

@@ -278,7 +278,7 @@ HAND_STEPS = ((4, 1, 0), (4, 2, 0), (4, 2, 0), (4, 0, 0), (4, -2, 0))
 
 
 def _hand_path(problem):
-    lattice = build_lattice(problem.config.link_length, 1.0, 0)
+    lattice = build_lattice(problem.config.robot.link_length, 1.0, 0)
     points = [problem.knee]
     for step in HAND_STEPS:
         points.append(points[-1] + lattice.spacing * np.array(step, float))
@@ -289,8 +289,8 @@ def test_the_hand_path_is_a_lattice_path_of_the_planar_scene():
     """Independent truth: the hand path obeys every rule of the lattice's docstring."""
     problem = problem_of(planar_scene())
     path, h = _hand_path(problem)
-    L = problem.config.link_length
-    theta = turn_limit(problem.config.psi_max_deg, problem.config.psi_limit_deg)
+    L = problem.config.robot.link_length
+    theta = turn_limit(problem.config.robot.psi_max_deg, problem.config.robot.psi_limit_deg)
     planned = np.diff(path[1:], axis=0)           # from the knee on
     lengths = np.linalg.norm(planned, axis=1)
     assert np.all(lengths[:-1] >= L) and np.all(lengths[:-1] <= 1.25 * L)
@@ -301,7 +301,7 @@ def test_the_hand_path_is_a_lattice_path_of_the_planar_scene():
     assert np.all(cosines >= math.cos(theta))
     # Dense samples every 0.01: the true clearance is within 0.005 of their minimum.
     dense = invariants.dense_min_distance(problem.scene, path, spacing=0.01)
-    assert dense - 0.005 > problem.config.clearance + CLEARANCE_MARGIN + 0.001
+    assert dense - 0.005 > problem.config.robot.clearance + CLEARANCE_MARGIN + 0.001
     assert problem.straight_length + lengths.sum() < problem.length_bounds[1]
     assert _crossing(path, 13.0)[1] == pytest.approx(2.5)
     assert h == L / 4

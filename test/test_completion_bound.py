@@ -16,8 +16,8 @@ from mpemda_ros.problem import PlannerConfig, PlanStatus
 def finished(paper_problem):
     """Every ES and VS walk of AUTO's grid run to its end (no bound), with its metrics."""
     cfg = paper_problem.config
-    specs = [(v, float(n)) for v in ('ES1', 'ES2', 'ES3') for n in cfg.n_grid()]
-    specs += [(v, float(n)) for v in ('VS1', 'VS2', 'VS3') for n in sorted(cfg.vs_n_set)]
+    specs = [(v, float(n)) for v in ('ES1', 'ES2', 'ES3') for n in cfg.search.n_grid()]
+    specs += [(v, float(n)) for v in ('VS1', 'VS2', 'VS3') for n in sorted(cfg.search.vs_n_set)]
     raws = plan_mpemda_batch(paper_problem, specs)
     out = []
     for raw in raws:
@@ -76,7 +76,7 @@ def test_early_stop_keeps_the_winner_and_abandons_walks(paper_problem):
     """AUTO with the early stop picks the same candidate as the exhaustive evaluation."""
     cfg = paper_problem.config
     variants = ['ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3']
-    vs = sorted(set(cfg.vs_n_set))
+    vs = sorted(set(cfg.search.vs_n_set))
     full = _run_grid(paper_problem, variants, None, None, prune=False, vs_values=vs)
     best_full = _select(paper_problem, full, 0.0)
     auto = plan(dataclasses.replace(paper_problem, config=PlannerConfig(variant='AUTO')))
@@ -197,7 +197,7 @@ def test_psi_low_prunes_more_and_keeps_the_winner(paper_problem):
     # run to its end (ES and VS batches, forward and backward walks).
     cfg = paper_problem.config
     full = _run_grid(paper_problem, ['ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3'], None, None,
-                     prune=False, vs_values=sorted(set(cfg.vs_n_set)))
+                     prune=False, vs_values=sorted(set(cfg.search.vs_n_set)))
     by_spec = {(r.variant, r.n): r for r in full}
     checked = set()
     for r in with_events.sweep:

@@ -1,6 +1,5 @@
 """The node's parameter table: one source for the defaults, the yaml file and validation."""
 
-import dataclasses
 import os
 
 import pytest
@@ -44,18 +43,18 @@ def test_yaml_holds_every_parameter_with_its_default_and_type():
 
 def test_planner_defaults_are_plannerconfig_fields():
     """Every parameter named like a PlannerConfig field has that field's default."""
-    fields = {f.name for f in dataclasses.fields(PlannerConfig)}
-    shared = fields & set(parameters.NAMES)
+    flat = PlannerConfig().flat()
+    shared = set(flat) & set(parameters.NAMES)
     assert shared == {'variant', 'n', 'n_sweep', 'psi_max_deg', 'psi_limit_deg',
                       'link_length', 'num_links', 'clearance', 'aim_distance', 'refine'}
     for name in shared:
-        default = getattr(PlannerConfig(), name)
+        default = flat[name]
         expected = list(default) if isinstance(default, tuple) else default
         assert parameters.DEFAULTS[name] == expected, name
     # Round trip: the node's default configuration is the library's, but for the
     # whole-body clearance that the node computes after publishing the path.
-    assert parameters.planner_config(parameters.DEFAULTS) == dataclasses.replace(
-        PlannerConfig(), body_clearance=False)
+    assert parameters.planner_config(parameters.DEFAULTS) == PlannerConfig(
+        body_clearance=False)
 
 
 def test_cable_defaults_are_cablemodel_fields():

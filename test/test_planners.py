@@ -209,11 +209,11 @@ def test_auto_returns_the_best_feasible_J(paper_scene, sweeps, problem_for):
     result = plan(problem_for(paper_scene, variant='AUTO'))
     assert result.status is PlanStatus.SUCCEEDED
     config = PlannerConfig()
-    assert len(result.sweep) == 3 * len(config.n_grid()) + 3 * len(config.vs_n_set)
+    assert len(result.sweep) == 3 * len(config.search.n_grid()) + 3 * len(config.search.vs_n_set)
     # AUTO's best is the best of the ES sweeps and of VS at each n_1 of the VS set.
     candidates = [sweeps[v].metrics.J for v in ('ES1', 'ES2', 'ES3')]
     candidates += [r.metrics.J for v in ('VS1', 'VS2', 'VS3') for r in sweeps[v].sweep
-                   if r.n in config.vs_n_set and r.status is PlanStatus.SUCCEEDED]
+                   if r.n in config.search.vs_n_set and r.status is PlanStatus.SUCCEEDED]
     assert result.metrics.J == pytest.approx(max(candidates))
     assert result.metrics.min_body_clearance > 0.0
 
@@ -273,7 +273,7 @@ def test_orbiting_is_detected():
     only close in range: the walk circles it, and that is detected within one turn."""
     scene = empty_scene((8.0, 2.5, 0.0))
     for variant in ('ES1', 'VS1'):
-        config = PlannerConfig(variant=variant, n=1.0, final_connection='in_range')
+        config = PlannerConfig.from_flat(variant=variant, n=1.0, final_connection='in_range')
         problem = PlanningProblem(scene=scene, start=np.zeros(3), goal=scene.goal,
                                   straight_length=7.0, config=config)
         result = plan(problem)

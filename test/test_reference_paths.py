@@ -7,7 +7,6 @@ coordinate and the metrics P_long, max psi, min d_obs and J as ``float.hex`` str
 that even the sign of a zero counts).
 """
 
-import dataclasses
 import json
 import os
 
@@ -41,7 +40,7 @@ def _hex(value):
 def test_the_reference_covers_every_variant_and_scene():
     """The stored cases are the full grid less the listed slow ones, with a known source."""
     assert DATA['source'] and 'paper' in DATA['scenes']
-    fields = {f.name for f in dataclasses.fields(PlannerConfig)}
+    fields = set(PlannerConfig().flat())
     seen = []
     for case in CASES + DATA['dropped']:
         assert set(case['config']) <= fields
@@ -55,7 +54,8 @@ def test_the_reference_covers_every_variant_and_scene():
 @pytest.mark.parametrize('case', CASES, ids=['%s-%s' % (c['scene'], c['config']['variant'])
                                              for c in CASES])
 def test_plan_is_bit_identical_to_the_reference(case):
-    problem = PlanningProblem.from_scene(_scene(case['scene']), PlannerConfig(**case['config']))
+    config = PlannerConfig.from_flat(**case['config'])
+    problem = PlanningProblem.from_scene(_scene(case['scene']), config)
     result = plan(problem)
     expected = case['result']
     assert result.status.value == expected['status']

@@ -84,8 +84,7 @@ def test_invariant_catches_falsified_claims(honest):
     assert any('path clearance (lower bound)' in v for v in found)
     assert any('sampled path clearance' in v for v in found)
     # A deflection limit the motion does not keep.
-    strict = dataclasses.replace(problem, config=dataclasses.replace(problem.config,
-                                                                     psi_limit_deg=30.0))
+    strict = dataclasses.replace(problem, config=problem.config.replace(psi_limit_deg=30.0))
     assert any('>= limit 30.000' in v for v in invariants.check_plan(strict, result, motion))
     # A motion that does not belong to the path (the tip misses the goal).
     other = dataclasses.replace(problem, goal=np.array([19.0, 0.0, 0.0]))

@@ -53,7 +53,7 @@ def _ros_value(value: object) -> object:
 
 def _planner(name: str) -> object:
     """Return the default of PlannerConfig field ``name`` (the parameter of that name)."""
-    return _ros_value(getattr(_PLANNER_DEFAULTS, name))
+    return _ros_value(_PLANNER_DEFAULTS.flat()[name])
 
 
 def _cables(field: str) -> object:
@@ -153,7 +153,7 @@ def _finite_vector(value: object, length: int) -> Optional[Tuple[float, ...]]:
 
 def planner_config(settings: Dict[str, object]) -> PlannerConfig:
     """Return the PlannerConfig of a full set of parameter values."""
-    return PlannerConfig(
+    return PlannerConfig.from_flat(
         variant=str(settings['variant']), n=float(settings['n']),
         n_sweep=tuple(float(v) for v in settings['n_sweep']),
         psi_max_deg=float(settings['psi_max_deg']),

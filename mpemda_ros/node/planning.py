@@ -329,8 +329,8 @@ class Pipeline:
                 kinds: Set[str]) -> None:
         """Check and publish a SUCCEEDED result (path first), or drop it with the reason."""
         store, output, settings = self.store, self.output, snap.settings
-        config = problem.config
-        arm = follow.ArmModel(num_links=config.num_links, link_length=config.link_length)
+        robot = problem.config.robot
+        arm = follow.ArmModel(num_links=robot.num_links, link_length=robot.link_length)
         try:
             motion = follow.compute_motion(result.path, arm, problem.straight_length,
                                            feed_step=FEED_STEP)

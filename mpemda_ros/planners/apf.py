@@ -330,7 +330,7 @@ def _classic_gains(problem: PlanningProblem, params: ApfParams) -> Tuple[float, 
     """Return (k_att, k_rep) by the balance rule of the module docstring."""
     if params.k_rep is not None:
         return params.k_att, float(params.k_rep)
-    c = max(problem.config.clearance, 1e-3)
+    c = max(problem.config.robot.clearance, 1e-3)
     c = min(c, 0.9 * params.influence)
     rho0 = float(np.linalg.norm(np.asarray(problem.goal, float) - problem.knee))
     return params.k_att, params.k_att * rho0 * c * c / (1.0 / c - 1.0 / params.influence)
@@ -623,7 +623,7 @@ def _hexagon_escape(problem: PlanningProblem, field: ApfField, lock: np.ndarray,
     flat = probes.reshape(-1, 3)
     energy, d = field.potential(flat)
     d_lock = float(problem.scene.distance(lock[None, :])[0])
-    safe = 0.5 * min(problem.config.clearance, d_lock)
+    safe = 0.5 * min(problem.config.robot.clearance, d_lock)
     ok = (d > safe) & segments_clear(problem.scene, lock, flat, safe)
     if not np.any(ok):
         return None
@@ -782,7 +782,7 @@ def plan_apf4(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
     field = ApfField(problem.scene, problem.goal, k_att, k_rep, params.influence,
                      fd_step=params.fd_step)
     scene = problem.scene
-    clearance = problem.config.clearance
+    clearance = problem.config.robot.clearance
     goal = np.asarray(problem.goal, float)
     knee = problem.knee
     low, high = _sample_box(problem, params.sample_margin)

@@ -293,7 +293,7 @@ class _Search:
         self.stop = stop
         self.knee = np.asarray(problem.knee, float)
         self.goal = np.asarray(problem.goal, float)
-        self.link_length = float(cfg.link_length)
+        self.link_length = float(cfg.robot.link_length)
         self.feed = float(np.linalg.norm(self.knee - np.asarray(problem.start, float)))
         # The planned part must stay below P_max - |start - knee| (strict in Eq. 8).
         self.reach = problem.length_bounds[1] - self.feed
@@ -572,7 +572,7 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
         return _result(PlanStatus.INVALID_INPUT, reason, started, None,
                        {'first_feasible_ms': None})
     cfg = problem.config
-    clearance = float(cfg.clearance) + CLEARANCE_MARGIN
+    clearance = float(cfg.robot.clearance) + CLEARANCE_MARGIN
     info: dict = {'first_feasible_ms': None, 'runs': []}
     try:
         quick = _quick_reason(problem, clearance)
@@ -583,13 +583,13 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
         return _result(PlanStatus.NO_PATH, 'no feasible path: %s' % quick, started, None, info)
     reserve = EVALUATION_RESERVE_S + (BODY_RESERVE_S if cfg.body_clearance else 0.0)
     search = _Search(problem, cancel, deadline - reserve)
-    turn = turn_limit(cfg.psi_max_deg, cfg.psi_limit_deg)
+    turn = turn_limit(cfg.robot.psi_max_deg, cfg.robot.psi_limit_deg)
     info['turn_deg'] = math.degrees(turn)
     best: Optional[_Outcome] = None
     level = 0
     exhausted: List[int] = []
     for level in range(LEVELS):
-        lattice = build_lattice(float(cfg.link_length), turn, level)
+        lattice = build_lattice(float(cfg.robot.link_length), turn, level)
         outcome = search.run(lattice, level, clearance, FIRST_WEIGHT)
         info['runs'].append(_run_info(level, clearance, turn, outcome))
         if outcome.status == 'cancelled':
@@ -627,7 +627,7 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
         if (round(run_clearance, 9), round(run_turn, 9), run_level) in done:
             continue
         done.add((round(run_clearance, 9), round(run_turn, 9), run_level))
-        lattice = build_lattice(float(cfg.link_length), run_turn, run_level)
+        lattice = build_lattice(float(cfg.robot.link_length), run_turn, run_level)
         outcome = search.run(lattice, run_level, run_clearance)
         info['runs'].append(_run_info(run_level, run_clearance, run_turn, outcome))
         if outcome.status == 'cancelled':

@@ -173,9 +173,9 @@ class EqualStepBatch:
         cfg = problem.config
         self.problem, self.cfg, self.scene, self.cancel = problem, cfg, problem.scene, cancel
         self.bound = bound
-        self.psi_max = psi_max = math.radians(cfg.psi_max_deg)
-        count = int(cfg.candidates)
-        turning = turning_radius(cfg.link_length, psi_max)
+        self.psi_max = psi_max = math.radians(cfg.robot.psi_max_deg)
+        count = int(cfg.search.candidates)
+        turning = turning_radius(cfg.robot.link_length, psi_max)
         self.near_radius = near_radius(turning)
         size = len(specs)
         self.size = size
@@ -192,7 +192,7 @@ class EqualStepBatch:
         for w, (variant, n) in enumerate(specs):
             o, t, first_axis, exact, cos_junction, forward = walk_setup(problem, variant, n)
             origin[w], target[w], self.forward[w] = o, t, forward
-            length, gamma, axis0[w], half0 = equal_steps(n, psi_max, cfg.link_length,
+            length, gamma, axis0[w], half0 = equal_steps(n, psi_max, cfg.robot.link_length,
                                                          first_axis)
             if exact and first_axis is not None:
                 exact_axes[w] = exact_first_direction(first_axis)
@@ -232,7 +232,7 @@ class EqualStepBatch:
         self.active = np.ones(size, bool)
         self.status = [PlanStatus.SUCCEEDED] * size
         self.reason = [''] * size
-        self._buffer = np.zeros((size, min(cfg.max_steps + 3, 64), 3))
+        self._buffer = np.zeros((size, min(cfg.search.max_steps + 3, 64), 3))
         self._count = np.zeros(size, int)
         self._append(np.arange(size), origin)
         for w, axis in exact_axes.items():
@@ -261,8 +261,8 @@ class EqualStepBatch:
 
     def _evaluate(self, points: np.ndarray, walks: np.ndarray):
         """Return (E, d_obs), shape (J, M), for points (J, M, 3) of ``walks`` (one call)."""
-        return energy_rows(self.scene, points, self.target[walks], self.cfg.aim_distance,
-                           self.cfg.potential_join)
+        return energy_rows(self.scene, points, self.target[walks], self.cfg.readings.aim_distance,
+                           self.cfg.readings.potential_join)
 
     def run(self, on_end=None) -> None:
         """Step every walk until it ends (:meth:`.walk.Walk.walk_steps`, in lock-step).
@@ -294,16 +294,16 @@ class EqualStepBatch:
                                 self.cos_first[walks])
             closing_ok = closing_in_range(delta, self.axis[walks], cos_half,
                                           self.cos_junction[walks])
-            done = in_reach & ((cfg.final_connection == 'paper') | closing_ok)
+            done = in_reach & ((cfg.readings.final_connection == 'paper') | closing_ok)
             if np.count_nonzero(done):
                 ended = walks[done]
                 self.final_ok[ended] = closing_ok[done]
                 self._append(ended, self.target[ended])
                 self._stop(ended, PlanStatus.SUCCEEDED, [''] * len(ended))
-        capped = self.active[walks] & (self.steps[walks] >= cfg.max_steps)
+        capped = self.active[walks] & (self.steps[walks] >= cfg.search.max_steps)
         if np.count_nonzero(capped):
             self._stop(walks[capped], PlanStatus.NO_PATH, [
-                STEP_CAP % (cfg.max_steps, r) for r in remaining[capped]])
+                STEP_CAP % (cfg.search.max_steps, r) for r in remaining[capped]])
         over = self.active[walks] & over_budget(self.travelled[walks], remaining,
                                                 self.budget[walks])
         if np.count_nonzero(over):
@@ -330,7 +330,7 @@ class EqualStepBatch:
         point, started = self.point[walks], self.started[walks]
         length = self.length[walks]
         prefer = None
-        if self.cfg.final_connection == 'endgame':
+        if self.cfg.readings.final_connection == 'endgame':
             end = np.flatnonzero(in_endgame(remaining, length))
             if len(end):
                 prefer = (end, lambda rows, candidates: closing_masks(
@@ -338,7 +338,7 @@ class EqualStepBatch:
                     self.cos_gamma[walks[rows]], self.cos_junction[walks[rows]]))
         surface = walks + self.size * started
         choice = serve(search_caps_steps(
-            self.cfg.clearance, point, self.axis[walks], length, self.local[surface],
+            self.cfg.robot.clearance, point, self.axis[walks], length, self.local[surface],
             self.patches[surface], self.cos_limit[surface], prefer,
             len(walks) * self.patches.shape[1] <= SPECULATE_PATCHES),
             lambda points, rows: self._evaluate(points, walks[rows]), self.scene.distance)
@@ -394,7 +394,7 @@ class EqualStepBatch:
         """Raise psi_low of ``walks`` by the vertex event their last step fixed."""
         forward = self.forward[walks]
         psi = fixed_vertex_events(self._buffer[walks], self._count[walks], forward,
-                                  self.next_event[walks], self.cfg.link_length)
+                                  self.next_event[walks], self.cfg.robot.link_length)
         found = ~np.isnan(psi)
         if np.count_nonzero(found):
             self.psi_low[walks[found]] = np.maximum(self.psi_low[walks[found]], psi[found])
@@ -507,7 +507,7 @@ class VariableStepBatch:
             polylines[k, :counts[k]] = walk.points
         psi = fixed_vertex_events(polylines, counts, np.array([f for _, f in rows]),
                                   np.array([walk.next_event for walk, _ in rows]),
-                                  self.cfg.link_length)
+                                  self.cfg.robot.link_length)
         for (walk, forward), value in zip(rows, psi.tolist()):
             if value == value:                  # not nan: a pair was fixed
                 walk.psi_low = max(walk.psi_low, value)
@@ -535,8 +535,8 @@ class VariableStepBatch:
             index = np.concatenate([np.arange(offsets[j], offsets[j + 1]) for j in evals])
             repeated = np.repeat(np.array([targets[plain[j]] for j in evals]),
                                  [sizes[j] for j in evals], axis=0)
-            energy, _ = energy_of(flat[index], d_all[index], repeated, cfg.aim_distance,
-                                  cfg.potential_join)
+            energy, _ = energy_of(flat[index], d_all[index], repeated, cfg.readings.aim_distance,
+                                  cfg.readings.potential_join)
             start = 0
             for j in evals:
                 k = plain[j]
@@ -547,9 +547,9 @@ class VariableStepBatch:
 
     def _row_evaluator(self, targets: np.ndarray):
         """Return ``evaluate(points (R, M, 3), rows (R,))`` with the target ``targets[row]``."""
-        cfg = self.cfg
+        readings = self.cfg.readings
         return lambda points, rows: energy_rows(self.scene, points, targets[rows],
-                                                cfg.aim_distance, cfg.potential_join)
+                                                readings.aim_distance, readings.potential_join)
 
     def _search_together(self, walks, searches) -> list:
         """Run the :func:`.search.search_caps_steps` of several walks as one search.

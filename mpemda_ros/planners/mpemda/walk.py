@@ -214,12 +214,12 @@ def walk_setup(problem: PlanningProblem, variant: str, n: float):
     if forward:
         target = np.asarray(problem.goal, float)
     else:
-        target = problem.knee if cfg.backward_target == 'knee' else \
+        target = problem.knee if cfg.readings.backward_target == 'knee' else \
             np.asarray(problem.start, float)
     cos_junction = -math.inf
-    if not forward and cfg.backward_target == 'knee':
+    if not forward and cfg.readings.backward_target == 'knee':
         cos_junction = math.cos(float(selection.first_point_angle(
-            n, math.radians(cfg.psi_max_deg))))
+            n, math.radians(cfg.robot.psi_max_deg))))
     if variant.endswith('1'):
         first_axis, exact = np.array([1.0, 0.0, 0.0]), False
     elif variant.endswith('2'):
@@ -227,8 +227,8 @@ def walk_setup(problem: PlanningProblem, variant: str, n: float):
             # The goal pose's x axis is the approach direction; planning runs backward.
             first_axis = -np.asarray(problem.goal_direction, float)
         else:
-            first_axis = np.asarray(cfg.first_direction, float)
-        exact = cfg.first_direction_mode == 'exact'
+            first_axis = np.asarray(cfg.readings.first_direction, float)
+        exact = cfg.readings.first_direction_mode == 'exact'
     else:
         first_axis, exact = None, False
     return np.asarray(origin, float), np.asarray(target, float), first_axis, exact, \
@@ -256,12 +256,12 @@ class Walk:
         self.origin = np.asarray(origin, float)
         self.target = np.asarray(target, float)
         self.cancel = cancel
-        self.psi_max = math.radians(cfg.psi_max_deg)
-        self.turning = turning_radius(cfg.link_length, self.psi_max)
+        self.psi_max = math.radians(cfg.robot.psi_max_deg)
+        self.turning = turning_radius(cfg.robot.link_length, self.psi_max)
         # -inf, or for backward walks ending on the knee the first point's range there.
         self.cos_junction = cos_junction
-        self.field = PotentialField(problem.scene, self.target, cfg.aim_distance,
-                                    cfg.potential_join)
+        self.field = PotentialField(problem.scene, self.target, cfg.readings.aim_distance,
+                                    cfg.readings.potential_join)
         self.points: List[np.ndarray] = [self.origin.copy()]
         self.status = PlanStatus.SUCCEEDED
         self.reason = ''
@@ -314,13 +314,13 @@ class Walk:
             remaining = _norm(self.target - point)
             if within_reach(remaining, self.reach(state)):
                 closing_ok = self.closing_in_range(point, state)
-                if cfg.final_connection == 'paper' or closing_ok:
+                if cfg.readings.final_connection == 'paper' or closing_ok:
                     self.final_ok = closing_ok
                     self.points.append(self.target.copy())
                     return
-            if self.steps >= cfg.max_steps:
+            if self.steps >= cfg.search.max_steps:
                 self.status = PlanStatus.NO_PATH
-                self.reason = STEP_CAP % (cfg.max_steps, remaining)
+                self.reason = STEP_CAP % (cfg.search.max_steps, remaining)
                 return
             if over_budget(travelled, remaining, budget):
                 self.status = PlanStatus.NO_PATH
@@ -395,10 +395,10 @@ class EqualStepWalk(Walk):
         cfg = self.cfg
         self.n = float(n)
         self.length, self.gamma, self.first_axis, self.first_half = equal_steps(
-            n, self.psi_max, cfg.link_length, first_axis)
+            n, self.psi_max, cfg.robot.link_length, first_axis)
         # The first surface's and the later surfaces' (candidates, patches, cos limit), as
         # rows of shape (1, ...).
-        self._surfaces = [surfaces([half], int(cfg.candidates))
+        self._surfaces = [surfaces([half], int(cfg.search.candidates))
                           for half in (self.first_half, self.gamma)]
         self._length = np.array([self.length])
         self.speculate = self._surfaces[0][1].shape[1] <= SPECULATE_PATCHES
@@ -432,12 +432,12 @@ class EqualStepWalk(Walk):
         axis, started = state
         local, patch, cos_limit = self._surfaces[started]
         prefer = None
-        if self.cfg.final_connection == 'endgame' and \
+        if self.cfg.readings.final_connection == 'endgame' and \
                 in_endgame(_norm(self.target - point), self.length):
             prefer = (np.zeros(1, int), lambda rows, candidates: closing_masks(
                 point[None], candidates, self.target[None], self._length,
                 np.array([math.cos(self.gamma)]), np.array([self.cos_junction])))
-        found = yield from search_caps_steps(self.cfg.clearance, point[None], axis[None],
+        found = yield from search_caps_steps(self.cfg.robot.clearance, point[None], axis[None],
                                              self._length, local, patch, cos_limit, prefer,
                                              self.speculate)
         self.chosen_n.append(self.n)
@@ -458,7 +458,7 @@ class VariableStepWalk(Walk):
     def __init__(self, problem, origin, target, cancel, first_n: Optional[float] = None,
                  cos_junction: float = -math.inf) -> None:
         super().__init__(problem, origin, target, cancel, cos_junction)
-        self.n_set = np.array(sorted(set(float(v) for v in self.cfg.vs_n_set)))
+        self.n_set = np.array(sorted(set(float(v) for v in self.cfg.search.vs_n_set)))
         self.first_n = first_n
         self.n = first_n
         self._lengths = {}
@@ -476,7 +476,7 @@ class VariableStepWalk(Walk):
         """Return l_n (Eq. 14), cached."""
         if n not in self._lengths:
             self._lengths[n] = float(selection.small_link_length(n, self.psi_max,
-                                                                 self.cfg.link_length))
+                                                                 self.cfg.robot.link_length))
         return self._lengths[n]
 
     def initial_state(self, first_axis):
@@ -541,17 +541,18 @@ class VariableStepWalk(Walk):
         return (choice.direction, float(cap.n), float(cap.gamma), False)
 
     def step(self, point, state):
-        """Choose n_{w+1} by ``config.vs_rule``, then step.
+        """Choose n_{w+1} by ``config.readings.vs_rule``, then step.
 
         A search generator (:func:`.search.serve`) returning (choice or None, next state).
         """
         caps = self.caps(state)
         if not caps:
             return None, state
-        rule = self.cfg.vs_rule
+        rule = self.cfg.readings.vs_rule
         longest = max(c.length for c in caps)
         remaining = float(np.linalg.norm(self.target - point))
-        closing = self.cfg.final_connection == 'endgame' and in_endgame(remaining, longest)
+        closing = self.cfg.readings.final_connection == 'endgame' and \
+            in_endgame(remaining, longest)
         near = remaining <= LOOKAHEAD_HORIZON * longest
         if (rule == 'greedy' or (rule == 'lookahead' and near)) and not closing:
             # The paper's literal rule: minimum E over the union of the caps.
@@ -640,9 +641,9 @@ class VariableStepWalk(Walk):
         if stacks is None:
             # The candidate and patch directions of these caps about +Z (read-only, reused
             # by every step with the same half-angles).
-            stacks = surfaces(halves, self.cfg.candidates)
+            stacks = surfaces(halves, self.cfg.search.candidates)
             self._stacks[halves] = stacks
-        search = (self.cfg.clearance, np.tile(point, (len(caps), 1)),
+        search = (self.cfg.robot.clearance, np.tile(point, (len(caps), 1)),
                   np.array([cap.axis for cap in caps], float),
                   np.array([cap.length for cap in caps]), stacks[0], stacks[1], stacks[2],
                   prefer, self.speculate, union)
@@ -687,7 +688,7 @@ class VariableStepWalk(Walk):
         return (yield 'ahead', (np.array([origin for origin, _, _ in sets]),
                                 np.array([axis for _, axis, _ in sets]), local,
                                 np.array(lengths), np.array(owners), len(choices),
-                                self.cfg.clearance), None)
+                                self.cfg.robot.clearance), None)
 
     def _closing_preference(self, cap: Cap):
         """Return (reach, half-angle) of the end-game preference for steps on ``cap``.
