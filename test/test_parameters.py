@@ -82,7 +82,6 @@ def test_defaults_are_valid_and_describe_the_variants():
 
 
 @pytest.mark.parametrize('changes, text, logged', [
-    ([('nonexistent', 1.0)], 'unknown parameter nonexistent', False),
     ([('psi_max_deg', 43.0)], 'psi_max_deg (43) must be below psi_limit_deg', True),
     ([('goal', [1.0, 2.0])], 'goal must be 3 finite numbers', True),
     ([('feed_speed', 0.0)], 'feed_speed must be positive', True),
@@ -94,6 +93,40 @@ def test_check_change_refuses_with_the_reason(changes, text, logged):
     change, reason, was_logged = parameters.check_change(settings, changes)
     assert change is None and text in reason and was_logged == logged
     assert settings == parameters.DEFAULTS, 'the current settings are not modified'
+
+
+def test_check_change_leaves_other_parameters_to_rclpy():
+    """use_sim_time and qos_overrides.* are not the planner's: an empty change, no refusal."""
+    settings = dict(parameters.DEFAULTS)
+    change, reason, _ = parameters.check_change(
+        settings, [('use_sim_time', True), ('qos_overrides./goal_pose.subscription.depth', 3)])
+    assert reason == '' and change.names == frozenset() and change.settings == settings
+    change, _, _ = parameters.check_change(settings, [('use_sim_time', True), ('n', 1.2)])
+    assert change.names == {'n'} and change.settings == dict(settings, n=1.2)
+
+
+@pytest.mark.parametrize('name, value, expected', [
+    ('n', 2, 2.0), ('goal', [20, 1, 0], [20.0, 1.0, 0.0]), ('n_sweep', [1, 3, 1], [1.0, 3.0, 1.0]),
+    ('n', 2.5, None), ('n', True, None), ('num_links', 8, None), ('num_links', 8.0, None),
+    ('goal', [20, 1.5, 0], None), ('use_sim_time', 1, None), ('variant', 3, None)])
+def test_whole_numbers_are_coerced_for_doubles_only(name, value, expected):
+    coerced = parameters.coerced(name, value)
+    assert coerced == expected
+    if expected is not None:
+        assert type(coerced) is type(parameters.DEFAULTS[name])
+        if isinstance(coerced, list):
+            assert all(type(v) is float for v in coerced)
+
+
+def test_help_text_lists_every_parameter_with_type_default_and_description():
+    text = parameters.help_text('planner')
+    for spec in parameters.PARAMETERS:
+        line = next(line for line in text.splitlines()
+                    if line.startswith('  %s (' % spec.name))
+        kind, default = line.split('(', 1)[1].rstrip(')').split(', default ')
+        assert kind == parameters.type_name(spec)
+        assert yaml.safe_load(default) == spec.default, spec.name   # round trip
+        assert ' '.join(spec.description.split()) in ' '.join(text.split())
 
 
 def test_check_change_merges_and_loads_the_scene_file():

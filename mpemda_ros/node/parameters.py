@@ -116,6 +116,7 @@ PARAMETERS: Tuple[ParameterSpec, ...] = (
 )
 NAMES: Tuple[str, ...] = tuple(spec.name for spec in PARAMETERS)
 DEFAULTS: Dict[str, object] = {spec.name: spec.default for spec in PARAMETERS}
+_SPECS: Dict[str, ParameterSpec] = {spec.name: spec for spec in PARAMETERS}
 
 
 def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
@@ -139,6 +140,51 @@ def declare(node: object) -> Dict[str, object]:
     for spec in PARAMETERS:
         node.declare_parameter(spec.name, spec.default, descriptor(spec))
     return {name: node.get_parameter(name).value for name in NAMES}
+
+
+def coerced(name: str, value: object) -> Optional[object]:
+    """Return ``value`` as the type of parameter ``name`` when only a cast differs, else None.
+
+    A whole number for a double parameter (``-p n:=2``) becomes that double, a list of whole
+    numbers for a double array (``-p goal:=[20,0,0]``) that list of doubles. Anything else
+    (another parameter, a right type, a bool, a fraction for an integer) returns None and is
+    left to the type check.
+    """
+    spec = _SPECS.get(name)
+    if spec is None:
+        return None
+    default = spec.default
+    if isinstance(default, float) and _whole(value):
+        return float(value)
+    if isinstance(default, list) and default and isinstance(default[0], float) and \
+            isinstance(value, (list, tuple)) and value and all(_whole(v) for v in value):
+        return [float(v) for v in value]
+    return None
+
+
+def _whole(value: object) -> bool:
+    """Return whether ``value`` is an integer (not a bool, which is an int in Python)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def type_name(spec: ParameterSpec) -> str:
+    """Return the ROS type of a parameter as docs/interface.md writes it (``double[3]``)."""
+    names = {bool: 'bool', int: 'int', float: 'double', str: 'string'}
+    if isinstance(spec.default, list):
+        return '%s[%d]' % (names[type(spec.default[0])], len(spec.default))
+    return names[type(spec.default)]
+
+
+def help_text(program: str) -> str:
+    """Return the text of ``planner --help``: usage and every parameter of the table."""
+    lines = ['usage: %s [--ros-args -p NAME:=VALUE ... | --params-file FILE]' % program, '',
+             'The MPE-MDA planner node %s (docs/interface.md). Parameters:' % NODE_NAME, '']
+    for spec in PARAMETERS:
+        # As YAML (the params file's spelling), in a one-element list to keep one line.
+        default = yaml.safe_dump([spec.default], default_flow_style=True).strip()[1:-1]
+        lines.append('  %s (%s, default %s)' % (spec.name, type_name(spec), default))
+        lines.extend('      ' + line for line in textwrap.wrap(spec.description, 80))
+    return '\n'.join(lines) + '\n'
 
 
 def _finite_vector(value: object, length: int) -> Optional[Tuple[float, ...]]:
@@ -235,21 +281,25 @@ def check_change(settings: Dict[str, object], changes: Sequence[Tuple[str, objec
                  ) -> Tuple[Optional[ParameterChange], str, bool]:
     """Validate setting ``changes`` (name, value) on top of the full ``settings``.
 
-    Returns ``(change, '', False)`` when valid, else ``(None, reason, logged)`` where
-    ``logged`` says whether the node logs the refusal (not for an unknown name: another
-    part of a node may own that parameter). Setting ``scene_file`` (even to the same value)
-    loads the file: a file that is missing or invalid now is refused.
+    Returns ``(change, '', False)`` when valid, else ``(None, reason, True)`` (the node logs
+    the refusal). Names outside the table (``use_sim_time``, ``qos_overrides.*``: rclpy owns
+    them) are not the planner's: they are left out of the change, whose ``names`` is empty
+    when the request sets only such parameters. Setting ``scene_file`` (even to the same
+    value) loads the file: a file that is missing or invalid now is refused.
     """
     new = dict(settings)
-    for name, value in changes:
-        if name not in DEFAULTS:
-            return None, 'unknown parameter %s' % name, False
+    ours = [(name, value) for name, value in changes if name in DEFAULTS]
+    for name, value in ours:
         new[name] = value
+    if not ours:
+        # Only parameters that other parts of the node own (use_sim_time, qos_overrides.*):
+        # rclpy handles them; nothing of the planner changes.
+        return ParameterChange(settings=new, names=frozenset()), '', False
     try:
         reason = validate_settings(new)
     except (TypeError, ValueError) as error:
         reason = str(error)
-    names = frozenset(name for name, _ in changes)
+    names = frozenset(name for name, _ in ours)
     base_scene = None
     if reason is None and 'scene_file' in names:
         try:
