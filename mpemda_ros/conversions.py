@@ -172,8 +172,8 @@ def check_frame(frame_id: str, expected: str, what: str) -> None:
 # Subscriptions: goal, markers, cloud
 # --------------------------------------------------------------------------------------
 
-def goal_from_pose_stamped(msg: PoseStamped, frame_id: str, use_orientation: bool
-                           ) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+def goal_from_pose_stamped(msg: PoseStamped, frame_id: str, use_orientation: bool,
+                           what: str = 'goal_pose') -> Tuple[np.ndarray, Optional[np.ndarray]]:
     """Return the goal position and, when wanted, the approach direction of a goal pose.
 
     Parameters
@@ -184,6 +184,8 @@ def goal_from_pose_stamped(msg: PoseStamped, frame_id: str, use_orientation: boo
         The planning frame; another frame is rejected.
     use_orientation : bool
         Return the pose's x axis as the approach direction (else None).
+    what : str
+        The input's name in the error messages.
 
     Returns
     -------
@@ -195,19 +197,54 @@ def goal_from_pose_stamped(msg: PoseStamped, frame_id: str, use_orientation: boo
     ConversionError
         Wrong frame, non-finite values, or a zero quaternion when the orientation is used.
     """
-    check_frame(msg.header.frame_id, frame_id, 'goal_pose')
+    check_frame(msg.header.frame_id, frame_id, what)
     p = msg.pose.position
     goal = np.array([p.x, p.y, p.z], dtype=float)
     if not np.all(np.isfinite(goal)):
-        raise ConversionError('goal_pose has a non-finite position %s' % (goal.tolist(),))
+        raise ConversionError('%s has a non-finite position %s' % (what, goal.tolist()))
     if not use_orientation:
         return goal, None
     o = msg.pose.orientation
     try:
         rotation = quaternion_to_matrix([o.x, o.y, o.z, o.w])
     except ConversionError as error:
-        raise ConversionError('goal_pose: %s' % error) from None
+        raise ConversionError('%s: %s' % (what, error)) from None
     return goal, rotation[:, 0].copy()
+
+
+#: How far the start of a ``~/plan`` request may be from the ``start`` parameter (m).
+PLAN_START_TOLERANCE = 1e-3
+
+
+def get_plan_request(request: object, frame_id: str, start: Sequence[float],
+                     use_orientation: bool) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    """Return the goal and approach direction of a nav_msgs/GetPlan request (``~/plan``).
+
+    The node plans from its ``start`` parameter only (the entry point of the arm): the
+    request's start is that start when its frame_id is empty, else it must be in the
+    planning frame and within :data:`PLAN_START_TOLERANCE` of it. The goal is converted as
+    a goal_pose (:func:`goal_from_pose_stamped`); ``tolerance`` is not used (the goal is
+    planned exactly).
+
+    Raises
+    ------
+    ConversionError
+        A start elsewhere or in another frame, or a goal that goal_pose would reject.
+    """
+    given = request.start
+    if given.header.frame_id:
+        check_frame(given.header.frame_id, frame_id, 'start')
+        p = given.pose.position
+        position = np.array([p.x, p.y, p.z], dtype=float)
+        configured = np.asarray(start, dtype=float)
+        offset = float(np.linalg.norm(position - configured))
+        if not offset <= PLAN_START_TOLERANCE:
+            raise ConversionError(
+                'start %s is %.4g m from the configured start %s (more than %g m): the '
+                'planner plans from its start parameter only' % (
+                    np.round(position, 4).tolist(), offset, configured.tolist(),
+                    PLAN_START_TOLERANCE))
+    return goal_from_pose_stamped(request.goal, frame_id, use_orientation, what='goal')
 
 
 def marker_to_obstacle(marker: Marker, frame_id: str) -> Tuple[object, List[str]]:

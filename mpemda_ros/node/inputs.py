@@ -276,6 +276,14 @@ class InputStore:
             self._stop = True
             self._wake.notify_all()
 
+    def resume(self) -> None:
+        """Undo :meth:`stop` before a new worker starts (a managed node activated again).
+
+        The inputs that arrived meanwhile stay pending: the new worker plans them.
+        """
+        with self.lock:
+            self._stop = False
+
     # ------------------------------------------------------------------ worker side
     def snapshot(self) -> Snapshot:
         """Return a consistent copy of the inputs (takes the lock)."""

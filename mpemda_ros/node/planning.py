@@ -18,7 +18,7 @@ trajectory and the markers follow, then the status.
 import dataclasses
 import math
 import time
-from typing import Dict, List, Optional, Set
+from typing import Callable, Dict, List, Optional, Set, Tuple
 
 import numpy as np
 
@@ -86,6 +86,27 @@ def goal_problem(scene: scene_mod.Scene, goal: np.ndarray) -> Optional[str]:
     walls = set(names[len(scene.obstacles):])
     where = 'outside the walls' if inside[0] in walls else 'inside an obstacle'
     return 'goal %s is %s (%s)' % (np.round(goal, 4).tolist(), where, ', '.join(inside))
+
+
+def make_problem(scene: scene_mod.Scene, settings: Dict[str, object], goal: np.ndarray,
+                 goal_direction: Optional[np.ndarray]) -> PlanningProblem:
+    """Return the planning problem of a scene, the parameter values and a goal."""
+    return PlanningProblem(scene=scene, start=np.array(settings['start'], float), goal=goal,
+                           straight_length=float(settings['straight_length']),
+                           config=parameters.planner_config(settings),
+                           goal_direction=goal_direction)
+
+
+def plan_motion(problem: PlanningProblem, result: PlanResult
+                ) -> Tuple[Optional[follow.Motion], str]:
+    """Return the follow-the-leader motion of a result's path, or None and why there is none."""
+    config = problem.config
+    arm = follow.ArmModel(num_links=config.num_links, link_length=config.link_length)
+    try:
+        return follow.compute_motion(result.path, arm, problem.straight_length,
+                                     feed_step=FEED_STEP), ''
+    except ValueError as error:
+        return None, str(error)
 
 
 def setpoint_index(times: np.ndarray, elapsed: float) -> int:
@@ -294,10 +315,7 @@ class Pipeline:
             self.last_attempt_ok = store.plan is not None
             output.reject('goal', reason, level='ERROR')
             return
-        problem = PlanningProblem(scene=scene, start=np.array(settings['start'], float),
-                                  goal=goal, straight_length=float(settings['straight_length']),
-                                  config=parameters.planner_config(settings),
-                                  goal_direction=snap.goal_direction)
+        problem = make_problem(scene, settings, goal, snap.goal_direction)
         self._mark('prepare')
         result = core.plan(problem, lambda: store.stale(preempt))
         self._mark('plan')
@@ -312,7 +330,8 @@ class Pipeline:
             self.flush_log()
             self.last_attempt_ok = False
             output.log('warning', 'plan cancelled; the last plan stays published')
-            output.report('WARN', 'CANCELLED: cancelled by ~/cancel', result=result)
+            # The values describe the plan that stays published, not the cancelled attempt.
+            output.report('WARN', 'CANCELLED: cancelled by ~/cancel')
             return
         if not result.succeeded:
             self.last_attempt_ok = False
@@ -331,13 +350,10 @@ class Pipeline:
         store, output, settings = self.store, self.output, snap.settings
         config = problem.config
         arm = follow.ArmModel(num_links=config.num_links, link_length=config.link_length)
-        try:
-            motion = follow.compute_motion(result.path, arm, problem.straight_length,
-                                           feed_step=FEED_STEP)
-        except ValueError as error:
+        motion, error = plan_motion(problem, result)
+        if motion is None:
             self.flush_log()
             output.log('error', 'no motion for the planned path: %s' % error)
-            motion = None
         self._mark('motion')
         # The invariant: what will be published keeps the limits the result claims,
         # recomputed independently of the planner (mpemda_ros.invariants).
@@ -393,6 +409,28 @@ class Pipeline:
                        m.max_psi_deg, m.min_d_obs, m.J100, result.planning_ms))
         self._mark('after_path')
         output.report('OK', 'SUCCEEDED', result=result, timing=self.timing)
+
+    def query(self, snap: Snapshot, goal: np.ndarray, goal_direction: Optional[np.ndarray],
+              cancel: Callable[[], bool]) -> Tuple[Optional[np.ndarray], str]:
+        """Plan to ``goal`` with the inputs of ``snap`` and publish nothing (``~/plan``).
+
+        The same checks as a published plan: the goal check, the plan, its motion and the
+        invariant. Returns ``(path, '')``, or ``(None, reason)`` when there is no path. Any
+        thread: it reads the store's snapshot only (``cancel`` stops the planner).
+        """
+        scene = self.build_scene(dataclasses.replace(snap, goal=goal))
+        reason = goal_problem(scene, goal)
+        if reason:
+            return None, reason
+        problem = make_problem(scene, snap.settings, goal, goal_direction)
+        result = core.plan(problem, cancel)
+        if not result.succeeded:
+            return None, '%s: %s' % (result.status.value, result.reason)
+        motion, _ = plan_motion(problem, result)   # None fails the invariant with the reason
+        violations = invariants.check_plan(problem, result, motion)
+        if violations:
+            return None, 'invariant violated: %s' % '; '.join(violations)
+        return result.path, ''
 
     def _invariant_violated(self, result: PlanResult, snap: Snapshot, kinds: Set[str],
                             violations: List[str]) -> None:

@@ -12,26 +12,30 @@ the post-set callback (:meth:`PlannerNode._apply_parameters`) applies the change
 scene, goal, timers) and asks for a new plan.
 """
 
+import collections
 import gc
 import os
 import signal
 import sys
 import time
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Sequence
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
+from nav_msgs.srv import GetPlan
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
+from rclpy.qos_overriding_options import QoSOverridingOptions, QoSPolicyKind
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float64MultiArray, Header
@@ -57,6 +61,21 @@ GOAL_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
 STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
                         reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
+#: Reliable, volatile, depth 10: ``obstacles`` from any reliable publisher (a perception
+#: node's default QoS); depth 10 because marker arrays are incremental (ADD/DELETE by id).
+OBSTACLES_QOS = STREAM_QOS
+#: The policies of every topic that parameters ``qos_overrides.<topic>.<publisher|
+#: subscription>.<policy>`` override at start-up (rclpy declares them read-only).
+QOS_OVERRIDES = QoSOverridingOptions(policy_kinds=(
+    QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH, QoSPolicyKind.RELIABILITY,
+    QoSPolicyKind.DURABILITY))
+#: The same for the second, transient local ``obstacles`` subscription
+#: (``qos_overrides.<topic>.subscription_latched.<policy>``).
+QOS_OVERRIDES_LATCHED = QoSOverridingOptions(policy_kinds=QOS_OVERRIDES.policy_kinds,
+                                             entity_id='latched')
+#: How many obstacles messages are remembered to drop the second copy of a sample that both
+#: obstacles subscriptions receive (a transient local publisher matches both).
+OBSTACLES_SEEN = 64
 
 
 def _stamp_ns(stamp: Time) -> int:
@@ -73,19 +92,21 @@ def _time_msg(nanoseconds: int) -> Time:
 class _NodeOutput(planning.Output):
     """The pipeline's output as messages on the node's publishers and lines in its log."""
 
-    def __init__(self, node: 'PlannerNode', store: InputStore) -> None:
+    def __init__(self, node: 'PlannerShell', store: InputStore) -> None:
         super().__init__(store)
         self._node = node
         self._logger = node.get_logger()
         self.last_diagnostics: Optional[DiagnosticArray] = None
-        self.pub_path = node.create_publisher(Path, 'planned_path', LATCHED_QOS)
-        self.pub_trajectory = node.create_publisher(JointTrajectory, 'joint_trajectory',
-                                                    LATCHED_QOS)
-        self.pub_markers = node.create_publisher(MarkerArray, 'planner_markers', LATCHED_QOS)
-        self.pub_setpoints = node.create_publisher(JointState, 'joint_setpoints', STREAM_QOS)
-        self.pub_cables = node.create_publisher(Float64MultiArray, 'cable_commands',
-                                                STREAM_QOS)
-        self.pub_diagnostics = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        # As diagnostic_updater names a node's statuses: the fully qualified node name
+        # without its leading slash, so that two namespaced planners are told apart.
+        self.status_name = '%s: plan' % node.get_fully_qualified_name().lstrip('/')
+        self.pub_path = node.make_publisher(Path, 'planned_path', LATCHED_QOS)
+        self.pub_trajectory = node.make_publisher(JointTrajectory, 'joint_trajectory',
+                                                  LATCHED_QOS)
+        self.pub_markers = node.make_publisher(MarkerArray, 'planner_markers', LATCHED_QOS)
+        self.pub_setpoints = node.make_publisher(JointState, 'joint_setpoints', STREAM_QOS)
+        self.pub_cables = node.make_publisher(Float64MultiArray, 'cable_commands', STREAM_QOS)
+        self.pub_diagnostics = node.make_publisher(DiagnosticArray, '/diagnostics', STREAM_QOS)
 
     def publish(self, publisher: object, msg: object) -> None:
         """Publish ``msg``; a publisher whose context is already shut down is not an error.
@@ -124,7 +145,8 @@ class _NodeOutput(planning.Output):
 
     def diagnostics(self, level: str, message: str, values: Dict[str, object]) -> None:
         """Publish the status and keep it for the 1 Hz repeat."""
-        msg = conversions.diagnostics_msg(level, message, values, stamp=self.now())
+        msg = conversions.diagnostics_msg(level, message, values, stamp=self.now(),
+                                          name=self.status_name)
         self.last_diagnostics = msg
         self.publish(self.pub_diagnostics, msg)
 
@@ -153,22 +175,58 @@ class _NodeOutput(planning.Output):
         self.publish(self.pub_cables, conversions.cable_commands_msg(plan.displacements[index]))
 
 
-class PlannerNode(Node):
-    """The rclpy node ``mpemda_planner``: parameters, topics, services and the worker.
+class PlannerShell:
+    """The node's interface, shared by :class:`PlannerNode` and the managed node.
+
+    A mixin of an rclpy ``Node`` (or ``LifecycleNode``): :meth:`declare_planner` declares
+    the parameters and installs the parameter callbacks; :meth:`create_interface` makes the
+    input store, the publishers, subscriptions, services, timers and the worker;
+    :meth:`start_worker` starts planning; :meth:`destroy_interface` undoes
+    :meth:`create_interface`. :class:`PlannerNode` does all of it at construction,
+    ``mpemda_ros.node.managed.ManagedPlannerNode`` in its lifecycle transitions.
 
     Attributes
     ----------
-    store : InputStore
-        The newest inputs and the published plan.
+    store : InputStore or None
+        The newest inputs and the published plan (None before :meth:`create_interface`).
     pipeline : planning.Pipeline
         What the worker runs for each request.
-    worker : Worker
-        The planning thread.
+    worker : Worker or None
+        The planning thread (None while not planning).
     """
 
-    def __init__(self, **kwargs) -> None:
-        super().__init__(NODE_NAME, **kwargs)
-        settings = parameters.declare(self)
+    store: Optional[InputStore] = None
+    worker: Optional[Worker] = None
+
+    def declare_planner(self) -> Dict[str, object]:
+        """Declare the parameters and install the parameter callbacks; return the values.
+
+        A whole number given for a double (``-p n:=2``, a params file's ``n: 2``) is that
+        double: at start-up in the overrides before they are declared, later in the pre-set
+        callback. rclpy runs no pre-set callback on declarations and keeps the overrides
+        (params files, ``-p``, the constructor's ``parameter_overrides``) in
+        ``Node._parameter_overrides``, which has no public accessor in Jazzy.
+        """
+        overrides = self._parameter_overrides
+        overrides.update((param.name, param) for param in
+                         self._coerce_parameters(list(overrides.values())))
+        self.add_pre_set_parameters_callback(self._coerce_parameters)
+        self._planner_settings = parameters.declare(self)
+        self._pending_change: Optional[parameters.ParameterChange] = None
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        return self._planner_settings
+
+    def make_publisher(self, msg_type: type, topic: str, qos: QoSProfile) -> object:
+        """Return a publisher of the interface (the managed node makes lifecycle ones)."""
+        return self.create_publisher(msg_type, topic, qos,
+                                     qos_overriding_options=QOS_OVERRIDES)
+
+    def create_interface(self, settings: Dict[str, object]) -> None:
+        """Create the store, the publishers, subscriptions, services, timers and the worker.
+
+        Raises ValueError (invalid parameters) or OSError (scene file) with the reason.
+        """
         reason = parameters.validate_settings(settings)
         if reason:
             raise ValueError('invalid parameters: %s' % reason)
@@ -177,27 +235,84 @@ class PlannerNode(Node):
                                 lambda: self.get_clock().now().nanoseconds)
         self._output = _NodeOutput(self, self.store)
         self.pipeline = planning.Pipeline(self.store, self._output)
-        self._pending_change: Optional[parameters.ParameterChange] = None
-
-        self.create_subscription(PoseStamped, 'goal_pose', self._on_goal, GOAL_QOS)
-        self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles, LATCHED_QOS)
-        self.create_subscription(PointCloud2, 'obstacle_cloud', self._on_cloud,
-                                 qos_profile_sensor_data)
-        self.create_service(Trigger, '~/replan', self._on_replan)
-        self.create_service(Trigger, '~/cancel', self._on_cancel)
+        self._obstacles_seen: collections.deque = collections.deque(maxlen=OBSTACLES_SEEN)
+        self._subscriptions_made = [
+            self.create_subscription(PoseStamped, 'goal_pose', self._on_goal, GOAL_QOS,
+                                     qos_overriding_options=QOS_OVERRIDES),
+            # Two subscriptions (docs/interface.md, obstacles): the volatile one matches
+            # every reliable publisher, the transient local one gets a latched publisher's
+            # last message when this node starts later; a sample of a transient local
+            # publisher reaches both and is applied once.
+            self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles,
+                                     OBSTACLES_QOS, qos_overriding_options=QOS_OVERRIDES),
+            self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles,
+                                     LATCHED_QOS,
+                                     qos_overriding_options=QOS_OVERRIDES_LATCHED),
+            self.create_subscription(PointCloud2, 'obstacle_cloud', self._on_cloud,
+                                     qos_profile_sensor_data,
+                                     qos_overriding_options=QOS_OVERRIDES),
+        ]
+        self._services_made = [
+            self.create_service(Trigger, '~/replan', self._on_replan),
+            self.create_service(Trigger, '~/cancel', self._on_cancel),
+            # Its own callback group: with the multi-threaded executor of main() a plan
+            # asked for here runs beside the topic callbacks, never blocking them.
+            self.create_service(GetPlan, '~/plan', self._on_plan,
+                                callback_group=MutuallyExclusiveCallbackGroup()),
+        ]
         self._stream_timer = self.create_timer(1.0 / float(settings['setpoint_rate']),
                                                self._on_stream_timer)
-        self.create_timer(1.0, self._on_diagnostics_timer)
+        self._diagnostics_timer = self.create_timer(1.0, self._on_diagnostics_timer)
         self._watchdog_timer = self.create_timer(0.1, self._on_cloud_watchdog)
         self._update_timers()
-        self.add_on_set_parameters_callback(self._check_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
 
+    def start_worker(self, kind: str) -> None:
+        """Start a worker thread and ask it for a plan (``kind``: why, e.g. 'startup')."""
+        self.store.resume()
         self.worker = Worker(self.store, self.pipeline, name='mpemda_planner_worker')
-        self.store.request('startup')
+        self.store.request(kind)
         self.worker.start()
 
+    def destroy_interface(self) -> None:
+        """Stop the worker and destroy what :meth:`create_interface` made."""
+        self.stop()
+        self.worker = None
+        if self.store is None:
+            return
+        for timer in (self._stream_timer, self._diagnostics_timer, self._watchdog_timer):
+            self.destroy_timer(timer)
+        for subscription in self._subscriptions_made:
+            self.destroy_subscription(subscription)
+        for service in self._services_made:
+            self.destroy_service(service)
+        output = self._output
+        for publisher in (output.pub_path, output.pub_trajectory, output.pub_markers,
+                          output.pub_setpoints, output.pub_cables, output.pub_diagnostics):
+            self.drop_publisher(publisher)
+        self._planner_settings = self.store.settings
+        self.store = None
+
+    def drop_publisher(self, publisher: object) -> None:
+        """Destroy a publisher made by :meth:`make_publisher`."""
+        self.destroy_publisher(publisher)
+
+    def planning_enabled(self) -> bool:
+        """Return whether the node plans (the managed node: only while active)."""
+        return self.store is not None
+
     # ------------------------------------------------------------------ parameters
+    def current_settings(self) -> Dict[str, object]:
+        """Return the current parameter values of the planner's table."""
+        return self.store.settings if self.store is not None else self._planner_settings
+
+    def _coerce_parameters(self, params: List[Parameter]) -> List[Parameter]:
+        """Give a whole number for a double parameter as that double (pre-set callback)."""
+        coerced = []
+        for param in params:
+            value = parameters.coerced(param.name, param.value)
+            coerced.append(param if value is None else Parameter(param.name, value=value))
+        return coerced
+
     def _check_parameters(self, params: List[Parameter]
                           ) -> SetParametersResult:
         """Validate a parameter change (on-set callback): no side effect on the node.
@@ -207,7 +322,7 @@ class PlannerNode(Node):
         for the same request when it succeeds (``Node._set_parameters_atomically_common``).
         """
         change, reason, logged = parameters.check_change(
-            self.store.settings, [(param.name, param.value) for param in params])
+            self.current_settings(), [(param.name, param.value) for param in params])
         if change is None:
             if logged:
                 self.get_logger().warning('parameter change refused: %s' % reason)
@@ -218,6 +333,11 @@ class PlannerNode(Node):
     def _apply_parameters(self, params: List[Parameter]) -> None:
         """Apply the change validated by :meth:`_check_parameters` (post-set callback)."""
         change, self._pending_change = self._pending_change, None
+        if change is None or not change.names:
+            return  # use_sim_time, qos_overrides.*: nothing of the planner changed
+        if self.store is None:
+            self._planner_settings = change.settings  # not configured: taken at create_interface
+            return
         rate_changed = float(change.settings['setpoint_rate']) != \
             float(self.store.settings['setpoint_rate'])
         self.store.apply_parameters(change)
@@ -263,7 +383,13 @@ class PlannerNode(Node):
         goal, direction = converted
         self.store.set_goal(goal, direction, _stamp_ns(msg.header.stamp))
 
-    def _on_obstacles(self, msg: MarkerArray) -> None:
+    def _on_obstacles(self, msg: MarkerArray, info: Dict[str, int]) -> None:
+        # The same sample on both obstacles subscriptions has the same source timestamp
+        # and publication sequence number (rmw message info): the second copy is dropped.
+        key = (info.get('source_timestamp'), info.get('publication_sequence_number'))
+        if key in self._obstacles_seen:
+            return
+        self._obstacles_seen.append(key)
         frame_id = str(self.store.settings['frame_id'])
         current = self.store.markers
         converted = self._convert('obstacles', conversions.apply_marker_array, current, msg,
@@ -326,6 +452,36 @@ class PlannerNode(Node):
         response.message = 'cancelling the running plan' if running else 'no plan running'
         return response
 
+    def _on_plan(self, request: GetPlan.Request, response: GetPlan.Response
+                 ) -> GetPlan.Response:
+        """Plan to the request's goal without publishing anything (``~/plan``).
+
+        Runs in its own callback group (see :meth:`create_interface`); the published plan,
+        the motion and the inputs stay as they are. An empty path answers a request that
+        cannot be planned; the reason is logged.
+        """
+        settings = self.current_settings()
+        frame_id = str(settings['frame_id'])
+        stamp = self.get_clock().now().to_msg()
+        response.plan = Path(header=Header(frame_id=frame_id, stamp=stamp))
+        if not self.planning_enabled():
+            self.get_logger().warning('~/plan: no path: the node is not active')
+            return response
+        try:
+            goal, direction = conversions.get_plan_request(
+                request, frame_id, settings['start'], bool(settings['use_goal_orientation']))
+        except conversions.ConversionError as error:
+            self.get_logger().warning('~/plan: no path: %s' % error)
+            return response
+        store = self.store
+        path, reason = self.pipeline.query(store.snapshot(), goal, direction,
+                                           lambda: store.stopped)
+        if path is None:
+            self.get_logger().warning('~/plan: no path: %s' % reason)
+            return response
+        response.plan = conversions.path_to_msg(path, frame_id, stamp)
+        return response
+
     def _on_stream_timer(self) -> None:
         plan, start, streaming = self.store.stream_state()
         if plan is None or not streaming:
@@ -344,11 +500,24 @@ class PlannerNode(Node):
     # ------------------------------------------------------------------ worker
     def stop(self, timeout: float = 0.5) -> None:
         """Stop the worker (cancels a running plan) and wait up to ``timeout`` seconds."""
-        self.worker.stop(timeout)
+        if self.worker is not None:
+            self.worker.stop(timeout)
 
     def worker_alive(self) -> bool:
         """Return whether the worker thread still runs."""
-        return self.worker.alive()
+        return self.worker is not None and self.worker.alive()
+
+
+class PlannerNode(PlannerShell, Node):
+    """The rclpy node ``mpemda_planner``: plans from its construction to its destruction.
+
+    See :class:`PlannerShell` for its attributes.
+    """
+
+    def __init__(self, **kwargs) -> None:
+        Node.__init__(self, NODE_NAME, **kwargs)
+        self.create_interface(self.declare_planner())
+        self.start_worker('startup')
 
 
 #: Signals that stop the node; set by :func:`_on_stop_signal` (main thread only).
@@ -365,8 +534,21 @@ def _on_stop_signal(signum: int, frame: object) -> None:
     _STOP_SIGNALS.append(signum)
 
 
-def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
+def wants_help(argv: Sequence[str]) -> bool:
+    """Return whether the command line before ``--ros-args`` asks for ``-h``/``--help``."""
+    argv = list(argv)
+    if '--ros-args' in argv:
+        argv = argv[:argv.index('--ros-args')]
+    return '-h' in argv or '--help' in argv
+
+
+def main(args: Optional[List[str]] = None, exit_process: bool = True,
+         node_class: type = PlannerNode, program: str = 'planner') -> int:
     """Run the node until Ctrl-C or SIGTERM; exit with code 0 on a clean stop, 1 on bad input.
+
+    ``node_class`` is :class:`PlannerNode` (executable ``planner``) or the managed node
+    (``managed_planner``, :mod:`mpemda_ros.node.managed`). ``-h``/``--help`` prints the
+    parameter table and exits 0 without starting ROS.
 
     Shutdown is done in this (main) thread, in order: the worker is stopped, the executor
     shut down, the node destroyed and rclpy shut down; then the process ends with
@@ -374,6 +556,10 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
     instead, for embedding). Each step that departs from the usual ``rclpy.spin`` works
     around an upstream behaviour, described where it is done.
     """
+    if wants_help(sys.argv[1:] if args is None else args):
+        sys.stdout.write(parameters.help_text(program))
+        sys.stdout.flush()
+        return 0
     # Signals. rclpy.init installs SIGINT/SIGTERM handlers that only wake a helper thread,
     # which then shuts down every initialized context (ros2/rclpy pull request 844, "Shutdown
     # asynchronously when sigint is received"; the mechanism is described in pull request
@@ -389,11 +575,14 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
                 for signum in (signal.SIGINT, signal.SIGTERM)}
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
-    executor = SingleThreadedExecutor()
+    # Two threads: the node's callbacks share its default (mutually exclusive) callback
+    # group, so they still run one at a time; ``~/plan`` has its own group and plans in
+    # the second thread without blocking them.
+    executor = MultiThreadedExecutor(num_threads=2)
     code = 0
     thresholds = gc.get_threshold()
     try:
-        node = PlannerNode()
+        node = node_class()
         executor.add_node(node)
         # Garbage collection (see mpemda_ros.node.worker): everything made so far
         # (modules, message classes, the node) lives as long as the process, so it is
@@ -419,10 +608,10 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
         if node is not None:
             node.stop(WORKER_JOIN_TIMEOUT)
         # Executor.shutdown is bounded: it would wait for callbacks still running with no
-        # timeout; here none runs (spin_once returned in this thread), and rclpy 7.1
-        # (Jazzy) marks the executor shut down before it checks whether to wait, so it
-        # does not wait at all. The bound keeps the exit within a second on versions that
-        # do wait.
+        # timeout; a ``~/plan`` still planning in the pool thread stops at its next step
+        # (its cancel callback sees the stopped store), and rclpy 7.1 (Jazzy) marks the
+        # executor shut down before it checks whether to wait, so it does not wait at
+        # all. The bound keeps the exit within a second on versions that do wait.
         executor.shutdown(timeout_sec=0.2)
         if node is not None:
             node.destroy_node()
