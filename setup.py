@@ -17,7 +17,7 @@ setup(
         ('share/' + package_name + '/launch', sorted(glob('launch/*.launch.py'))),
         # ros2 run looks for executables in <prefix>/lib/<package>; pip puts console
         # scripts in <prefix>/bin, so a launcher is installed here as well.
-        ('lib/' + package_name, ['scripts/planner']),
+        ('lib/' + package_name, ['scripts/planner', 'scripts/managed_planner']),
     ],
     # ROS client libraries (rclpy and the message packages) come from the ROS distro or,
     # in a venv, from the ROS wheels that scripts/bootstrap.sh installs: never from here.
@@ -34,6 +34,7 @@ setup(
     entry_points={
         'console_scripts': [
             'planner = mpemda_ros.node:main',
+            'managed_planner = mpemda_ros.node.managed:main',
             'mpemda-plan = mpemda_ros.cli:main',
         ],
     },

@@ -27,10 +27,11 @@ ROS_MODULES = ('rclpy', 'rcl_interfaces', 'builtin_interfaces', 'std_msgs', 'std
                'geometry_msgs', 'nav_msgs', 'sensor_msgs', 'trajectory_msgs',
                'visualization_msgs', 'diagnostic_msgs', 'shape_msgs', 'lifecycle_msgs')
 # Of the shell, only these talk to ROS, each to the packages listed: the message conversion,
-# the rclpy shell of the node and its parameter table (descriptors are rcl_interfaces
+# the rclpy shell of the node, the managed (lifecycle) variant of that shell (it subclasses
+# rclpy.lifecycle.LifecycleNode) and its parameter table (descriptors are rcl_interfaces
 # messages). The node's other parts (inputs, planning, worker) are plain Python.
 ROS_SHELL = {'conversions': ROS_MODULES, 'node.shell': ROS_MODULES,
-             'node.parameters': ('rcl_interfaces',)}
+             'node.managed': ('rclpy',), 'node.parameters': ('rcl_interfaces',)}
 # The node reaches the planning core through this one module only.
 NODE_DOOR = 'node.core'
 # The only imports inside functions: (module, imported module), each for start-up time or an
