@@ -15,6 +15,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
+from nav_msgs.srv import GetPlan
 import numpy as np
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParameters
@@ -57,6 +58,10 @@ class Client:
     def __init__(self, context, namespace=''):
         self.node = rclpy.create_node('mpemda_test_client', context=context,
                                       namespace=namespace)
+        # The planner in the same namespace: its services and its diagnostics status name
+        # (diagnostic_updater's: the fully qualified node name without the leading slash).
+        self.planner = '%s/%s' % (namespace.rstrip('/'), NODE) if namespace else '/' + NODE
+        self.status_prefix = self.planner.lstrip('/') + ':'
         self._cond = threading.Condition()
         self.received = {name: [] for name in ('path', 'trajectory', 'markers', 'setpoints',
                                                'cables', 'diagnostics')}
@@ -74,10 +79,11 @@ class Client:
         self.obstacles_pub = n.create_publisher(MarkerArray, 'obstacles', node_mod.LATCHED_QOS)
         self.cloud_pub = n.create_publisher(PointCloud2, 'obstacle_cloud',
                                             qos_profile_sensor_data)
-        self.set_client = n.create_client(SetParameters, '/%s/set_parameters' % NODE)
-        self.get_client = n.create_client(GetParameters, '/%s/get_parameters' % NODE)
-        self.replan_client = n.create_client(Trigger, '/%s/replan' % NODE)
-        self.cancel_client = n.create_client(Trigger, '/%s/cancel' % NODE)
+        self.set_client = n.create_client(SetParameters, '%s/set_parameters' % self.planner)
+        self.get_client = n.create_client(GetParameters, '%s/get_parameters' % self.planner)
+        self.replan_client = n.create_client(Trigger, '%s/replan' % self.planner)
+        self.cancel_client = n.create_client(Trigger, '%s/cancel' % self.planner)
+        self.plan_client = n.create_client(GetPlan, '%s/plan' % self.planner)
 
     def _store(self, name):
         def callback(msg):
@@ -115,7 +121,8 @@ class Client:
     def wait_diagnostic(self, after, text, timeout=TIMEOUT):
         """Return the first planner status after ``after`` whose message contains ``text``."""
         msg = self.wait('diagnostics', after, lambda m: any(
-            s.name.startswith(NODE) and text in s.message for s in m.status), timeout)
+            s.name.startswith(self.status_prefix) and text in s.message for s in m.status),
+            timeout)
         return None if msg is None else msg.status[0]
 
     def wait_matched(self, timeout=TIMEOUT):
@@ -219,37 +226,61 @@ def check_plan(path, goal, scene, clearance=0.6):
 
 
 @contextlib.contextmanager
-def planner_in_process(domain_id=None, parameter_overrides=None):
+def planner_in_process(domain_id=None, parameter_overrides=None, namespace='',
+                       executor_class=SingleThreadedExecutor, args=None):
     """Yield (planner node, client) spinning in one executor thread of a private context.
 
-    ``domain_id`` None uses the environment's ROS domain. The planner's startup plan has
-    been received when this yields.
+    ``domain_id`` None uses the environment's ROS domain. The planner and the client are
+    in ``namespace``; ``args`` are the context's command line (``['--ros-args', ...]``). The
+    planner's startup plan has been received when this yields.
     """
+    with ros_context(domain_id, args) as context:
+        overrides = [rclpy.parameter.Parameter(name, value=value)
+                     for name, value in (parameter_overrides or {}).items()]
+        planner = node_mod.PlannerNode(context=context, parameter_overrides=overrides,
+                                       namespace=namespace)
+        client = Client(context, namespace)
+        with spinning(context, [planner, client.node], executor_class):
+            try:
+                assert client.wait_matched(), 'planner not discovered'
+                assert client.wait('path') is not None, 'no startup plan'
+                yield planner, client
+            finally:
+                planner.stop()
+
+
+@contextlib.contextmanager
+def ros_context(domain_id=None, args=None):
+    """Yield a private, initialized rclpy context; shut it down afterwards."""
     context = rclpy.Context()
-    rclpy.init(context=context,
+    rclpy.init(context=context, args=args,
                domain_id=None if domain_id is None else int(domain_id))
-    overrides = [rclpy.parameter.Parameter(name, value=value)
-                 for name, value in (parameter_overrides or {}).items()]
-    planner = node_mod.PlannerNode(context=context, parameter_overrides=overrides)
-    client = Client(context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(planner)
-    executor.add_node(client.node)
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+@contextlib.contextmanager
+def spinning(context, nodes, executor_class=SingleThreadedExecutor):
+    """Spin ``nodes`` in one executor thread; stop any planner among them and destroy them."""
+    executor = executor_class(context=context)
+    for node in nodes:
+        executor.add_node(node)
     thread = threading.Thread(target=executor.spin, daemon=True)
     thread.start()
     try:
-        assert client.wait_matched(), 'planner not discovered'
-        assert client.wait('path') is not None, 'no startup plan'
-        yield planner, client
+        yield executor
     finally:
-        planner.stop()
+        for node in nodes:
+            if hasattr(node, 'stop'):
+                node.stop()
         executor.shutdown(timeout_sec=1.0)
         # The spin thread may still be in a callback (rclpy 7.1's shutdown does not wait):
         # let it finish before the node's publishers are destroyed.
         thread.join(2.0)
-        planner.destroy_node()
-        client.node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        for node in nodes:
+            node.destroy_node()
 
 
 def wait_idle(planner, timeout=TIMEOUT):
@@ -265,7 +296,7 @@ def status_values(status):
 def wait_status(client, after, predicate, timeout=TIMEOUT):
     """Return the first planner DiagnosticStatus after index ``after`` matching ``predicate``."""
     msg = client.wait('diagnostics', after, lambda m: bool(m.status) and m.status[0].name
-                      .startswith(NODE) and predicate(m.status[0]), timeout)
+                      .startswith(client.status_prefix) and predicate(m.status[0]), timeout)
     return None if msg is None else msg.status[0]
 
 
