@@ -130,7 +130,7 @@ def test_late_planner_gets_a_latched_obstacles_message():
 
 def test_qos_overrides_change_what_is_offered_over_dds():
     overrides = {'qos_overrides./obstacles.subscription.reliability': 'best_effort',
-                 'qos_overrides./planned_path.publisher.durability': 'volatile'}
+                 'qos_overrides./joint_trajectory.publisher.durability': 'volatile'}
     with planner_in_process(parameter_overrides=overrides) as (planner, client):
         node = client.node
 
@@ -142,8 +142,8 @@ def test_qos_overrides_change_what_is_offered_over_dds():
             node.get_subscriptions_info_by_topic, '/obstacles'))
         assert reliabilities == sorted([ReliabilityPolicy.BEST_EFFORT,
                                         ReliabilityPolicy.RELIABLE])
-        (path_pub,) = endpoints(node.get_publishers_info_by_topic, '/planned_path')
-        assert path_pub.qos_profile.durability == DurabilityPolicy.VOLATILE
+        (trajectory_pub,) = endpoints(node.get_publishers_info_by_topic, '/joint_trajectory')
+        assert trajectory_pub.qos_profile.durability == DurabilityPolicy.VOLATILE
         (goal_sub,) = endpoints(node.get_subscriptions_info_by_topic, '/goal_pose')
         assert goal_sub.qos_profile.reliability == ReliabilityPolicy.RELIABLE
         # A best effort obstacles publisher now connects too.
@@ -152,6 +152,10 @@ def test_qos_overrides_change_what_is_offered_over_dds():
         assert wait_until(lambda: pub.get_subscription_count() >= 1)
         assert planner.get_parameter(
             'qos_overrides./obstacles.subscription.reliability').value == 'best_effort'
+    # One node's overrides stay its own: the shared profiles are as before.
+    assert node_mod.LATCHED_QOS.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert shell.OBSTACLES_QOS.reliability == ReliabilityPolicy.RELIABLE
+    assert node_mod.STREAM_QOS.reliability == ReliabilityPolicy.RELIABLE
 
 
 # ---------------------------------------------------------------- parameters
@@ -234,7 +238,7 @@ def _get_plan(client, goal, start=None, frame='world'):
 
 def test_get_plan_answers_without_changing_the_published_plan():
     with planner_in_process(executor_class=MultiThreadedExecutor) as (planner, client):
-        assert wait_idle(planner)
+        assert wait_idle(planner) and client.wait('trajectory') is not None
         published, count = planner.store.plan, client.count('path')
         trajectory_count = client.count('trajectory')
         answer = _get_plan(client, GOAL, start=[0.0, 0.0, 0.0])

@@ -13,6 +13,7 @@ scene, goal, timers) and asks for a new plan.
 """
 
 import collections
+import copy
 import gc
 import os
 import signal
@@ -76,6 +77,17 @@ QOS_OVERRIDES_LATCHED = QoSOverridingOptions(policy_kinds=QOS_OVERRIDES.policy_k
 #: How many obstacles messages are remembered to drop the second copy of a sample that both
 #: obstacles subscriptions receive (a transient local publisher matches both).
 OBSTACLES_SEEN = 64
+
+
+def own_qos(profile: QoSProfile) -> QoSProfile:
+    """Return a copy of a shared profile for one publisher or subscription.
+
+    rclpy applies the ``qos_overrides.*`` parameters to the profile object it is given, in
+    place (``qos_overriding_options._override_qos_policy_with_param``): the module's
+    profiles and rclpy's ``qos_profile_sensor_data`` must not carry one node's overrides
+    into the next node of the process.
+    """
+    return copy.copy(profile)
 
 
 def _stamp_ns(stamp: Time) -> int:
@@ -219,7 +231,7 @@ class PlannerShell:
 
     def make_publisher(self, msg_type: type, topic: str, qos: QoSProfile) -> object:
         """Return a publisher of the interface (the managed node makes lifecycle ones)."""
-        return self.create_publisher(msg_type, topic, qos,
+        return self.create_publisher(msg_type, topic, own_qos(qos),
                                      qos_overriding_options=QOS_OVERRIDES)
 
     def create_interface(self, settings: Dict[str, object]) -> None:
@@ -237,19 +249,20 @@ class PlannerShell:
         self.pipeline = planning.Pipeline(self.store, self._output)
         self._obstacles_seen: collections.deque = collections.deque(maxlen=OBSTACLES_SEEN)
         self._subscriptions_made = [
-            self.create_subscription(PoseStamped, 'goal_pose', self._on_goal, GOAL_QOS,
-                                     qos_overriding_options=QOS_OVERRIDES),
+            self.create_subscription(PoseStamped, 'goal_pose', self._on_goal,
+                                     own_qos(GOAL_QOS), qos_overriding_options=QOS_OVERRIDES),
             # Two subscriptions (docs/interface.md, obstacles): the volatile one matches
             # every reliable publisher, the transient local one gets a latched publisher's
             # last message when this node starts later; a sample of a transient local
             # publisher reaches both and is applied once.
             self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles,
-                                     OBSTACLES_QOS, qos_overriding_options=QOS_OVERRIDES),
+                                     own_qos(OBSTACLES_QOS),
+                                     qos_overriding_options=QOS_OVERRIDES),
             self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles,
-                                     LATCHED_QOS,
+                                     own_qos(LATCHED_QOS),
                                      qos_overriding_options=QOS_OVERRIDES_LATCHED),
             self.create_subscription(PointCloud2, 'obstacle_cloud', self._on_cloud,
-                                     qos_profile_sensor_data,
+                                     own_qos(qos_profile_sensor_data),
                                      qos_overriding_options=QOS_OVERRIDES),
         ]
         self._services_made = [
