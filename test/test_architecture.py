@@ -31,7 +31,7 @@ ROS_MODULES = ('rclpy', 'rcl_interfaces', 'builtin_interfaces', 'std_msgs', 'std
 # rclpy.lifecycle.LifecycleNode) and its parameter table (descriptors are rcl_interfaces
 # messages). The node's other parts (inputs, planning, worker) are plain Python.
 ROS_SHELL = {'conversions': ROS_MODULES, 'node.shell': ROS_MODULES,
-             'node.managed': ('rclpy',), 'node.parameters': ('rcl_interfaces',)}
+             'node.managed': ('rclpy', 'lifecycle_msgs'), 'node.parameters': ('rcl_interfaces',)}
 # The node reaches the planning core through this one module only.
 NODE_DOOR = 'node.core'
 # The only imports inside functions: (module, imported module), each for start-up time or an

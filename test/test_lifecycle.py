@@ -5,11 +5,17 @@ configure -> activate -> deactivate -> cleanup and checks what the node publishe
 plans in each state.
 """
 
+import os
+import signal
+import subprocess
+import sys
+import tempfile
 import time
 
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 import numpy as np
+import pytest
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
@@ -39,6 +45,9 @@ def test_managed_planner_plans_only_while_active():
         with spinning(context, [planner, client.node], MultiThreadedExecutor):
             assert _state(client, get) == State.PRIMARY_STATE_UNCONFIGURED
             assert planner.store is None and planner.worker is None
+            # A transition the state does not have is refused; the node stays as it is.
+            assert not _change(client, change, Transition.TRANSITION_ACTIVATE)
+            assert _state(client, get) == State.PRIMARY_STATE_UNCONFIGURED
             # Parameters can be set while unconfigured; configure takes them.
             assert client.set_parameters(feed_speed=1.0)[0].successful
 
@@ -91,3 +100,50 @@ def test_configure_fails_on_a_bad_scene_file():
             assert planner._state_machine.current_state[1] == 'unconfigured'
         finally:
             planner.destroy_node()
+
+
+def _first_response(client, service, request, attempts=10):
+    """Return the response of a call without effect, retried until one arrives."""
+    for _ in range(attempts):
+        future = service.call_async(request)
+        if wait_until(future.done, timeout=2.0):
+            return future.result()
+    raise AssertionError('no response from %s' % service.srv_name)
+
+
+def test_the_installed_managed_planner_runs_the_lifecycle():
+    """``ros2 run mpemda_ros managed_planner``: the launcher in lib/mpemda_ros, over DDS."""
+    launcher = os.path.join(sys.prefix, 'lib', 'mpemda_ros', 'managed_planner')
+    if not os.path.exists(launcher):
+        pytest.skip('managed_planner not installed (run scripts/bootstrap.sh)')
+    with ros_context() as context:
+        client = Client(context)
+        change = client.node.create_client(ChangeState, '%s/change_state' % client.planner)
+        get = client.node.create_client(GetState, '%s/get_state' % client.planner)
+        process = subprocess.Popen([launcher], cwd=tempfile.gettempdir(),
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            with spinning(context, [client.node]):
+                assert change.wait_for_service(timeout_sec=3 * TIMEOUT)
+                # A service is "ready" once the client's requests reach it; its responses
+                # may still be dropped until the reply channel is matched too: retry calls
+                # without effect (get_state; activate, not available while unconfigured).
+                assert _first_response(client, get, GetState.Request()).current_state.id == \
+                    State.PRIMARY_STATE_UNCONFIGURED
+                assert not _first_response(client, change, ChangeState.Request(
+                    transition=Transition(id=Transition.TRANSITION_ACTIVATE))).success
+                assert _change(client, change, Transition.TRANSITION_CONFIGURE)
+                assert _change(client, change, Transition.TRANSITION_ACTIVATE)
+                msg = client.wait('path', 0, timeout=3 * TIMEOUT)
+                assert msg is not None
+                check_plan(path_of(msg), [20.0, 0.0, 0.0], paper_scene())
+                assert _change(client, change, Transition.TRANSITION_DEACTIVATE)
+                assert _state(client, get) == State.PRIMARY_STATE_INACTIVE
+            process.send_signal(signal.SIGTERM)
+            _, stderr = process.communicate(timeout=10.0)
+            assert process.returncode == 0, stderr
+            assert 'Traceback' not in stderr
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.communicate()

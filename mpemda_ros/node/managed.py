@@ -16,8 +16,9 @@ The executable ``managed_planner`` runs :class:`ManagedPlannerNode`, an
 * cleanup / shutdown: destroys the interface.
 """
 
-from typing import List, Optional
+from typing import Callable, List, Optional
 
+from lifecycle_msgs.srv import ChangeState
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import QoSProfile
 
@@ -32,6 +33,25 @@ class ManagedPlannerNode(shell.PlannerShell, LifecycleNode):
         LifecycleNode.__init__(self, NODE_NAME, **kwargs)
         self.declare_planner()
         self._active = False
+        # rclpy 7.1's ~/change_state callback raises RCLError ("Transition is not
+        # registered") for a transition that the current state does not have, e.g.
+        # `ros2 lifecycle set` activate while unconfigured; raised in the executor it ends
+        # the process. Refused instead (success false), as rclcpp's lifecycle node does.
+        service = self._service_change_state
+        service.callback = self._refusing_unavailable(service.callback)
+
+    def _refusing_unavailable(self, callback: Callable) -> Callable:
+        """Wrap the ~/change_state callback: an unavailable transition answers false."""
+        def change_state(request: ChangeState.Request, response: ChangeState.Response
+                         ) -> ChangeState.Response:
+            try:
+                return callback(request, response)
+            except Exception as error:  # noqa: B902  rclpy raises RCLError (private type)
+                self.get_logger().warning('transition %d (%r) refused: %s' % (
+                    request.transition.id, request.transition.label, error))
+                response.success = False
+                return response
+        return change_state
 
     def make_publisher(self, msg_type: type, topic: str, qos: QoSProfile) -> object:
         """Return a lifecycle publisher: it publishes only while the node is active."""
