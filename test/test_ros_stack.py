@@ -7,6 +7,7 @@ them only through topics and services, as other nodes of a stack would.
 import os
 import subprocess
 import sys
+import threading
 import time
 
 from geometry_msgs.msg import PoseStamped
@@ -26,7 +27,8 @@ import yaml
 
 from mpemda_ros import conversions as conv
 from mpemda_ros import node as node_mod
-from mpemda_ros.node import parameters, planning, shell
+from mpemda_ros.node import core, parameters, planning, shell
+from mpemda_ros.problem import PlanResult, PlanStatus
 from ros_helpers import (check_plan, Client, paper_scene, path_of, planner_in_process, ROOT,
                          ros_context, sphere_marker, spinning, status_values, TIMEOUT,
                          wait_idle, wait_status, wait_until)
@@ -280,32 +282,34 @@ def test_get_plan_start_rule():
 
 
 # ---------------------------------------------------------------- ~/cancel, --help
-def test_diagnostics_after_cancel_describe_the_published_plan():
+def test_diagnostics_after_cancel_describe_the_published_plan(monkeypatch):
     with planner_in_process() as (planner, client):
         assert wait_idle(planner)
         assert client.wait('diagnostics') is not None, 'diagnostics not matched'
         published = planner.store.plan
-        values = planning.diagnostic_values(None, published, False)
-        # AUTO sweeps 21 values of n: long enough to be cancelled while it runs.
+        started = threading.Event()
+
+        def until_cancelled(problem, cancel):
+            # A plan that runs until ~/cancel, with values unlike the published plan's.
+            started.set()
+            while not cancel():
+                time.sleep(0.01)
+            return PlanResult(status=PlanStatus.CANCELLED, reason='cancelled', variant='VS1',
+                              n=9.0, planning_ms=1234.0)
+        monkeypatch.setattr(core, 'plan', until_cancelled)
         diag = client.count('diagnostics')
-        assert client.set_parameters(variant='AUTO')[0].successful
-        deadline = time.monotonic() + 5.0
-        cancelled = False
-        while time.monotonic() < deadline and not cancelled:
-            cancelled = client.call(client.cancel_client, Trigger.Request()).success
-        if not cancelled:
-            pytest.skip('AUTO finished before ~/cancel reached it')
+        client.call(client.replan_client, Trigger.Request())
+        assert started.wait(TIMEOUT)
+        assert client.call(client.cancel_client, Trigger.Request()).success
         status = client.wait_diagnostic(diag, 'CANCELLED')
-        assert status is not None, [s.message for _, m in client.received['diagnostics'][diag:]
-                                    for s in m.status]
-        if planner.store.plan is not published:
-            pytest.skip('a plan was published before the cancel')
+        assert status is not None and planner.store.plan is published
         got = status_values(status)
-        for key in ('status', 'variant', 'n', 'J100', 'P_long', 'plan_input_seq',
-                    'plan_goal_stamp_ns'):
-            assert got[key] == conv.diagnostics_msg('OK', '', {key: values[key]}) \
-                .status[0].values[0].value, key
-        assert got['status'] == 'SUCCEEDED' and got['variant'] == 'ES3'
+        expected = conv.diagnostics_values(conv.diagnostics_msg(
+            'OK', '', planning.diagnostic_values(None, published, False)))
+        for key in ('status', 'variant', 'n', 'planning_ms', 'J100', 'P_long',
+                    'plan_input_seq', 'plan_goal_stamp_ns'):
+            assert got[key] == expected[key], key
+        assert (got['status'], got['variant']) == ('SUCCEEDED', 'ES3')
 
 
 @pytest.mark.parametrize('module, flag', [('mpemda_ros.node', '--help'),

@@ -23,6 +23,8 @@ Modules, from the inputs to the messages:
 ``shell``
     The rclpy node: publishers, subscriptions, services, timers, parameter callbacks, and
     :func:`main` with the process-level shutdown.
+``managed``
+    The same node as a lifecycle (managed) node, the executable ``managed_planner``.
 """
 
 from mpemda_ros.node.planning import FEED_STEP  # noqa: F401  (re-exported)

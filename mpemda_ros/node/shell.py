@@ -1,15 +1,25 @@
 """The rclpy shell of the node: parameters, topics, services, timers, threads and main().
 
 Everything that decides is plain Python in the other modules of this package; this module
-wires it to rclpy. Subscription, service and parameter callbacks run in the executor
-thread and only convert messages (:mod:`mpemda_ros.conversions`), store the newest inputs
+wires it to rclpy. Subscription, service and parameter callbacks run in the executor, one
+at a time (the node's default callback group), and only convert messages
+(:mod:`mpemda_ros.conversions`), store the newest inputs
 (:class:`~mpemda_ros.node.inputs.InputStore`) and wake the worker
-(:class:`~mpemda_ros.node.worker.Worker`); they never plan. Setpoints are streamed by an
-executor timer from arrays the worker prepared (:class:`~mpemda_ros.node.planning.Plan`).
+(:class:`~mpemda_ros.node.worker.Worker`); they never plan (but ``~/plan``, below).
+Setpoints are streamed by an executor timer from arrays the worker prepared
+(:class:`~mpemda_ros.node.planning.Plan`).
 
-Parameters: the on-set callback (:meth:`PlannerNode._check_parameters`) only validates;
-the post-set callback (:meth:`PlannerNode._apply_parameters`) applies the change (base
-scene, goal, timers) and asks for a new plan.
+Parameters: the pre-set callback (:meth:`PlannerShell._coerce_parameters`) gives a whole
+number for a double as that double; the on-set callback
+(:meth:`PlannerShell._check_parameters`) only validates; the post-set callback
+(:meth:`PlannerShell._apply_parameters`) applies the change (base scene, goal, timers) and
+asks for a new plan.
+
+:class:`PlannerShell` is the interface itself, shared by :class:`PlannerNode` (an rclpy
+``Node`` that creates it at construction) and the managed node
+(:mod:`mpemda_ros.node.managed`, a ``LifecycleNode`` that creates it at configure).
+``~/plan`` (nav_msgs/GetPlan) plans in its own callback group, beside the other callbacks
+in :func:`main`'s two-thread executor, and publishes nothing.
 """
 
 import collections
@@ -399,10 +409,12 @@ class PlannerShell:
     def _on_obstacles(self, msg: MarkerArray, info: Dict[str, int]) -> None:
         # The same sample on both obstacles subscriptions has the same source timestamp
         # and publication sequence number (rmw message info): the second copy is dropped.
+        # An rmw without a source timestamp (0) gives no key: nothing is dropped then.
         key = (info.get('source_timestamp'), info.get('publication_sequence_number'))
-        if key in self._obstacles_seen:
-            return
-        self._obstacles_seen.append(key)
+        if key[0]:
+            if key in self._obstacles_seen:
+                return
+            self._obstacles_seen.append(key)
         frame_id = str(self.store.settings['frame_id'])
         current = self.store.markers
         converted = self._convert('obstacles', conversions.apply_marker_array, current, msg,
