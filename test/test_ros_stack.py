@@ -262,6 +262,34 @@ def test_get_plan_answers_without_changing_the_published_plan():
         assert msg is not None and np.allclose(path_of(msg), path)
 
 
+def test_get_plan_does_not_block_the_topics(monkeypatch):
+    """While ~/plan plans, a goal_pose is taken and planned and its path published."""
+    real, entered, release = core.plan, threading.Event(), threading.Event()
+
+    def held(problem, cancel):
+        if threading.current_thread().name != 'mpemda_planner_worker':   # ~/plan's thread
+            entered.set()
+            assert release.wait(3 * TIMEOUT)
+        return real(problem, cancel)
+    with planner_in_process(executor_class=MultiThreadedExecutor) as (planner, client):
+        monkeypatch.setattr(core, 'plan', held)
+        assert client.plan_client.wait_for_service(timeout_sec=TIMEOUT)
+        default_goal = [20.0, 0.0, 0.0]
+        future = client.plan_client.call_async(GetPlan.Request(goal=pose(default_goal)))
+        try:
+            assert entered.wait(TIMEOUT), '~/plan did not start planning'
+            after = client.count('path')
+            client.publish_goal(GOAL)
+            msg = client.wait('path', after, lambda m: np.allclose(path_of(m)[-1], GOAL),
+                              timeout=3 * TIMEOUT)
+            assert msg is not None, 'goal_pose waited for ~/plan'
+            assert not future.done()
+        finally:
+            release.set()
+        assert wait_until(future.done, 3 * TIMEOUT)
+        check_plan(path_of(future.result().plan), default_goal, paper_scene())
+
+
 def test_get_plan_start_rule():
     start = [0.0, 0.0, 0.0]
     request = type('Request', (), {})()
