@@ -77,7 +77,7 @@ def test_the_copied_constants_are_the_paper_scenes(paper_scene):
     for o in paper['obstacles']:
         sizes[o['type']] = {k: v for k, v in o.items() if k not in ('name', 'type', 'pose')}
     assert sizes == scene_families.PAPER_SIZES
-    assert scene_families.NARROW_CLEARANCE == PlannerConfig().clearance
+    assert scene_families.NARROW_CLEARANCE == PlannerConfig().robot.clearance
 
 
 @pytest.mark.slow
@@ -177,7 +177,7 @@ def test_sensor_family(generated):
 @pytest.mark.slow
 def test_narrow_family(generated):
     """Two cuboids whose distance is the gap, 2 clearance + 0.4..1.5, the line in between."""
-    clearance = PlannerConfig().clearance
+    clearance = PlannerConfig().robot.clearance
     gaps = []
     for data in generated['narrow']:
         scene = _load(data)
