@@ -31,14 +31,16 @@ import numpy as np
 from mpemda_ros.bounds import CompletionBound, J_upper_bound, max_psi_lower_bound
 from mpemda_ros.evaluation import evaluate_path, path_length, paths_min_distance
 from mpemda_ros.planners import apf
+from mpemda_ros.planners.complete import plan_complete
 from mpemda_ros.planners.mpemda import plan_mpemda, plan_mpemda_batch
 from mpemda_ros.planners.registry import (PlannerFunction, register, registry,
                                           unknown_variant, unregister, variants)
 from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanResult, PlanStatus
-from mpemda_ros.refine import refine_path
+from mpemda_ros.refine import refine_path, TIME_LIMIT_MS
 
-__all__ = ['APF', 'AUTO', 'MPE_MDA', 'PRUNE_SPACING', 'cancel_requested', 'plan', 'plan_auto',
-           'register', 'registry', 'sweep', 'unknown_variant', 'unregister', 'variants']
+__all__ = ['APF', 'AUTO', 'COMPLETE', 'MPE_MDA', 'PRUNE_SPACING', 'cancel_requested', 'plan',
+           'plan_auto', 'register', 'registry', 'sweep', 'unknown_variant', 'unregister',
+           'variants']
 
 #: Families of the table: the MPE-MDA variants (the names that the batched walks of
 #: :func:`mpemda_ros.planners.mpemda.plan_mpemda_batch` take, hence the names that
@@ -48,12 +50,32 @@ APF = 'APF'
 #: The name (and family) of AUTO: all the MPE-MDA variants over their n grids.
 AUTO = 'AUTO'
 
+#: The name (and family) of the resolution-complete lattice planner.
+COMPLETE = 'COMPLETE'
+
 #: Sampling spacing of the candidates' path clearance bounds in the pruning of AUTO.
 PRUNE_SPACING = 0.1
+#: AUTO evaluates a candidate only while this much of the budget is left (s) (or the
+#: longest evaluation so far, if longer): the sweep of one candidate takes 2-20 ms.
+EVALUATION_RESERVE_S = 0.02
+#: The refinement's optimisation stops this long before the deadline (s): its
+#: verification (one honest evaluation) comes on top.
+REFINE_RESERVE_S = 0.03
 
 
 def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> PlanResult:
     """Plan a path for ``problem`` with the planner that its config names.
+
+    The request has ``config.time_budget`` seconds. AUTO is staged within it
+    (:func:`plan_auto`): the MPE-MDA grid, then the COMPLETE planner while no candidate is
+    feasible, then the refinement (``config.refine``) with the time left. COMPLETE searches
+    until the deadline. A single variant with ``config.fallback`` runs under the deadline
+    too, and when it finds no feasible path AUTO's staged search goes on with the time left
+    (``info['fallback']``, ``info['requested_variant']``); without the fallback it runs as
+    it is (its step caps bound it). ``info['stage']`` names the stage that found a
+    feasible path ('mpemda', 'apf', 'complete'; 'refine' when the refinement changed it,
+    the stage of its input in ``info['found_by']``) and ``info['first_feasible_ms']`` when
+    the first feasible path appeared, from the request (None when none did).
 
     Parameters
     ----------
@@ -76,14 +98,25 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
         reason = 'invalid problem: %s' % error
     if reason:
         return _invalid(problem, reason, started)
-    variant = problem.config.variant
-    result = registry()[variant](problem, cancel)
-    if variant != AUTO:
+    config = problem.config
+    variant = config.variant
+    clock = _Clock(started, started + config.time_budget, cancel)
+    if variant in variants(AUTO) + variants(COMPLETE):
+        result = _run_timed(problem, variant, clock)
+    else:
+        timed = config.fallback and variant not in variants(COMPLETE)
+        result = registry()[variant](problem, clock if timed else cancel)
         # The search alone (validation included), before the honest evaluation.
         result.info = dict(result.info, search_ms=(time.perf_counter() - started) * 1e3)
-        result = _finish(problem, result, started, body=problem.config.body_clearance,
+        result = _finish(problem, result, started, body=config.body_clearance,
                          failed_motion=True)
-    _apply_refinement(problem, result, cancel)
+        _note_feasible(result, clock, _stage_of(variant))
+        if timed:
+            _budget_spent(result, clock)
+            if not result.succeeded and result.status not in _FINAL:
+                result = _fall_back(problem, result, clock)
+    timed = variant in variants(AUTO) + variants(COMPLETE) or config.fallback
+    _apply_refinement(problem, result, cancel, clock if timed else None)
     result.planning_ms = (time.perf_counter() - started) * 1e3
     return result
 
@@ -119,20 +152,182 @@ def sweep(problem: PlanningProblem, variant: str, n_values: Optional[List[float]
     return best
 
 
-def plan_auto(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> PlanResult:
-    """Run all the MPE-MDA variants and keep the feasible path of highest J.
+def plan_auto(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
+              deadline: Optional[float] = None) -> PlanResult:
+    """Run all the MPE-MDA variants, then COMPLETE while none is feasible, within a deadline.
 
-    ES1-3 run over the n grid (``n_sweep``), VS1-3 with each n_1 of ``vs_n_set``; the
-    candidates that cannot win are pruned (:func:`_run_grid`). The result is finished
-    (evaluated), unlike a raw planner's.
+    Stage 'mpemda': ES1-3 run over the n grid (``n_sweep``), VS1-3 with each n_1 of
+    ``vs_n_set``; the candidates that cannot win are pruned (:func:`_run_grid`) and the
+    walks stop at the deadline. Stage 'complete' (``config.complete_stage``): only when no
+    candidate is feasible, :func:`mpemda_ros.planners.complete.plan_complete` searches until
+    the same deadline. The result is finished (evaluated), unlike a raw planner's: the
+    feasible path of highest J, else a failure whose reason starts 'no feasible path
+    within the budget' when the budget ran out or COMPLETE found none.
+
+    Parameters
+    ----------
+    problem : PlanningProblem
+        A validated request.
+    cancel : callable, optional
+        The caller's: True stops the search (CANCELLED).
+    deadline : float, optional
+        Absolute ``time.perf_counter()`` value; default now + ``config.time_budget``.
     """
     started = time.perf_counter()
-    results = _run_grid(problem, list(variants(MPE_MDA)), None, cancel, prune=True,
-                        vs_values=sorted(set(problem.config.vs_n_set)))
-    best = _select(problem, results, started)
+    if deadline is None:
+        deadline = started + problem.config.time_budget
+    return _staged(problem, _Clock(started, deadline, cancel))
+
+
+def _staged(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
+    """Run AUTO's stages 'mpemda' and 'complete' on the request's clock (see plan_auto)."""
+    started = time.perf_counter()
+    results = _run_grid(problem, list(variants(MPE_MDA)), None, clock, prune=True,
+                        vs_values=sorted(set(problem.config.vs_n_set)), clock=clock)
+    if not clock.cancelled:
+        for raw in results:
+            _budget_spent(raw, clock)
+    feasible = _feasible(results)
+    best = _select(problem, results, started, evaluate_failure=False)
     if best.variant:
         best.info = dict(best.info, auto=True)
+    if feasible or clock.cancelled:
+        if feasible:
+            best.info['stage'] = 'mpemda'
+            best.info['first_feasible_ms'] = clock.first_feasible_ms
+        return best
+    complete = None
+    if problem.config.complete_stage and clock.left() > 0.0:
+        complete = _run_complete(problem, clock)
+        if complete.succeeded or complete.status is PlanStatus.CANCELLED:
+            complete.sweep = tuple(results)
+            complete.info['auto'] = True
+            return complete
+    # No feasible path: the least violating candidate, with the whole-body clearance when
+    # there is time for it.
+    if clock.left() > EVALUATION_RESERVE_S:
+        _evaluate_selected(problem, best, False)
+    if complete is not None or clock.expired or clock.left() <= 0.0:
+        why = 'the budget of %g s ran out' % problem.config.time_budget \
+            if complete is None else complete.reason
+        best.reason = 'no feasible path within the budget (%s); %s' % (
+            why, best.reason or best.status.value)
+        best.status = PlanStatus.NO_PATH
+    best.info = dict(best.info, first_feasible_ms=None)
+    best.planning_ms = (time.perf_counter() - started) * 1e3
     return best
+
+
+def _run_complete(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
+    """Run COMPLETE until the request's deadline (the caller's cancel: CANCELLED)."""
+    offset = (time.perf_counter() - clock.started) * 1e3
+    result = plan_complete(problem, clock.user, clock.deadline)
+    first = result.info.get('first_feasible_ms')
+    result.info = dict(result.info, first_feasible_ms=None if first is None else
+                       first + offset)
+    return result
+
+
+def _plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
+                   deadline: Optional[float] = None) -> PlanResult:
+    """Plan with COMPLETE (see mpemda_ros.planners.complete) until ``deadline``.
+
+    The default deadline is now + ``config.time_budget``.
+    """
+    started = time.perf_counter()
+    if deadline is None:
+        deadline = started + problem.config.time_budget
+    return _run_complete(problem, _Clock(started, deadline, cancel))
+
+
+def _run_timed(problem: PlanningProblem, variant: str, clock: '_Clock') -> PlanResult:
+    """Run AUTO or COMPLETE on the request's clock (their results come evaluated)."""
+    if variant == AUTO:
+        return _staged(problem, clock)
+    return _run_complete(problem, clock)
+
+
+def _fall_back(problem: PlanningProblem, failed: PlanResult, clock: '_Clock') -> PlanResult:
+    """Go on with AUTO's staged search after a single variant found no feasible path."""
+    result = _staged(problem, clock) if clock.left() > 0.0 else failed
+    if not result.succeeded:
+        result = dataclasses.replace(failed, info=dict(failed.info))
+        result.reason = '%s; fallback to AUTO: no feasible path within the budget of %g s' % (
+            failed.reason or failed.status.value, problem.config.time_budget)
+        result.info['first_feasible_ms'] = None
+    result.info = dict(result.info, fallback=True, requested_variant=failed.variant)
+    return result
+
+
+class _Clock:
+    """The request's time budget and the caller's cancel callback.
+
+    Called, it is the cancel callback of the MPE-MDA walks: True when the caller asks to
+    stop (then ``cancelled``) or the deadline has passed (then ``expired``), so that the
+    walks stop at the deadline and a caller's cancel stays apart from the budget running
+    out. :meth:`user` is the caller's callback alone (COMPLETE keeps its own deadline).
+    """
+
+    def __init__(self, started: float, deadline: float,
+                 cancel: Optional[CancelCallback]) -> None:
+        self.started = started
+        self.deadline = deadline
+        self.cancel = cancel
+        self.cancelled = False
+        self.expired = False
+        self.first_feasible_ms: Optional[float] = None
+
+    def user(self) -> bool:
+        """Return whether the caller asked to stop."""
+        if not self.cancelled and self.cancel is not None and self.cancel():
+            self.cancelled = True
+        return self.cancelled
+
+    def __call__(self) -> bool:
+        """Return whether the caller asked to stop or the deadline has passed."""
+        if self.user():
+            return True
+        if not self.expired and time.perf_counter() > self.deadline:
+            self.expired = True
+        return self.expired
+
+    def left(self) -> float:
+        """Return the seconds left until the deadline (negative past it)."""
+        return self.deadline - time.perf_counter()
+
+    def found(self) -> None:
+        """Record the first feasible path of the request."""
+        if self.first_feasible_ms is None:
+            self.first_feasible_ms = (time.perf_counter() - self.started) * 1e3
+
+
+#: Statuses after which a request stops: no fallback.
+_FINAL = (PlanStatus.CANCELLED, PlanStatus.INVALID_INPUT)
+
+
+def _budget_spent(result: PlanResult, clock: _Clock) -> None:
+    """A walk stopped by the deadline (not by the caller) is a failure, not CANCELLED."""
+    if result.status is PlanStatus.CANCELLED and not clock.cancelled:
+        result.status = PlanStatus.NO_PATH
+        result.reason = 'stopped at the time budget after %d steps' % result.steps
+
+
+def _note_feasible(result: PlanResult, clock: _Clock, stage: str) -> None:
+    """Record the stage and the time of a feasible single-variant result."""
+    if result.succeeded and result.metrics is not None and result.metrics.feasible:
+        clock.found()
+        result.info = dict(result.info, stage=stage,
+                           first_feasible_ms=clock.first_feasible_ms)
+    else:
+        result.info = dict(result.info, first_feasible_ms=None)
+
+
+def _stage_of(variant: str) -> str:
+    """Return the stage name of a planner: its family, as 'mpemda', 'apf', 'complete'."""
+    for family, stage in ((MPE_MDA, 'mpemda'), (APF, 'apf'), (COMPLETE, 'complete')):
+        if variant in variants(family):
+            return stage
+    return variant.lower()
 
 
 def _finish(problem: PlanningProblem, result: PlanResult, started: float,
@@ -190,35 +385,46 @@ def _invalid(problem: PlanningProblem, reason: str, started: float) -> PlanResul
 
 
 def _apply_refinement(problem: PlanningProblem, result: PlanResult,
-                      cancel: Optional[CancelCallback]) -> None:
+                      cancel: Optional[CancelCallback], clock: Optional['_Clock'] = None
+                      ) -> None:
     """With ``config.refine``, replace a result's path by its J-optimal refinement.
 
     See :mod:`mpemda_ros.refine`. Only a SUCCEEDED result is refined (the refinement needs a
     feasible input); the refined path is kept only when the same honest evaluation
     (``evaluate_path(..., body=True)``) finds it no worse, and the status follows that
     evaluation. ``info`` gains ``J_before`` and ``J_after`` (both J x 100, as Table 4
-    prints them), ``refine_ms``, ``refined`` and ``refine_reason``.
+    prints them), ``refine_ms``, ``refined`` and ``refine_reason``; a refined path has
+    ``info['stage'] = 'refine'`` and the stage of its input in ``info['found_by']``. With a
+    ``clock`` the optimisation gets at most the time left less :data:`REFINE_RESERVE_S`
+    (for its verification), and none when that is not positive.
     """
     if not problem.config.refine:
         return
     J100 = result.metrics.J100 if result.metrics is not None else 0.0
     info = dict(J_before=J100, J_after=J100, refine_ms=0.0, refined=False,
                 refine_reason='not refined: status %s' % result.status.value)
-    if result.status is PlanStatus.SUCCEEDED and result.metrics is not None:
+    limit_ms = TIME_LIMIT_MS if clock is None else \
+        min(TIME_LIMIT_MS, (clock.left() - REFINE_RESERVE_S) * 1e3)
+    if result.status is PlanStatus.SUCCEEDED and limit_ms <= 0.0:
+        info['refine_reason'] = 'not refined: the time budget is spent'
+    elif result.status is PlanStatus.SUCCEEDED and result.metrics is not None:
         before = result.metrics if not np.isnan(result.metrics.min_body_clearance) else None
-        refined = refine_path(problem, result.path, before=before, cancel=cancel)
+        refined = refine_path(problem, result.path, before=before, cancel=cancel,
+                              time_limit_ms=limit_ms)
         info.update(refine_ms=refined.refine_ms, refined=refined.improved,
                     refine_reason=refined.reason)
         if refined.improved:
             result.path, result.metrics = refined.path, refined.metrics
             info['J_after'] = refined.metrics.J100
+            info.update(stage='refine', found_by=result.info.get('stage'))
             if not refined.metrics.feasible:
                 _mark_violation(problem, result)
     result.info = dict(result.info, **info)
 
 
 def _run_grid(problem: PlanningProblem, variant_names, n_values, cancel,
-              prune: bool = False, vs_values=None) -> List[PlanResult]:
+              prune: bool = False, vs_values=None,
+              clock: Optional['_Clock'] = None) -> List[PlanResult]:
     """Plan every (variant, n) of the grid and evaluate the results.
 
     ES variants run over ``n_values`` (default: the config's n grid); VS variants over
@@ -236,6 +442,9 @@ def _run_grid(problem: PlanningProblem, variant_names, n_values, cancel,
       (:mod:`mpemda_ros.bounds`).
 
     Skipped and abandoned candidates carry the cheap metrics and ``info['pruned'] = True``.
+    With a ``clock`` (AUTO's budget), a walk that reached its target is not evaluated
+    either when less time is left than :data:`EVALUATION_RESERVE_S` or the longest
+    evaluation so far (the deadline stays kept), and the first feasible one is recorded.
     """
     grid = problem.config.n_grid() if n_values is None else np.asarray(n_values, float)
     specs = [(variant, None if n is None else float(n)) for variant in variant_names
@@ -255,6 +464,7 @@ def _run_grid(problem: PlanningProblem, variant_names, n_values, cancel,
                 for raw, d in zip(raws, min_d)]
     bound = CompletionBound(problem)
     judged = set()
+    longest = [0.0]         # the longest evaluation so far (s)
 
     def judge(ended) -> None:
         # The walks that reached their target, best bound first. Coarse samples of all of
@@ -277,18 +487,22 @@ def _run_grid(problem: PlanningProblem, variant_names, n_values, cancel,
                 # subset of the evaluation's samples, so a lower bound of its max psi).
                 upper = J_upper_bound(problem, raw.path, max_psi_lower_bound(problem, raw.path),
                                       min_d_obs=coarse_high[index])
-            if bound.best_J > 0.0 and upper <= bound.best_J:
+            late = clock is not None and clock.left() < max(EVALUATION_RESERVE_S, longest[0])
+            if late or bound.best_J > 0.0 and upper <= bound.best_J:
                 raw.info['pruned'] = True
                 raw.metrics = evaluate_path(problem, raw.path, with_motion=False,
                                             min_d_obs=coarse_low[index])
-                raw.reason = 'not evaluated: J upper bound %.4f <= best J %.4f' % (
-                    upper, bound.best_J)
+                raw.reason = 'not evaluated: the time budget is spent' if late else \
+                    'not evaluated: J upper bound %.4f <= best J %.4f' % (upper, bound.best_J)
                 continue
             started = time.perf_counter()
             _finish(problem, raw, started, body=False)
             raw.info['eval_ms'] = raw.planning_ms
+            longest[0] = max(longest[0], raw.planning_ms / 1e3)
             if raw.status is PlanStatus.SUCCEEDED:
                 bound.best_J = max(bound.best_J, raw.metrics.J)
+                if clock is not None:
+                    clock.found()
 
     raws = plan_mpemda_batch(problem, specs, cancel, bound=bound, on_end=judge)
     for raw in raws:
@@ -310,15 +524,20 @@ def _search_start(raw: PlanResult) -> float:
     return time.perf_counter() - raw.info.get('search_ms', 0.0) / 1e3
 
 
-def _select(problem: PlanningProblem, results: List[PlanResult], started: float) -> PlanResult:
-    """Pick the feasible candidate of highest J (else the best-scoring infeasible one)."""
+def _select(problem: PlanningProblem, results: List[PlanResult], started: float,
+            evaluate_failure: bool = True) -> PlanResult:
+    """Pick the feasible candidate of highest J (else the best-scoring infeasible one).
+
+    The pick is evaluated with the whole-body clearance when the config asks for it; an
+    infeasible pick only with ``evaluate_failure`` (AUTO evaluates it once COMPLETE, its
+    next stage, has failed too, see :func:`_evaluate_selected`).
+    """
     if cancel_requested(results):
         best = PlanResult(status=PlanStatus.CANCELLED, reason='cancelled by the caller')
         best.sweep = tuple(results)
         best.planning_ms = (time.perf_counter() - started) * 1e3
         return best
-    feasible = [r for r in results if r.status is PlanStatus.SUCCEEDED and
-                not r.info.get('pruned') and r.metrics is not None and r.metrics.feasible]
+    feasible = _feasible(results)
     if feasible:
         best = max(feasible, key=lambda r: r.metrics.J)
     else:
@@ -331,15 +550,28 @@ def _select(problem: PlanningProblem, results: List[PlanResult], started: float)
             best.reason = 'no candidate meets all constraints; least violating: ' + \
                 (best.reason or best.status.value)
     best = dataclasses.replace(best)
-    evaluated = bool(feasible) and best.metrics is not None and \
-        not problem.config.body_clearance
-    if best.path is not None and len(best.path) >= 2 and not evaluated:
-        # With the whole-body clearance (the candidates were evaluated without it); a
-        # feasible winner without it already carries exactly these metrics.
-        best.metrics = evaluate_path(problem, best.path, body=problem.config.body_clearance)
+    if feasible or evaluate_failure:
+        _evaluate_selected(problem, best, bool(feasible))
     best.sweep = tuple(results)
     best.planning_ms = (time.perf_counter() - started) * 1e3
     return best
+
+
+def _feasible(results: List[PlanResult]) -> List[PlanResult]:
+    """Return the candidates that were evaluated and meet all the constraints of Eq. 8."""
+    return [r for r in results if r.status is PlanStatus.SUCCEEDED and
+            not r.info.get('pruned') and r.metrics is not None and r.metrics.feasible]
+
+
+def _evaluate_selected(problem: PlanningProblem, best: PlanResult, feasible: bool) -> None:
+    """Evaluate a selected candidate with the whole-body clearance when the config asks.
+
+    The candidates were evaluated without it; a feasible one without it already carries
+    exactly these metrics.
+    """
+    evaluated = feasible and best.metrics is not None and not problem.config.body_clearance
+    if best.path is not None and len(best.path) >= 2 and not evaluated:
+        best.metrics = evaluate_path(problem, best.path, body=problem.config.body_clearance)
 
 
 def cancel_requested(results: List[PlanResult]) -> bool:
@@ -380,4 +612,5 @@ register('APF1', family=APF)(apf.plan_apf1)
 register('APF2', family=APF)(apf.plan_apf2)
 register('APF3', family=APF)(apf.plan_apf3)
 register('APF4', family=APF)(apf.plan_apf4)
+register(COMPLETE, family=COMPLETE)(_plan_complete)
 register(AUTO, family=AUTO)(plan_auto)

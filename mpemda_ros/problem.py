@@ -93,6 +93,16 @@ class PlannerConfig:
         How VS picks n_{w+1} (docs/paper_notes.md, point 6): ``'greedy'`` (minimum E over the
         union of the caps: collapses to n = 1), ``'rate'`` (largest potential decrease per
         unit step length) or ``'lookahead'`` (the same over two steps).
+    time_budget : float
+        Seconds from the request to its result (> 0): AUTO, COMPLETE and the fallback
+        return the best feasible path found within it, or a failure within it plus 10 %
+        (:func:`mpemda_ros.pipeline.plan`).
+    fallback : bool
+        When the configured single variant finds no feasible path, go on with AUTO's
+        staged search within the same budget (False: the variant's result as it is).
+    complete_stage : bool
+        AUTO runs the COMPLETE planner (:mod:`mpemda_ros.planners.complete`) while no
+        MPE-MDA candidate is feasible (False: the MPE-MDA grid only).
     """
 
     variant: str = 'ES3'
@@ -115,6 +125,9 @@ class PlannerConfig:
     potential_join: str = 'paper'
     final_connection: str = 'paper'
     vs_rule: str = 'lookahead'
+    time_budget: float = 1.0
+    fallback: bool = True
+    complete_stage: bool = True
 
     def validate(self) -> Optional[str]:
         """Return None when the configuration is valid, else the reason it is not.
@@ -174,6 +187,14 @@ class PlannerConfig:
             return 'vs_rule must be greedy, rate or lookahead'
         if self.final_connection not in ('paper', 'in_range', 'endgame'):
             return 'final_connection must be paper, in_range or endgame'
+        if isinstance(self.time_budget, bool) or \
+                not isinstance(self.time_budget, (int, float)) or \
+                not math.isfinite(self.time_budget) or self.time_budget <= 0.0:
+            return 'time_budget must be a finite number of seconds > 0, got %r' % (
+                self.time_budget,)
+        for name in ('fallback', 'complete_stage'):
+            if not isinstance(getattr(self, name), bool):
+                return '%s must be a bool, got %r' % (name, getattr(self, name))
         return None
 
     def n_grid(self) -> np.ndarray:
