@@ -61,6 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help='run the variant over its n grid and keep the best feasible path')
     parser.add_argument('--refine', action='store_true',
                         help='apply the J-optimal refinement to the result')
+    parser.add_argument('--budget', type=float, metavar='S',
+                        default=PlannerConfig.time_budget,
+                        help='time budget of the request in seconds (AUTO, COMPLETE and the '
+                        'fallback keep it; default %(default)g)')
+    parser.add_argument('--fallback', action='store_true',
+                        help='when the variant finds no feasible path, go on with the staged '
+                        'search of AUTO within the budget (off: the variant as in the paper)')
     parser.add_argument('--json', action='store_true', help='print the result as JSON')
     parser.add_argument('--motion', action='store_true',
                         help='with --json: add the follow-the-leader motion')
@@ -105,7 +112,8 @@ def generate_scene_file(args: argparse.Namespace) -> int:
 def make_problem(scene, variant: str, n: float, args: argparse.Namespace) -> PlanningProblem:
     """Return the planning problem of a scene and the command-line options."""
     changes = dict(variant=variant, n=n, aim_distance=args.aim_distance,
-                   potential_join=args.join, clearance=args.clearance, refine=args.refine)
+                   potential_join=args.join, clearance=args.clearance, refine=args.refine,
+                   time_budget=args.budget, fallback=args.fallback)
     if args.n_sweep is not None:
         changes['n_sweep'] = tuple(args.n_sweep)
     config = PlannerConfig(**changes)

@@ -191,6 +191,8 @@ def _staged(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
     best = _select(problem, results, started, evaluate_failure=False)
     if best.variant:
         best.info = dict(best.info, auto=True)
+    # Whether the deadline stopped walks of the grid (the winner may then differ).
+    best.info['deadline_reached'] = clock.expired
     if feasible or clock.cancelled:
         if feasible:
             best.info['stage'] = 'mpemda'
@@ -250,10 +252,14 @@ def _run_timed(problem: PlanningProblem, variant: str, clock: '_Clock') -> PlanR
 def _fall_back(problem: PlanningProblem, failed: PlanResult, clock: '_Clock') -> PlanResult:
     """Go on with AUTO's staged search after a single variant found no feasible path."""
     result = _staged(problem, clock) if clock.left() > 0.0 else failed
-    if not result.succeeded:
+    if not result.succeeded and result.status is not PlanStatus.CANCELLED:
+        # The requested variant's own failure, with the fallback's reason.
+        auto = result
         result = dataclasses.replace(failed, info=dict(failed.info))
-        result.reason = '%s; fallback to AUTO: no feasible path within the budget of %g s' % (
-            failed.reason or failed.status.value, problem.config.time_budget)
+        result.reason = '%s; fallback to AUTO: %s' % (
+            failed.reason or failed.status.value,
+            auto.reason if auto is not failed else 'no time left in the budget of %g s' %
+            problem.config.time_budget)
         result.info['first_feasible_ms'] = None
     result.info = dict(result.info, fallback=True, requested_variant=failed.variant)
     return result

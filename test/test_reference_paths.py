@@ -5,6 +5,11 @@ earlier source tree on PYTHONPATH (its ``source``); this replays every stored (s
 variant) with the current code and compares status, reason, steps, winner, n, every path
 coordinate and the metrics P_long, max psi, min d_obs and J as ``float.hex`` strings (so
 that even the sign of a zero counts).
+
+The reference predates the time budget: its cases run without the fallback, AUTO without
+its COMPLETE stage and with a budget no run reaches. With the defaults (fallback, COMPLETE
+stage, a budget of 1 s) every case that was feasible is still the same, to the bit.
+COMPLETE itself is not stored: its anytime runs depend on the time they get.
 """
 
 import dataclasses
@@ -14,7 +19,7 @@ import os
 import numpy as np
 import pytest
 
-from mpemda_ros.pipeline import plan, variants
+from mpemda_ros.pipeline import COMPLETE, plan, variants
 from mpemda_ros.problem import PlannerConfig, PlanningProblem
 from mpemda_ros.scene import load_scene
 
@@ -24,6 +29,9 @@ with open(os.path.join(ROOT, 'test', 'data', 'reference_paths.json'), encoding='
 CASES = DATA['cases']
 METRICS = ('P_long', 'max_psi_deg', 'min_d_obs', 'J')
 _SCENES = {}
+#: The config of the stored behaviour: no fallback, no COMPLETE stage, no budget reached.
+AS_STORED = dict(fallback=False, complete_stage=False, time_budget=3600.0)
+FEASIBLE = [c for c in CASES if c['result']['status'] == 'SUCCEEDED']
 
 pytestmark = pytest.mark.slow
 
@@ -47,17 +55,14 @@ def test_the_reference_covers_every_variant_and_scene():
         assert set(case['config']) <= fields
         assert case['config']['body_clearance'] is False
         seen.append((case['scene'], case['config']['variant']))
-    assert sorted(seen) == sorted((scene, v) for scene in DATA['scenes'] for v in variants())
+    assert sorted(seen) == sorted((scene, v) for scene in DATA['scenes'] for v in variants()
+                                  if v != COMPLETE)
+    assert not set(AS_STORED) & set(DATA['cases'][0]['config'])
     for path in DATA['scenes'].values():
         assert os.path.isfile(os.path.join(ROOT, path))
 
 
-@pytest.mark.parametrize('case', CASES, ids=['%s-%s' % (c['scene'], c['config']['variant'])
-                                             for c in CASES])
-def test_plan_is_bit_identical_to_the_reference(case):
-    problem = PlanningProblem.from_scene(_scene(case['scene']), PlannerConfig(**case['config']))
-    result = plan(problem)
-    expected = case['result']
+def _assert_as_stored(result, expected):
     assert result.status.value == expected['status']
     assert result.reason == expected['reason']
     assert result.variant == expected['variant']
@@ -69,3 +74,31 @@ def test_plan_is_bit_identical_to_the_reference(case):
     path = [[_hex(v) for v in point] for point in np.asarray(result.path, float)]
     assert len(path) == len(expected['path'])
     assert path == expected['path']
+
+
+def _ids(cases):
+    return ['%s-%s' % (c['scene'], c['config']['variant']) for c in cases]
+
+
+@pytest.mark.parametrize('case', CASES, ids=_ids(CASES))
+def test_plan_is_bit_identical_to_the_reference(case):
+    config = PlannerConfig(**dict(case['config'], **AS_STORED))
+    result = plan(PlanningProblem.from_scene(_scene(case['scene']), config))
+    _assert_as_stored(result, case['result'])
+
+
+@pytest.mark.parametrize('case', FEASIBLE, ids=_ids(FEASIBLE))
+def test_feasible_cases_are_unchanged_with_the_defaults(case):
+    """The budget, the fallback and the COMPLETE stage leave a feasible result as it was.
+
+    Unless the budget cut AUTO's walks on a loaded machine (the result says so).
+    """
+    problem = PlanningProblem.from_scene(_scene(case['scene']), PlannerConfig(**case['config']))
+    result = plan(problem)
+    if result.info.get('deadline_reached'):
+        pytest.skip('the budget of %g s ran out on this machine' % problem.config.time_budget)
+    _assert_as_stored(result, case['result'])
+    assert result.info['stage'] == ('apf' if case['config']['variant'].startswith('APF')
+                                    else 'mpemda')
+    assert 'fallback' not in result.info
+    assert 0.0 <= result.info['first_feasible_ms'] <= result.planning_ms
