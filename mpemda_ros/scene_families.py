@@ -17,8 +17,18 @@ Families:
 - ``narrow``: two large cuboids on either side of the line K -> goal whose parallel faces
   leave a gap of ``2 * clearance + 0.4 .. 1.5`` that the path must thread.
 
-No obstacle (nor cloud) comes within :data:`EXCLUSION` of the straight run (the segment
-start -> K) or of the goal: measured with the scene's own exact distance d_obs (Section
+Constructed scenes (``constructed(name)``, :data:`CONSTRUCTED`; no walls, the same start and
+feed, the goal at (19, 0, 0) unless said): scenes where every MPE-MDA walk fails, greedy as
+it is (docs/paper_notes.md, point 5), and the resolution-complete search does not:
+
+- ``pocket``: a square tube around the line K -> goal, closed in its middle (a cup open
+  toward the knee, another toward the goal); the way around the tube is free.
+- ``gap``: a plate across the line K -> goal with one square hole (side 2) off the line.
+- ``behind``: the goal 3.5 behind a 3 x 6 x 6 block centred on the line K -> goal.
+- ``enclosed``: the goal (18, 0, 0) inside a closed shell of six plates: no path exists.
+
+No obstacle (nor cloud) of a family comes within :data:`EXCLUSION` of the straight run (the
+segment start -> K) or of the goal: measured with the scene's own exact distance d_obs (Section
 II.C; the segment by its guaranteed lower bound :meth:`Scene.segment_distance`), and a draw
 that violates it is rejected and drawn again.
 """
@@ -31,8 +41,8 @@ import numpy as np
 
 from mpemda_ros.scene import Pose, Scene, scene_from_dict
 
-__all__ = ['FAMILIES', 'generate', 'EXCLUSION', 'GOAL_BOX', 'PAPER_WALLS', 'PAPER_SIZES',
-           'PRIMITIVE_TYPES', 'NARROW_CLEARANCE', 'NARROW_EXTRA']
+__all__ = ['CONSTRUCTED', 'FAMILIES', 'constructed', 'generate', 'EXCLUSION', 'GOAL_BOX',
+           'PAPER_WALLS', 'PAPER_SIZES', 'PRIMITIVE_TYPES', 'NARROW_CLEARANCE', 'NARROW_EXTRA']
 
 #: The paper's start, straight feed length and knee K = start + straight_length * X.
 START = (0.0, 0.0, 0.0)
@@ -351,3 +361,74 @@ def generate(family: str, seed: int) -> Dict[str, Any]:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError('the seed must be a non-negative integer, got %r' % (seed,))
     return _FAMILIES[family](np.random.default_rng(int(seed)))
+
+
+def _box(centre, size) -> Dict[str, Any]:
+    """Return the mapping of an axis-aligned cuboid centred at ``centre``."""
+    return {'type': 'cuboid', 'size': [float(v) for v in size],
+            'pose': {'xyz': [float(v) for v in centre], 'rpy': [0.0, 0.0, 0.0]}}
+
+
+def _constructed_scene(boxes, goal) -> Dict[str, Any]:
+    """Return a scene mapping of cuboids ``(centre, size)``, without walls."""
+    return {'frame_id': 'world', 'start': list(START), 'straight_length': STRAIGHT_LENGTH,
+            'goal': [float(v) for v in goal], 'walls': [],
+            'obstacles': [dict({'name': 'Box%d' % (i + 1)}, **_box(*b))
+                          for i, b in enumerate(boxes)]}
+
+
+def _pocket() -> Dict[str, Any]:
+    half, thick, x0, x1 = 2.0, 0.5, 11.0, 15.0
+    middle, length, span = 0.5 * (x0 + x1), x1 - x0, 2.0 * half + thick
+    return _constructed_scene([((middle, 0, 0), (thick, span, span)),
+                               ((middle, half, 0), (length, thick, span)),
+                               ((middle, -half, 0), (length, thick, span)),
+                               ((middle, 0, half), (length, span, thick)),
+                               ((middle, 0, -half), (length, span, thick))], (19.0, 0.0, 0.0))
+
+
+def _gap() -> Dict[str, Any]:
+    x, thick, extent, hole_y, side = 13.0, 0.5, 6.0, 2.0, 2.0
+    s = side / 2.0
+    below, above = hole_y - s + extent, extent - hole_y - s       # the plate's two sides
+    return _constructed_scene(
+        [((x, (hole_y - s - extent) / 2, 0), (thick, below, 2 * extent)),
+         ((x, (hole_y + s + extent) / 2, 0), (thick, above, 2 * extent)),
+         ((x, hole_y, (s + extent) / 2), (thick, side, extent - s)),
+         ((x, hole_y, -(s + extent) / 2), (thick, side, extent - s))], (19.0, 0.0, 0.0))
+
+
+def _behind() -> Dict[str, Any]:
+    return _constructed_scene([((14.0, 0, 0), (3.0, 6.0, 6.0))], (19.0, 0.0, 0.0))
+
+
+def _enclosed() -> Dict[str, Any]:
+    c, r, t = np.array([18.0, 0.0, 0.0]), 1.5, 0.3
+    plates = []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            centre = c.copy()
+            centre[axis] += sign * r
+            size = [2 * r + t] * 3
+            size[axis] = t
+            plates.append((centre, size))
+    return _constructed_scene(plates, c)
+
+
+_CONSTRUCTED = {'pocket': _pocket, 'gap': _gap, 'behind': _behind, 'enclosed': _enclosed}
+#: The names of the constructed scenes, in the order of the module docstring.
+CONSTRUCTED = tuple(_CONSTRUCTED)
+
+
+def constructed(name: str) -> Dict[str, Any]:
+    """Return a constructed scene (module docstring) as a YAML scene mapping.
+
+    Raises
+    ------
+    ValueError
+        For an unknown name.
+    """
+    if name not in _CONSTRUCTED:
+        raise ValueError('unknown constructed scene %r (known: %s)' % (
+            name, ', '.join(CONSTRUCTED)))
+    return _CONSTRUCTED[name]()

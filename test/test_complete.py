@@ -21,7 +21,8 @@ from mpemda_ros.problem import PlanningProblem, PlanStatus
 from mpemda_ros.planners.complete import (
     build_lattice, CLEARANCE_MARGIN, plan_complete, PSI_MARGIN_DEG, segments_clear,
     turn_limit)
-from mpemda_ros.scene import Cuboid, HalfSpace, load_scene, Pose, Scene, Sphere
+from mpemda_ros.scene import Cuboid, HalfSpace, load_scene, Pose, Scene, scene_from_dict, Sphere
+from mpemda_ros.scene_families import constructed
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')
@@ -30,6 +31,8 @@ PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')
 BUDGET_S = 20.0
 FEED_STEP = 0.05
 WALKS = ('ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3', 'AUTO')
+#: The walks alone: no fallback of a single variant, no COMPLETE stage in AUTO.
+WALKS_ONLY = dict(fallback=False, complete_stage=False)
 
 
 def box(centre, size):
@@ -53,36 +56,18 @@ PAPER_WALLS = (wall((0, -4, 0), (0, 1, 0)), wall((0, 6, 0), (0, -1, 0)),
 
 
 def pocket_scene():
-    """A square tube around the line knee-goal, closed in its middle.
-
-    Its front half is a cup open toward the knee (the forward walks run into it), its back
-    half a cup open toward the goal (so do the backward walks); the way around the tube is
-    free.
-    """
-    half, thick, x0, x1 = 2.0, 0.5, 11.0, 15.0
-    middle, length, span = 0.5 * (x0 + x1), x1 - x0, 2.0 * half + thick
-    return scene_of([box((middle, 0, 0), (thick, span, span)),
-                     box((middle, half, 0), (length, thick, span)),
-                     box((middle, -half, 0), (length, thick, span)),
-                     box((middle, 0, half), (length, span, thick)),
-                     box((middle, 0, -half), (length, span, thick))], (19.0, 0.0, 0.0))
+    """The constructed scene ``pocket`` (mpemda_ros.scene_families)."""
+    return scene_from_dict(constructed('pocket'))
 
 
 def gap_scene():
-    """A plate across the line knee-goal with one square hole (side 2) off the line."""
-    x, thick, extent, hole_y, side = 13.0, 0.5, 6.0, 2.0, 2.0
-    s = side / 2.0
-    below, above = hole_y - s + extent, extent - hole_y - s       # the plate's two sides
-    return scene_of([box((x, (hole_y - s - extent) / 2, 0), (thick, below, 2 * extent)),
-                     box((x, (hole_y + s + extent) / 2, 0), (thick, above, 2 * extent)),
-                     box((x, hole_y, (s + extent) / 2), (thick, side, extent - s)),
-                     box((x, hole_y, -(s + extent) / 2), (thick, side, extent - s))],
-                    (19.0, 0.0, 0.0))
+    """The constructed scene ``gap``: a plate with one square hole (side 2) at y = 2."""
+    return scene_from_dict(constructed('gap'))
 
 
 def behind_scene():
-    """The goal 3.5 behind a 3 x 6 x 6 block centred on the line knee-goal."""
-    return scene_of([box((14.0, 0, 0), (3.0, 6.0, 6.0))], (19.0, 0.0, 0.0))
+    """The constructed scene ``behind``."""
+    return scene_from_dict(constructed('behind'))
 
 
 def planar_scene():
@@ -97,17 +82,8 @@ def planar_scene():
 
 
 def enclosed_scene():
-    """The goal inside a closed shell of six plates: no path exists."""
-    c, r, t = np.array([18.0, 0.0, 0.0]), 1.5, 0.3
-    plates = []
-    for axis in range(3):
-        for sign in (-1.0, 1.0):
-            centre = c.copy()
-            centre[axis] += sign * r
-            size = [2 * r + t] * 3
-            size[axis] = t
-            plates.append(box(centre, size))
-    return scene_of(plates, c)
+    """The constructed scene ``enclosed``: no path exists."""
+    return scene_from_dict(constructed('enclosed'))
 
 
 def paper_like_scene(seed):
@@ -171,7 +147,7 @@ def constructed_results():
 def test_the_walks_fail_where_complete_finds_a_path(constructed_results, name):
     problem, result = constructed_results[name]
     for variant in WALKS:
-        walk = plan(problem_of(problem.scene, variant=variant))
+        walk = plan(problem_of(problem.scene, variant=variant, **WALKS_ONLY))
         assert walk.status is not PlanStatus.SUCCEEDED, (variant, walk.reason)
     assert_honest(problem, result)
 
@@ -318,8 +294,8 @@ def test_the_search_finds_the_one_passage_at_its_resolution(monkeypatch, weight)
     hand, _ = _hand_path(problem)
     if weight is None:
         for variant in WALKS:
-            assert plan(problem_of(problem.scene, variant=variant)).status is not \
-                PlanStatus.SUCCEEDED
+            assert plan(problem_of(problem.scene, variant=variant, **WALKS_ONLY)).status \
+                is not PlanStatus.SUCCEEDED
         weight = complete.FIRST_WEIGHT
     else:
         monkeypatch.setattr(complete, 'FIRST_WEIGHT', weight)
