@@ -312,7 +312,7 @@ _FINAL = (PlanStatus.CANCELLED, PlanStatus.INVALID_INPUT)
 
 
 def _budget_spent(result: PlanResult, clock: _Clock) -> None:
-    """A walk stopped by the deadline (not by the caller) is a failure, not CANCELLED."""
+    """Make a walk stopped by the deadline (not by the caller) a failure, not CANCELLED."""
     if result.status is PlanStatus.CANCELLED and not clock.cancelled:
         result.status = PlanStatus.NO_PATH
         result.reason = 'stopped at the time budget after %d steps' % result.steps

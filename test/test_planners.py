@@ -29,9 +29,9 @@ def sweeps(paper_scene, problem_for):
 
 
 def test_the_registry_lists_the_papers_planners_and_auto():
-    """Independent truth: the ten algorithms of Table 4 and AUTO, in the table's order."""
+    """Independent truth: the ten algorithms of Table 4, COMPLETE and AUTO, in order."""
     assert variants() == ('ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3', 'APF1', 'APF2', 'APF3',
-                          'APF4', 'AUTO')
+                          'APF4', 'COMPLETE', 'AUTO')
     assert variants(MPE_MDA) == ('ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3')
     assert variants('APF') == ('APF1', 'APF2', 'APF3', 'APF4')
     assert tuple(registry()) == variants()
@@ -52,7 +52,7 @@ def test_a_new_planner_is_one_registration(paper_scene, problem_for, capsys):
     register('TOY', family='toy')(toy)
     try:
         assert variants()[-1] == 'TOY' and variants('toy') == ('TOY',)
-        result = plan(problem_for(paper_scene, variant='TOY'))
+        result = plan(problem_for(paper_scene, variant='TOY', fallback=False))
         assert calls == ['TOY'] and result.variant == 'TOY' and result.steps == 1
         # The pipeline evaluated the toy's path: P_long of start -> knee -> goal.
         knee = paper_scene.start + np.array([paper_scene.straight_length, 0.0, 0.0])
@@ -264,7 +264,8 @@ def test_invalid_problem_is_a_status(paper_scene):
 
 
 def test_step_cap_is_no_path(paper_scene, problem_for):
-    result = plan(problem_for(paper_scene, variant='ES3', n=1.5, max_steps=3))
+    result = plan(problem_for(paper_scene, variant='ES3', n=1.5, max_steps=3,
+                              fallback=False))
     assert result.status is PlanStatus.NO_PATH and 'step cap' in result.reason
 
 
@@ -305,7 +306,8 @@ def test_unreachable_limit_is_reported(paper_scene, problem_for):
 def test_empty_scene_goes_straight():
     scene = empty_scene()
     problem = PlanningProblem(scene=scene, start=np.zeros(3), goal=scene.goal,
-                              straight_length=7.0, config=PlannerConfig(variant='ES1', n=1.0))
+                              straight_length=7.0,
+                              config=PlannerConfig(variant='ES1', n=1.0, fallback=False))
     result = plan(problem)
     assert result.status is PlanStatus.LIMIT_VIOLATED    # straight: J's (P_long - 20) is 0
     assert result.metrics.max_psi_deg < 1e-6
