@@ -101,10 +101,12 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
     config = problem.config
     variant = config.variant
     clock = _Clock(started, started + config.time_budget, cancel)
-    if variant in variants(AUTO) + variants(COMPLETE):
+    staged = variant in variants(AUTO) + variants(COMPLETE)
+    # A single variant without the fallback runs as it always did: no deadline.
+    timed = staged or config.fallback
+    if staged:
         result = _run_timed(problem, variant, clock)
     else:
-        timed = config.fallback and variant not in variants(COMPLETE)
         result = registry()[variant](problem, clock if timed else cancel)
         # The search alone (validation included), before the honest evaluation.
         result.info = dict(result.info, search_ms=(time.perf_counter() - started) * 1e3)
@@ -115,7 +117,6 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
             _budget_spent(result, clock)
             if not result.succeeded and result.status not in _FINAL:
                 result = _fall_back(problem, result, clock)
-    timed = variant in variants(AUTO) + variants(COMPLETE) or config.fallback
     _apply_refinement(problem, result, cancel, clock if timed else None)
     result.planning_ms = (time.perf_counter() - started) * 1e3
     return result
@@ -160,9 +161,10 @@ def plan_auto(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
     ``vs_n_set``; the candidates that cannot win are pruned (:func:`_run_grid`) and the
     walks stop at the deadline. Stage 'complete' (``config.complete_stage``): only when no
     candidate is feasible, :func:`mpemda_ros.planners.complete.plan_complete` searches until
-    the same deadline. The result is finished (evaluated), unlike a raw planner's: the
-    feasible path of highest J, else a failure whose reason starts 'no feasible path
-    within the budget' when the budget ran out or COMPLETE found none.
+    the same deadline; with ``config.complete_improve`` also after a feasible candidate,
+    to raise J with the time left. The result is finished (evaluated), unlike a raw
+    planner's: the feasible path of highest J, else a failure whose reason starts 'no
+    feasible path within the budget' when the budget ran out or COMPLETE found none.
 
     Parameters
     ----------
@@ -197,6 +199,8 @@ def _staged(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
         if feasible:
             best.info['stage'] = 'mpemda'
             best.info['first_feasible_ms'] = clock.first_feasible_ms
+            if problem.config.complete_improve and clock.left() > 0.0:
+                best = _improve(problem, best, clock)
         return best
     complete = None
     if problem.config.complete_stage and clock.left() > 0.0:
@@ -218,6 +222,27 @@ def _staged(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
     best.info = dict(best.info, first_feasible_ms=None)
     best.planning_ms = (time.perf_counter() - started) * 1e3
     return best
+
+
+def _improve(problem: PlanningProblem, best: PlanResult, clock: '_Clock') -> PlanResult:
+    """Run COMPLETE with the time left and keep its path when its J is higher.
+
+    The request's first feasible path stays the MPE-MDA one (``first_feasible_ms``).
+    """
+    complete = _run_complete(problem, clock)
+    if complete.status is PlanStatus.CANCELLED:
+        complete.sweep = best.sweep
+        return complete
+    better = complete.succeeded and complete.metrics.feasible and \
+        complete.metrics.J > best.metrics.J
+    best.info['complete_J'] = complete.metrics.J if complete.succeeded else None
+    if not better:
+        return best
+    complete.sweep = best.sweep
+    complete.info = dict(complete.info, auto=True, first_feasible_ms=best.info[
+        'first_feasible_ms'], complete_first_feasible_ms=complete.info['first_feasible_ms'],
+        deadline_reached=best.info['deadline_reached'])
+    return complete
 
 
 def _run_complete(problem: PlanningProblem, clock: '_Clock') -> PlanResult:

@@ -103,6 +103,9 @@ class PlannerConfig:
     complete_stage : bool
         AUTO runs the COMPLETE planner (:mod:`mpemda_ros.planners.complete`) while no
         MPE-MDA candidate is feasible (False: the MPE-MDA grid only).
+    complete_improve : bool
+        AUTO also runs COMPLETE after a feasible MPE-MDA candidate, until the deadline, and
+        keeps its path when its J is higher (off by default: it spends the whole budget).
     """
 
     variant: str = 'ES3'
@@ -128,6 +131,7 @@ class PlannerConfig:
     time_budget: float = 1.0
     fallback: bool = True
     complete_stage: bool = True
+    complete_improve: bool = False
 
     def validate(self) -> Optional[str]:
         """Return None when the configuration is valid, else the reason it is not.
@@ -192,7 +196,7 @@ class PlannerConfig:
                 not math.isfinite(self.time_budget) or self.time_budget <= 0.0:
             return 'time_budget must be a finite number of seconds > 0, got %r' % (
                 self.time_budget,)
-        for name in ('fallback', 'complete_stage'):
+        for name in ('fallback', 'complete_stage', 'complete_improve'):
             if not isinstance(getattr(self, name), bool):
                 return '%s must be a bool, got %r' % (name, getattr(self, name))
         return None

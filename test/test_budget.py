@@ -178,7 +178,26 @@ def test_an_invalid_budget_is_invalid_input(paper_problem, budget):
     assert result.status is PlanStatus.INVALID_INPUT and 'time_budget' in result.reason
 
 
-@pytest.mark.parametrize('field', ['fallback', 'complete_stage'])
+@pytest.mark.parametrize('field', ['fallback', 'complete_stage', 'complete_improve'])
 def test_the_flags_must_be_bools(field):
     assert PlannerConfig(**{field: 1}).validate() == '%s must be a bool, got 1' % field
     assert PlannerConfig(**{field: False}).validate() is None
+
+
+def test_complete_improve_keeps_the_higher_J(paper_problem):
+    """With complete_improve AUTO returns the better of its grid's winner and COMPLETE's."""
+    grid = plan(PlanningProblem.from_scene(paper_problem.scene, variant='AUTO'))
+    problem = PlanningProblem.from_scene(paper_problem.scene, variant='AUTO',
+                                         complete_improve=True, time_budget=2.0)
+    result = plan(problem)
+    assert_publishable(problem, result)
+    if grid.info['deadline_reached'] or result.info['deadline_reached']:
+        pytest.skip('the budget ran out on this machine')
+    assert result.metrics.J >= grid.metrics.J
+    if result.variant == 'COMPLETE':
+        assert result.info['stage'] == 'complete'
+        assert result.info['first_feasible_ms'] <= result.info['complete_first_feasible_ms']
+    else:
+        assert np.array_equal(result.path, grid.path) and result.info['stage'] == 'mpemda'
+        J = result.info['complete_J']
+        assert J is None or J <= result.metrics.J
