@@ -58,6 +58,9 @@ PRUNE_SPACING = 0.1
 #: AUTO evaluates a candidate only while this much of the budget is left (s) (or the
 #: longest evaluation so far, if longer): the sweep of one candidate takes 2-20 ms.
 EVALUATION_RESERVE_S = 0.02
+#: The share of the budget left that AUTO's walks get while none of them is feasible (with
+#: the COMPLETE stage; without it, or once one is feasible, they have the whole budget).
+GRID_SHARE = 0.5
 #: The refinement's optimisation stops this long before the deadline (s): its
 #: verification (one honest evaluation) comes on top.
 REFINE_RESERVE_S = 0.03
@@ -184,6 +187,11 @@ def plan_auto(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
 def _staged(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
     """Run AUTO's stages 'mpemda' and 'complete' on the request's clock (see plan_auto)."""
     started = time.perf_counter()
+    if problem.config.complete_stage:
+        # While no candidate is feasible the walks get a share of the time left: COMPLETE
+        # the rest (its first feasible path takes 5-40 ms on most scenes of the paper's
+        # kind, while a grid without one may run for seconds).
+        clock.grid_limit = started + GRID_SHARE * clock.left()
     results = _run_grid(problem, list(variants(MPE_MDA)), None, clock, prune=True,
                         vs_values=sorted(set(problem.config.vs_n_set)), clock=clock)
     if not clock.cancelled:
@@ -294,9 +302,13 @@ class _Clock:
     """The request's time budget and the caller's cancel callback.
 
     Called, it is the cancel callback of the MPE-MDA walks: True when the caller asks to
-    stop (then ``cancelled``) or the deadline has passed (then ``expired``), so that the
-    walks stop at the deadline and a caller's cancel stays apart from the budget running
-    out. :meth:`user` is the caller's callback alone (COMPLETE keeps its own deadline).
+    stop (then ``cancelled``) or the walks must stop for the budget (then ``expired``), so
+    that a caller's cancel stays apart from the budget running out. The walks check it
+    once per step (ES) or per lockstep round (VS), and a VS round may take a few hundred
+    ms, so they stop when the next check would come past the limit at the pace seen so far
+    (now + the longest interval between two checks); the limit is the deadline, or
+    :attr:`grid_limit` while no candidate is feasible. :meth:`user` is the caller's
+    callback alone (COMPLETE keeps its own deadline).
     """
 
     def __init__(self, started: float, deadline: float,
@@ -307,6 +319,10 @@ class _Clock:
         self.cancelled = False
         self.expired = False
         self.first_feasible_ms: Optional[float] = None
+        #: The walks' limit while no candidate is feasible (None: the deadline).
+        self.grid_limit: Optional[float] = None
+        self._last: Optional[float] = None
+        self._longest = 0.0
 
     def user(self) -> bool:
         """Return whether the caller asked to stop."""
@@ -315,10 +331,17 @@ class _Clock:
         return self.cancelled
 
     def __call__(self) -> bool:
-        """Return whether the caller asked to stop or the deadline has passed."""
+        """Return whether the caller asked to stop or the walks must stop for the budget."""
         if self.user():
             return True
-        if not self.expired and time.perf_counter() > self.deadline:
+        now = time.perf_counter()
+        if self._last is not None:
+            self._longest = max(self._longest, now - self._last)
+        self._last = now
+        limit = self.deadline
+        if self.grid_limit is not None and self.first_feasible_ms is None:
+            limit = min(limit, self.grid_limit)
+        if not self.expired and now + self._longest > limit:
             self.expired = True
         return self.expired
 
