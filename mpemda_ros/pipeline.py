@@ -10,6 +10,12 @@ problem (INVALID_INPUT) and never hangs (step caps, ``cancel`` checked at every 
 them and prunes the candidates that cannot win (the bounds of J in :mod:`mpemda_ros.bounds`);
 both pick the winner with the same selection (feasible, highest J).
 
+A request has ``config.time_budget`` seconds. AUTO is staged within it: the MPE-MDA grid
+(stopped at the deadline, or at :data:`GRID_SHARE` of it while no candidate is feasible),
+then COMPLETE (:mod:`mpemda_ros.planners.complete`, resolution-complete) only while no
+candidate is feasible, then the refinement with the time left. A single variant with
+``config.fallback`` goes on with those stages when it finds no feasible path.
+
 The table of planners is at the end of this module: one registration line per name, in
 the order of :func:`variants`. Adding a planner is its module under
 ``mpemda_ros/planners/`` plus one line in that table. The table lives here, not in
@@ -217,9 +223,10 @@ def _staged(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
             complete.sweep = tuple(results)
             complete.info['auto'] = True
             return complete
-    # No feasible path: the least violating candidate, with the whole-body clearance when
-    # there is time for it.
-    if clock.left() > EVALUATION_RESERVE_S:
+    # No feasible path: the least violating candidate, evaluated over its motion when there
+    # is time for it and the motion exists (a path beyond the feed's reach has none).
+    if clock.left() > EVALUATION_RESERVE_S and best.path is not None and \
+            path_length(best.path) <= problem.length_bounds[1]:
         _evaluate_selected(problem, best, False)
     if complete is not None or clock.expired or clock.left() <= 0.0:
         why = 'the budget of %g s ran out' % problem.config.time_budget \
@@ -542,7 +549,10 @@ def _run_grid(problem: PlanningProblem, variant_names, n_values, cancel,
                 upper = J_upper_bound(problem, raw.path, max_psi_lower_bound(problem, raw.path),
                                       min_d_obs=coarse_high[index])
             late = clock is not None and clock.left() < max(EVALUATION_RESERVE_S, longest[0])
-            if late or bound.best_J > 0.0 and upper <= bound.best_J:
+            # Under a budget, a candidate that cannot be feasible is not evaluated either:
+            # its motion (hundreds of ms for a path beyond the reach) only ranks failures.
+            hopeless = clock is not None and upper <= 0.0
+            if late or hopeless or bound.best_J > 0.0 and upper <= bound.best_J:
                 raw.info['pruned'] = True
                 raw.metrics = evaluate_path(problem, raw.path, with_motion=False,
                                             min_d_obs=coarse_low[index])

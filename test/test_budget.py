@@ -129,6 +129,10 @@ def test_a_cancel_is_not_the_budget_running_out(paper_problem):
     assert result.status is PlanStatus.NO_PATH
     assert result.reason.startswith('no feasible path within the budget')
     assert elapsed < 1e-4 * 1.1 + SLACK_S
+    tiny_es3 = PlanningProblem.from_scene(paper_problem.scene, variant='ES3', time_budget=1e-4)
+    result = plan(tiny_es3)
+    assert result.status is not PlanStatus.CANCELLED and not result.succeeded
+    assert result.info['fallback'] is True and 'no time left in the budget' in result.reason
 
 
 def test_auto_on_the_paper_scene_is_the_mpemda_winner(paper_problem):
