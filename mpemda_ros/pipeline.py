@@ -556,8 +556,13 @@ def _run_grid(problem: PlanningProblem, variant_names, n_values, cancel,
                 raw.info['pruned'] = True
                 raw.metrics = evaluate_path(problem, raw.path, with_motion=False,
                                             min_d_obs=coarse_low[index])
-                raw.reason = 'not evaluated: the time budget is spent' if late else \
-                    'not evaluated: J upper bound %.4f <= best J %.4f' % (upper, bound.best_J)
+                if late:
+                    raw.reason = 'not evaluated: the time budget is spent'
+                elif hopeless:
+                    raw.reason = 'not evaluated: a constraint of Eq. 8 fails (J upper bound 0)'
+                else:
+                    raw.reason = 'not evaluated: J upper bound %.4f <= best J %.4f' % (
+                        upper, bound.best_J)
                 continue
             started = time.perf_counter()
             _finish(problem, raw, started, body=False)
