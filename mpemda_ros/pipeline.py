@@ -29,6 +29,7 @@ names through the re-exported :func:`variants`, :func:`registry` and
 """
 
 import dataclasses
+import math
 import time
 from typing import List, Optional
 
@@ -424,7 +425,7 @@ def _mark_violation(problem: PlanningProblem, result: PlanResult) -> None:
     """Set LIMIT_VIOLATED (COLLISION when the path touches an obstacle) with the reasons."""
     metrics = result.metrics
     failed = []
-    if not metrics.psi_ok:
+    if not metrics.psi_ok and not math.isnan(metrics.max_psi_deg):   # nan: not evaluated
         failed.append('max psi %.2f deg >= %.2f' % (
             metrics.max_psi_deg, problem.config.psi_limit_deg))
     if not metrics.clearance_ok:
@@ -557,9 +558,12 @@ def _run_grid(problem: PlanningProblem, variant_names, n_values, cancel,
                 raw.metrics = evaluate_path(problem, raw.path, with_motion=False,
                                             min_d_obs=coarse_low[index])
                 if late:
+                    # Unknown, not feasible: it reached its target but was never judged.
+                    raw.status = PlanStatus.NO_PATH
                     raw.reason = 'not evaluated: the time budget is spent'
                 elif hopeless:
-                    raw.reason = 'not evaluated: a constraint of Eq. 8 fails (J upper bound 0)'
+                    _mark_violation(problem, raw)
+                    raw.reason += '; not evaluated over its motion (J upper bound 0)'
                 else:
                     raw.reason = 'not evaluated: J upper bound %.4f <= best J %.4f' % (
                         upper, bound.best_J)

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from mpemda_ros import follow, invariants, pipeline
+from mpemda_ros import evaluation, follow, invariants, pipeline
 from mpemda_ros.pipeline import plan
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.scene import scene_from_dict
@@ -205,3 +205,15 @@ def test_complete_improve_keeps_the_higher_J(paper_problem):
         assert np.array_equal(result.path, grid.path) and result.info['stage'] == 'mpemda'
         J = result.info['complete_J']
         assert J is None or J <= result.metrics.J
+
+
+def test_the_candidates_skipped_as_hopeless_are_infeasible():
+    """Under a budget AUTO skips the motion of candidates whose J bound is 0: all infeasible."""
+    problem = problem_of('behind', variant='AUTO', complete_stage=False, time_budget=60.0,
+                         body_clearance=False)
+    result = plan(problem)
+    skipped = [r for r in result.sweep if 'not evaluated over its motion' in r.reason]
+    assert skipped
+    for candidate in skipped:
+        assert candidate.status in (PlanStatus.LIMIT_VIOLATED, PlanStatus.COLLISION)
+        assert not evaluation.evaluate_path(problem, candidate.path).feasible
