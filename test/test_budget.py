@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from mpemda_ros import evaluation, follow, invariants, pipeline
+from mpemda_ros import cli, evaluation, follow, invariants, pipeline
 from mpemda_ros.pipeline import plan
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.scene import scene_from_dict
@@ -217,3 +217,14 @@ def test_the_candidates_skipped_as_hopeless_are_infeasible():
     for candidate in skipped:
         assert candidate.status in (PlanStatus.LIMIT_VIOLATED, PlanStatus.COLLISION)
         assert not evaluation.evaluate_path(problem, candidate.path).feasible
+
+
+def test_the_cli_budget_reaches_the_config(capsys):
+    args = cli.build_parser().parse_args(['--variant', 'AUTO', '--budget', '0.25'])
+    problem = cli.make_problem(problem_of('behind').scene, 'AUTO', 1.5, args)
+    assert problem.config.time_budget == 0.25 and problem.config.fallback is False
+    fallback = cli.build_parser().parse_args(['--fallback'])
+    assert cli.make_problem(problem.scene, 'ES3', 1.5, fallback).config.fallback is True
+    assert cli.build_parser().parse_args([]).budget == PlannerConfig().time_budget
+    code = cli.main(['--variant', 'AUTO', '--budget', '0', '--json'])
+    assert code != 0 and 'time_budget' in capsys.readouterr().out
