@@ -222,7 +222,7 @@ def _staged(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
         complete = _run_complete(problem, clock)
         if complete.succeeded or complete.status is PlanStatus.CANCELLED:
             complete.sweep = tuple(results)
-            complete.info['auto'] = True
+            complete.info.update(auto=True, deadline_reached=clock.expired)
             return complete
     # No feasible path: the least violating candidate, evaluated over its motion when there
     # is time for it and the motion exists (a path beyond the feed's reach has none).

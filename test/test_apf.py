@@ -55,7 +55,7 @@ def _planned_min_distance(scene, result):
 
 @pytest.mark.parametrize('variant', APFS)
 def test_paper_scene_returns_a_defined_status_in_time(paper_scene, variant, problem_for):
-    problem = problem_for(paper_scene, variant=variant)
+    problem = problem_for(paper_scene, variant=variant, fallback=False)
     raw, elapsed = _timed(PLANNERS[variant], problem, None)
     assert elapsed < TIME_BOUND_S
     assert raw.variant == variant and raw.n is None
@@ -78,12 +78,12 @@ def test_apf1_paper_scene_locks_in_a_local_minimum(paper_scene, problem_for):
     As the paper's APF1, it does not reach the target; the lock is the classic field's
     minimum beside the goal. APF2's distance correction reaches the goal.
     """
-    result = plan(problem_for(paper_scene, variant='APF1'))
+    result = plan(problem_for(paper_scene, variant='APF1', fallback=False))
     assert result.status is PlanStatus.LOCAL_MINIMUM
     lock = np.asarray(result.info['lock_point'])
     assert np.linalg.norm(lock - paper_scene.goal) > apf.DEFAULT_PARAMS.step
     assert 'locked at' in result.reason
-    assert plan(problem_for(paper_scene, variant='APF2')).path[-1] == \
+    assert plan(problem_for(paper_scene, variant='APF2', fallback=False)).path[-1] == \
         pytest.approx(paper_scene.goal)
 
 

@@ -119,8 +119,8 @@ def test_never_raises_and_keeps_infeasible_inputs(paper_scene, bad, problem_for)
 
 
 def test_an_infeasible_plan_stays_reported_honestly(paper_scene, problem_for):
-    plain = plan(problem_for(paper_scene, variant='APF1'))
-    refined = plan(problem_for(paper_scene, variant='APF1', refine=True))
+    plain = plan(problem_for(paper_scene, variant='APF1', fallback=False))
+    refined = plan(problem_for(paper_scene, variant='APF1', refine=True, fallback=False))
     assert plain.status is not PlanStatus.SUCCEEDED
     assert refined.status is plain.status
     assert refined.reason == plain.reason
