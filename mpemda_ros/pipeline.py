@@ -312,9 +312,10 @@ class _Clock:
     Called, it is the cancel callback of the MPE-MDA walks: True when the caller asks to
     stop (then ``cancelled``) or the walks must stop for the budget (then ``expired``), so
     that a caller's cancel stays apart from the budget running out. The walks check it
-    once per step (ES) or per lockstep round (VS), and a VS round may take a few hundred
-    ms, so they stop when the next check would come past the limit at the pace seen so far
-    (now + the longest interval between two checks); the limit is the deadline, or
+    once per step (ES) or per lockstep round (VS), with AUTO's evaluations of the walks
+    that ended in between, so they stop when the next check would come past the limit at
+    the pace seen so far (now + the longest interval between two checks); the limit is the
+    deadline, or
     :attr:`grid_limit` while no candidate is feasible. :meth:`user` is the caller's
     callback alone (COMPLETE keeps its own deadline).
     """
