@@ -83,7 +83,7 @@ class RobotConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SearchConfig:
-    """How much the planners search: the n grids, step caps and candidate counts.
+    """How much the planners search: the n grids, step caps, candidate counts and the budget.
 
     Attributes
     ----------
@@ -95,12 +95,29 @@ class SearchConfig:
         Step cap of the point-by-point planners.
     candidates : int
         Candidates spread evenly over one selection surface before the refinement.
+    time_budget : float
+        Seconds from the request to its result (> 0): AUTO, COMPLETE and the fallback
+        return the best feasible path found within it, or a failure within it plus 10 %
+        (:func:`mpemda_ros.pipeline.plan`).
+    fallback : bool
+        When the configured single variant finds no feasible path, go on with AUTO's
+        staged search within the same budget (False: the variant's result as it is).
+    complete_stage : bool
+        AUTO runs the COMPLETE planner (:mod:`mpemda_ros.planners.complete`) while no
+        MPE-MDA candidate is feasible (False: the MPE-MDA grid only).
+    complete_improve : bool
+        AUTO also runs COMPLETE after a feasible MPE-MDA candidate, until the deadline, and
+        keeps its path when its J is higher (off by default: it spends the whole budget).
     """
 
     n_sweep: Tuple[float, float, float] = (1.0, 3.0, 0.1)
     vs_n_set: Tuple[float, ...] = (1.0, 2.0, 3.0)
     max_steps: int = 400
     candidates: int = 240
+    time_budget: float = 1.0
+    fallback: bool = True
+    complete_stage: bool = True
+    complete_improve: bool = False
 
     def validate(self) -> Optional[str]:
         """Return None when the values are valid, else the reason they are not."""
@@ -117,6 +134,14 @@ class SearchConfig:
             return 'max_steps must be >= 1'
         if not isinstance(self.candidates, int) or not 8 <= self.candidates <= 100000:
             return 'candidates must be an integer in [8, 100000]'
+        if isinstance(self.time_budget, bool) or \
+                not isinstance(self.time_budget, (int, float)) or \
+                not math.isfinite(self.time_budget) or self.time_budget <= 0.0:
+            return 'time_budget must be a finite number of seconds > 0, got %r' % (
+                self.time_budget,)
+        for name in ('fallback', 'complete_stage', 'complete_improve'):
+            if not isinstance(getattr(self, name), bool):
+                return '%s must be a bool, got %r' % (name, getattr(self, name))
         return None
 
     def n_grid(self) -> np.ndarray:
