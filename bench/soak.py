@@ -449,9 +449,10 @@ class Probe:
 
 STATE_ARGS = {
     # AUTO over 3003 ES walks with a clearance no path can keep: with no feasible candidate
-    # the early stop never fires (it needs a best J > 0), so the sweep runs ~12 s.
+    # the early stop never fires (it needs a best J > 0), so the sweep runs ~12 s (the time
+    # budget is raised so that it does not cut the sweep).
     'planning': ['-p', 'variant:=AUTO', '-p', 'n_sweep:=[1.0, 3.0, 0.002]',
-                 '-p', 'clearance:=3.0'],
+                 '-p', 'clearance:=3.0', '-p', 'time_budget:=60.0'],
     'streaming': ['-p', 'setpoint_rate:=50.0'],
     'idle': ['-p', 'stream_setpoints:=false'],
 }

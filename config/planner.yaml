@@ -5,7 +5,7 @@
 # The key /** (every node name and namespace) also reaches a renamed or namespaced node.
 /**:
   ros__parameters:
-    # planner: ES1 ES2 ES3 VS1 VS2 VS3 APF1 APF2 APF3 APF4 AUTO
+    # planner: ES1 ES2 ES3 VS1 VS2 VS3 APF1 APF2 APF3 APF4 COMPLETE AUTO
     variant: ES3
     # virtual small links per link (real, >= 1), Eq. 10-14
     n: 1.5
@@ -40,6 +40,12 @@
     aim_distance: squared
     # apply the J-optimal refinement to the planned path
     refine: false
+    # seconds a plan may take: AUTO, COMPLETE and the fallback return the best feasible path found
+    # within it, or fail within it plus 10 %
+    time_budget: 1.0
+    # when the configured variant finds no feasible path, go on with AUTO and the COMPLETE stage
+    # inside the same time budget
+    fallback: true
     # radius added around every obstacle_cloud point (m)
     cloud.inflation: 0.1
     # voxel size for downsampling obstacle_cloud (m); 0: off

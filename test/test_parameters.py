@@ -46,7 +46,8 @@ def test_planner_defaults_are_plannerconfig_fields():
     flat = PlannerConfig().flat()
     shared = set(flat) & set(parameters.NAMES)
     assert shared == {'variant', 'n', 'n_sweep', 'psi_max_deg', 'psi_limit_deg',
-                      'link_length', 'num_links', 'clearance', 'aim_distance', 'refine'}
+                      'link_length', 'num_links', 'clearance', 'aim_distance', 'refine',
+                      'time_budget', 'fallback'}
     for name in shared:
         default = flat[name]
         expected = list(default) if isinstance(default, tuple) else default

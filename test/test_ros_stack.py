@@ -34,7 +34,7 @@ from ros_helpers import (check_plan, Client, paper_scene, path_of, planner_in_pr
                          wait_idle, wait_status, wait_until)
 
 GOAL = [19.0, 0.5, 0.5]          # reachable in the paper scene (test_node_inprocess)
-INSIDE_OBS1 = [12.0, 0.0, 0.0]   # the centre of the paper scene's first obstacle
+INSIDE_OBS1 = [10.0, -2.0, -1.0]   # the centre of the paper scene's first obstacle (Obs1)
 
 
 def pose(xyz, frame='world'):

@@ -97,6 +97,12 @@ PARAMETERS: Tuple[ParameterSpec, ...] = (
                   'd_aim reading: squared (as printed) or euclidean'),
     ParameterSpec('refine', _planner('refine'),
                   'apply the J-optimal refinement to the planned path'),
+    ParameterSpec('time_budget', _planner('time_budget'),
+                  'seconds a plan may take: AUTO, COMPLETE and the fallback return the best '
+                  'feasible path found within it, or fail within it plus 10 %', (0.0, 3600.0)),
+    ParameterSpec('fallback', _planner('fallback'),
+                  'when the configured variant finds no feasible path, go on with AUTO and '
+                  'the COMPLETE stage inside the same time budget'),
     ParameterSpec('cloud.inflation', 0.1, 'radius added around every obstacle_cloud point '
                   '(m)', (0.0, 100.0)),
     ParameterSpec('cloud.voxel_size', 0.0, 'voxel size for downsampling obstacle_cloud (m); '
@@ -206,7 +212,8 @@ def planner_config(settings: Dict[str, object]) -> PlannerConfig:
         psi_limit_deg=float(settings['psi_limit_deg']),
         link_length=float(settings['link_length']), num_links=int(settings['num_links']),
         clearance=float(settings['clearance']), aim_distance=str(settings['aim_distance']),
-        refine=bool(settings['refine']),
+        refine=bool(settings['refine']), time_budget=float(settings['time_budget']),
+        fallback=bool(settings['fallback']),
         # The whole-body clearance is not part of what the path claims: computed once the
         # path is out (planning.Pipeline), ~2.5 ms off the replanning latency.
         body_clearance=False)
@@ -228,7 +235,7 @@ def validate_settings(settings: Dict[str, object]) -> Optional[str]:
     for name in ('start', 'goal', 'n_sweep'):
         if _finite_vector(settings[name], 3) is None:
             return '%s must be 3 finite numbers, got %r' % (name, list(settings[name]))
-    for name in ('n', 'psi_max_deg', 'psi_limit_deg', 'link_length', 'clearance',
+    for name in ('n', 'time_budget', 'psi_max_deg', 'psi_limit_deg', 'link_length', 'clearance',
                  'straight_length', 'cloud.inflation', 'cloud.voxel_size', 'cloud.timeout',
                  'cables.radius', 'cables.disc_offset', 'feed_speed', 'setpoint_rate'):
         if not math.isfinite(float(settings[name])):

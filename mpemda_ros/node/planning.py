@@ -129,6 +129,12 @@ def diagnostic_values(result: Optional[PlanResult], plan: Optional[Plan], cloud_
     if result is not None:
         values.update(status=result.status.value, reason=result.reason,
                       variant=result.variant, n=result.n, planning_ms=result.planning_ms)
+        # Which planner produced the path: the winning variant above, the stage that found
+        # it (mpemda, apf, complete, refine) and whether the configured variant fell back.
+        for key in ('stage', 'found_by', 'first_feasible_ms', 'requested_variant'):
+            if result.info.get(key) is not None:
+                values[key] = result.info[key]
+        values['fallback'] = bool(result.info.get('fallback', False))
         if result.metrics is not None:
             m = result.metrics
             values.update(P_long=m.P_long, max_psi_deg=m.max_psi_deg,
