@@ -24,7 +24,8 @@ setup(
     install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML', 'threadpoolctl'],
     extras_require={
         'plot': ['matplotlib'],
-        'test': ['pytest', 'hypothesis', 'flake8', 'flake8-quotes', 'pydocstyle'],
+        'test': ['pytest', 'hypothesis', 'flake8', 'flake8-quotes', 'pydocstyle', 'psutil',
+                 'pytransform3d'],
     },
     zip_safe=True,
     maintainer='mpemda_ros developers',

@@ -23,7 +23,7 @@ from geometry_msgs.msg import Point, Pose as PoseMsg, PoseStamped, Quaternion
 from nav_msgs.msg import Path
 import numpy as np
 from sensor_msgs.msg import JointState, PointCloud2, PointField
-from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimension
+from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimension, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -669,6 +669,11 @@ def joint_state_msg(joint_names: Sequence[str], positions: Sequence[float],
     if velocities is not None:
         msg.velocity = [float(v) for v in velocities]
     return msg
+
+
+def robot_description_msg(urdf_text: str) -> String:
+    """Return the URDF text as the std_msgs/String of ``robot_description``."""
+    return String(data=str(urdf_text))
 
 
 def cable_commands_msg(displacements: np.ndarray) -> Float64MultiArray:

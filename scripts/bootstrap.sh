@@ -20,7 +20,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$deps_hash" ]; then
     'ros-jazzy-rclpy[fastrtps]==7.1.6' 'ros-jazzy-common-interfaces==5.3.6' \
     'numpy>=1.24' 'scipy>=1.10' 'PyYAML>=6' 'threadpoolctl>=3.5' 'matplotlib>=3.7' \
     'pytest>=7' 'hypothesis>=6.80' 'flake8>=7' 'flake8-quotes>=3.4' 'pydocstyle>=6.3' \
-    'psutil>=5.9' 'pyinstrument>=4.6'
+    'psutil>=5.9' 'pyinstrument>=4.6' 'pytransform3d>=3.6'
   echo "$deps_hash" > "$stamp"
 fi
 # A regular (not editable) install: it installs the data_files (share/mpemda_ros, the ament

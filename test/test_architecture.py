@@ -16,7 +16,7 @@ import pytest
 # subpackages): a new module fails test_every_module_is_placed until it is placed.
 LAYERS = (
     ('geometry and kinematics', ('__init__', 'scene', 'scene_families', 'potential',
-                                 'selection', 'follow', 'cables', 'resources')),
+                                 'selection', 'follow', 'cables', 'resources', 'urdf')),
     ('problem types', ('problem',)),
     ('path sweep and evaluation', ('sweep', 'evaluation', 'bounds', 'invariants')),
     ('planners', ('planners', 'planners.*', 'refine')),

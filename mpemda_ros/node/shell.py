@@ -34,12 +34,12 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data,
                        ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState, PointCloud2
-from std_msgs.msg import Float64MultiArray, Header
+from std_msgs.msg import Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from mpemda_ros import conversions
+from mpemda_ros import conversions, urdf
 from mpemda_ros.node import parameters, planning
 from mpemda_ros.node.inputs import InputStore
 from mpemda_ros.node.parameters import NODE_NAME
@@ -86,6 +86,10 @@ class _NodeOutput(planning.Output):
         self.pub_cables = node.create_publisher(Float64MultiArray, 'cable_commands',
                                                 STREAM_QOS)
         self.pub_diagnostics = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        # robot_state_publisher and RViz: the arm's URDF (latched) and its played motion.
+        self.pub_description = node.create_publisher(String, 'robot_description', LATCHED_QOS)
+        self.pub_joint_states = node.create_publisher(JointState, 'joint_states', STREAM_QOS)
+        self._description: Optional[str] = None
 
     def publish(self, publisher: object, msg: object) -> None:
         """Publish ``msg``; a publisher whose context is already shut down is not an error.
@@ -146,10 +150,22 @@ class _NodeOutput(planning.Output):
             plan.problem.scene.obstacles, plan.result.path, plan.motion.joints[-1], frame_id,
             self.now()))
 
+    def publish_robot_description(self, settings: Dict[str, object]) -> None:
+        """Publish the URDF of the arm of ``settings`` when it differs from the last one."""
+        text = urdf.robot_description(
+            int(settings['num_links']), float(settings['link_length']),
+            float(settings['psi_limit_deg']), [float(v) for v in settings['start']],
+            float(settings['straight_length']), str(settings['frame_id']))
+        if text != self._description:
+            self._description = text
+            self.publish(self.pub_description, conversions.robot_description_msg(text))
+
     def publish_setpoint(self, plan: planning.Plan, index: int) -> None:
         """Publish frame ``index`` of a plan's motion on joint_setpoints and cable_commands."""
-        self.publish(self.pub_setpoints, conversions.joint_state_msg(
-            plan.motion.joint_names, plan.motion.positions[index], self.now()))
+        msg = conversions.joint_state_msg(plan.motion.joint_names,
+                                          plan.motion.positions[index], self.now())
+        self.publish(self.pub_setpoints, msg)
+        self.publish(self.pub_joint_states, msg)   # the URDF's joint names
         self.publish(self.pub_cables, conversions.cable_commands_msg(plan.displacements[index]))
 
 
@@ -176,6 +192,7 @@ class PlannerNode(Node):
         self.store = InputStore(settings, base_scene,
                                 lambda: self.get_clock().now().nanoseconds)
         self._output = _NodeOutput(self, self.store)
+        self._output.publish_robot_description(settings)
         self.pipeline = planning.Pipeline(self.store, self._output)
         self._pending_change: Optional[parameters.ParameterChange] = None
 
@@ -221,6 +238,7 @@ class PlannerNode(Node):
         rate_changed = float(change.settings['setpoint_rate']) != \
             float(self.store.settings['setpoint_rate'])
         self.store.apply_parameters(change)
+        self._output.publish_robot_description(change.settings)
         if rate_changed:
             self.destroy_timer(self._stream_timer)
             self._stream_timer = self.create_timer(
