@@ -1,5 +1,6 @@
 """The ament_python package layout: package.xml, setup files, installed data and launcher."""
 
+import ast
 import configparser
 import importlib.metadata
 import importlib.util
@@ -16,18 +17,62 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARE = os.path.join(sys.prefix, 'share', 'mpemda_ros')
 
 
+#: rosdep keys of the imported distributions whose key is not the module's name.
+ROSDEP_KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml',
+               'threadpoolctl': 'python3-threadpoolctl', 'matplotlib': 'python3-matplotlib',
+               'pytest': 'python3-pytest', 'hypothesis': 'python3-hypothesis',
+               'psutil': 'python3-psutil'}
+#: Imported but not a dependency: this repository's own modules, and pytransform3d (no
+#: rosdep key; setup.py's 'test' extra, test_urdf skips without it).
+NOT_DEPENDENCIES = {'mpemda_ros', 'pytransform3d'}
+
+
+def _imported_top_modules(paths):
+    """Return the top-level names of every import (any depth) in the Python files."""
+    names = set()
+    for path in paths:
+        with open(path, encoding='utf-8') as handle:
+            tree = ast.parse(handle.read(), path)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                names.update(alias.name.split('.')[0] for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names.add(node.module.split('.')[0])
+    return names
+
+
+def _python_files(*folders):
+    return [os.path.join(folder, name) for top in folders
+            for folder, _, files in os.walk(os.path.join(ROOT, top))
+            for name in sorted(files) if name.endswith('.py')]
+
+
+def _third_party(paths, local):
+    """Return the rosdep keys of the non-stdlib, non-local imports of ``paths``."""
+    return {ROSDEP_KEYS.get(name, name) for name in _imported_top_modules(paths)
+            if name not in sys.stdlib_module_names and name not in local
+            and name not in NOT_DEPENDENCIES}
+
+
 def test_package_xml_is_format_3_ament_python_with_the_dependencies():
+    """Every import of the package, launch file and tests is a declared dependency."""
     root = ElementTree.parse(os.path.join(ROOT, 'package.xml')).getroot()
     assert root.tag == 'package' and root.get('format') == '3'
     assert root.findtext('name') == 'mpemda_ros'
     assert root.find('export').findtext('build_type') == 'ament_python'
     exec_depends = {e.text for e in root.findall('exec_depend')}
-    assert exec_depends >= {
-        'rclpy', 'nav_msgs', 'sensor_msgs', 'geometry_msgs', 'std_msgs', 'trajectory_msgs',
-        'visualization_msgs', 'diagnostic_msgs', 'std_srvs', 'python3-numpy',
-        'python3-scipy', 'python3-yaml'}
     test_depends = {e.text for e in root.findall('test_depend')}
-    assert {'python3-pytest', 'python3-flake8', 'python3-pydocstyle'} <= test_depends
+    run = _third_party(_python_files('mpemda_ros', 'launch'), set())
+    assert run >= {'rclpy', 'python3-numpy', 'python3-scipy', 'launch_ros'}   # the scan works
+    assert run - exec_depends == set()
+    # The tests also import their helpers and bench/soak.py (test_reliability).
+    local = {os.path.basename(p)[:-3] for p in _python_files('test', 'bench')}
+    tests = _third_party(_python_files('test') + [os.path.join(ROOT, 'bench', 'soak.py')],
+                         local)
+    assert 'python3-pytest' in tests and 'python3-psutil' in tests
+    assert tests - exec_depends - test_depends == set()
+    assert {'python3-pytest', 'python3-flake8', 'python3-pydocstyle', 'ament_flake8',
+            'ament_pep257'} <= test_depends
 
 
 def test_setup_cfg_sends_scripts_to_lib_for_ros2_run():
