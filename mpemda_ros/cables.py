@@ -29,7 +29,6 @@ import math
 from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from mpemda_ros.follow import joint_rotation, Motion
 
@@ -233,6 +232,9 @@ def joint_angles_from_displacements(disp: Any, model: CableModel = CableModel())
         raise ValueError('disp contains non-finite values')
     if model.per_link < 3:
         raise ValueError('the inverse needs per_link >= 3')
+    # Imported here for start-up time: scipy.optimize takes ~0.7 s to import, and only this
+    # inverse (tests, tools) needs it; the node's forward model does not.
+    from scipy.optimize import least_squares
     n = dd.shape[0]
     phi = model.angles(n)
     r = model.radius

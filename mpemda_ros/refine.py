@@ -63,7 +63,6 @@ import time
 from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
-from scipy.optimize import minimize
 from threadpoolctl import ThreadpoolController
 
 from mpemda_ros.evaluation import evaluate_path, path_length
@@ -478,6 +477,9 @@ def _refine_feasible(problem, path_in, before, cancel, max_iter, time_limit_ms, 
         return wrapped
 
     note = ''
+    # Imported here for start-up time: scipy.optimize takes ~0.7 s to import and only a
+    # refinement (refine = true, off by default) needs it.
+    from scipy.optimize import minimize
     try:
         with _single_blas_thread():
             solution = minimize(

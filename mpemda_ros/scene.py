@@ -34,11 +34,13 @@ import dataclasses
 import math
 import os
 import warnings as _warnings
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple, TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 import yaml
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 __all__ = [
     'SceneError', 'Pose', 'Sphere', 'Cuboid', 'Cylinder', 'Cone', 'IncompleteCylinder',
@@ -873,6 +875,9 @@ class TriangleMesh:
         pre = self._pre
         cen = (pre['a'] + pre['b'] + pre['c']) / 3.0
         rad = np.sqrt(np.max(np.stack([((pre[k] - cen) ** 2).sum(1) for k in 'abc']), 0))
+        # Imported here for start-up time: scipy.spatial takes ~0.4 s to import; only
+        # meshes and clouds need a KD-tree.
+        from scipy.spatial import cKDTree
         pre.update(tree=cKDTree(cen), cen=cen, rad=rad, rmax=float(rad.max()))
 
     def _pairs(self, q: np.ndarray, pt: np.ndarray, tri: np.ndarray) -> np.ndarray:
@@ -1035,7 +1040,7 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
 _IDENTITY4 = np.eye(4)
 
 
-def _cloud_tree(points: np.ndarray) -> Optional[cKDTree]:
+def _cloud_tree(points: np.ndarray) -> Optional['cKDTree']:
     """Return the KD-tree of a cloud (None when empty), see :data:`CLOUD_TREE_OPTIONS`.
 
     Parameters
@@ -1045,6 +1050,8 @@ def _cloud_tree(points: np.ndarray) -> Optional[cKDTree]:
     """
     if points.shape[0] == 0:
         return None
+    # Imported here for start-up time: scipy.spatial takes ~0.4 s to import (as above).
+    from scipy.spatial import cKDTree
     tree = cKDTree(points, **CLOUD_TREE_OPTIONS)
     if tree.n > CLOUD_DUPLICATE_RATIO * tree.size:
         tree = cKDTree(np.unique(points, axis=0), **CLOUD_TREE_OPTIONS)

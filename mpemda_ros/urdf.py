@@ -20,9 +20,9 @@ start_x - N L``) to the end of the straight feed (``start_x + straight_length``)
 motion with ``platform_ok`` never passes.
 """
 
+import html
 import math
 from typing import List, Sequence
-from xml.sax.saxutils import quoteattr
 
 from mpemda_ros import follow
 
@@ -31,6 +31,11 @@ ROBOT_NAME = 'mpemda_arm'
 #: Link frame of the platform on the rail, and of the frame at the tip (joint N).
 PLATFORM_LINK = 'platform'
 TIP_LINK = 'tip'
+
+
+def quoteattr(text: str) -> str:
+    """Return ``text`` as a quoted XML attribute value (xml.sax.saxutils pulls in urllib)."""
+    return '"%s"' % html.escape(str(text), quote=True)
 
 
 def _num(value: float) -> str:

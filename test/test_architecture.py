@@ -40,6 +40,7 @@ FUNCTION_LEVEL_IMPORTS = {
     ('plotting', 'matplotlib'), ('plotting', 'matplotlib.pyplot'),
     ('refine', 'matplotlib'), ('refine', 'matplotlib.pyplot'),
     ('resources', 'ament_index_python.packages'),
+    ('cables', 'scipy.optimize'), ('refine', 'scipy.optimize'), ('scene', 'scipy.spatial'),
 }
 
 PACKAGE_NAME = 'mpemda_ros'
