@@ -8,6 +8,7 @@ status or a condition. ``bench/`` is put on the path for ``soak``.
 
 import contextlib
 import os
+import shutil
 import sys
 import threading
 import time
@@ -27,6 +28,11 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
+try:   # ros2 run's lookup; ros-jazzy-ament-index-python on PyPI, a test_depend of the package
+    from ament_index_python.packages import get_package_prefix, PackageNotFoundError
+except ImportError:
+    get_package_prefix = PackageNotFoundError = None
+
 from mpemda_ros import conversions as conv
 from mpemda_ros import evaluation, node as node_mod, resources
 from mpemda_ros import scene as scene_mod
@@ -36,6 +42,52 @@ sys.path.insert(0, os.path.join(ROOT, 'bench'))
 
 TIMEOUT = 10.0
 NODE = node_mod.NODE_NAME
+
+
+def package_prefix(environ=None):
+    """Return the install prefix of mpemda_ros in the ament index, or None.
+
+    The first prefix of AMENT_PREFIX_PATH that holds the package's marker
+    ``share/ament_index/resource_index/packages/mpemda_ros`` (``colcon test`` sets the
+    variable to the install space), as ``ament_index_python.get_package_prefix`` finds it;
+    without that module the prefixes are searched here the same way.
+    """
+    environ = os.environ if environ is None else environ
+    if get_package_prefix is not None and environ is os.environ:
+        try:
+            return get_package_prefix('mpemda_ros')
+        except (PackageNotFoundError, LookupError, EnvironmentError):
+            return None
+    for prefix in environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
+        marker = os.path.join(prefix, 'share', 'ament_index', 'resource_index', 'packages',
+                              'mpemda_ros')
+        if prefix and os.path.isfile(marker):
+            return prefix
+    return None
+
+
+def planner_executable(environ=None):
+    """Return the ``planner`` executable that ``ros2 run mpemda_ros planner`` starts, or None.
+
+    Every test that runs the node as a process starts it through this: the launcher in
+    ``<prefix>/lib/mpemda_ros`` of the package's prefix in the ament index (as ``ros2 run``),
+    else the console script beside this interpreter (the venv of scripts/bootstrap.sh), else
+    ``planner`` on PATH.
+    """
+    environ = os.environ if environ is None else environ
+    prefix = package_prefix(environ)
+    candidates = [] if prefix is None else [os.path.join(prefix, 'lib', 'mpemda_ros', 'planner')]
+    candidates.append(os.path.join(os.path.dirname(sys.executable), 'planner'))
+    for candidate in candidates:
+        if os.path.isfile(candidate) and os.access(candidate, os.X_OK):
+            return candidate
+    return shutil.which('planner', path=environ.get('PATH'))
+
+
+#: Why a process test skips when :func:`planner_executable` finds nothing.
+NO_EXECUTABLE = ('planner executable not found: not in lib/mpemda_ros of an AMENT_PREFIX_PATH '
+                 'prefix, beside the interpreter or on PATH (run scripts/bootstrap.sh or source '
+                 'the colcon install space)')
 
 
 def extra_domain(k):

@@ -5,10 +5,8 @@ then stops it with SIGINT or SIGTERM and checks a clean exit within one second.
 """
 
 import os
-import shutil
 import signal
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -23,17 +21,12 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from mpemda_ros import conversions as conv
 from mpemda_ros import scene as scene_mod
-from ros_helpers import check_plan, Client, paper_scene, path_of, point_at_x, sphere_marker
+from ros_helpers import (check_plan, Client, NO_EXECUTABLE, paper_scene, path_of,
+                         planner_executable, point_at_x, sphere_marker)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STARTUP_TIMEOUT = 20.0
 TIMEOUT = 10.0
-
-
-def planner_executable():
-    """Return the installed console script ``planner`` of this interpreter's environment."""
-    candidate = os.path.join(os.path.dirname(sys.executable), 'planner')
-    return candidate if os.path.exists(candidate) else shutil.which('planner')
 
 
 class PlannerProcess:
@@ -42,7 +35,7 @@ class PlannerProcess:
     def __init__(self, *args):
         executable = planner_executable()
         if executable is None:
-            pytest.skip('console script planner not installed (run scripts/bootstrap.sh)')
+            pytest.skip(NO_EXECUTABLE)
         # Outside the source tree, so that the installed package runs, as for a user.
         self.process = subprocess.Popen([executable] + list(args), cwd=tempfile.gettempdir(),
                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE,

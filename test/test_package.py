@@ -13,8 +13,13 @@ import xml.etree.ElementTree as ElementTree
 import pytest
 import yaml
 
+import ros_helpers
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SHARE = os.path.join(sys.prefix, 'share', 'mpemda_ros')
+#: Where the package is installed: its ament index prefix (colcon's install space under
+#: colcon test), else this interpreter's environment (the venv of scripts/bootstrap.sh).
+PREFIX = ros_helpers.package_prefix() or sys.prefix
+SHARE = os.path.join(PREFIX, 'share', 'mpemda_ros')
 
 
 #: rosdep keys of the imported distributions whose key is not the module's name.
@@ -99,10 +104,10 @@ def test_installed_data_files_and_launcher():
     for relative in ('package.xml', 'config/paper_scene.yaml', 'config/planner.yaml',
                      'launch/planner.launch.py'):
         assert os.path.isfile(os.path.join(SHARE, relative)), relative
-    marker = os.path.join(sys.prefix, 'share', 'ament_index', 'resource_index', 'packages',
+    marker = os.path.join(PREFIX, 'share', 'ament_index', 'resource_index', 'packages',
                           'mpemda_ros')
     assert os.path.isfile(marker)
-    launcher = os.path.join(sys.prefix, 'lib', 'mpemda_ros', 'planner')
+    launcher = os.path.join(PREFIX, 'lib', 'mpemda_ros', 'planner')
     assert os.stat(launcher).st_mode & stat.S_IXUSR
     # The launcher that `ros2 run` would start runs the node module with this venv's python.
     text = open(launcher).read()
@@ -137,7 +142,7 @@ def test_ament_index_finds_the_installed_share_directory():
         pytest.skip('package not installed into this environment')
     code = ('from ament_index_python.packages import get_package_share_directory as g; '
             'print(g("mpemda_ros"))')
-    env = dict(os.environ, AMENT_PREFIX_PATH=sys.prefix)
+    env = dict(os.environ, AMENT_PREFIX_PATH=PREFIX)
     out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0, out.stderr
@@ -158,3 +163,39 @@ def test_launch_file_describes_the_node_with_the_params_file():
     for needle in ("package='mpemda_ros'", "executable='planner'", "name='mpemda_planner'",
                    "'planner.yaml'", 'def generate_launch_description'):
         assert needle in text
+
+
+def _fake_prefix(root, name, marker=True, launcher=True):
+    prefix = root / name
+    index = prefix / 'share' / 'ament_index' / 'resource_index' / 'packages'
+    index.mkdir(parents=True)
+    if marker:
+        (index / 'mpemda_ros').write_text('')
+    if launcher:
+        lib = prefix / 'lib' / 'mpemda_ros'
+        lib.mkdir(parents=True)
+        (lib / 'planner').write_text('#!/bin/sh\n')
+        (lib / 'planner').chmod(0o755)
+    return str(prefix)
+
+
+def test_planner_executable_is_found_through_the_ament_index(tmp_path, monkeypatch):
+    """As ros2 run: lib/mpemda_ros/planner of the first AMENT_PREFIX_PATH prefix with the
+    package's marker, with ament_index_python and with the search of its own."""
+    other = _fake_prefix(tmp_path, 'other', marker=False)
+    first = _fake_prefix(tmp_path, 'first')
+    second = _fake_prefix(tmp_path, 'second')
+    path = os.pathsep.join([other, first, second])
+    expected = os.path.join(first, 'lib', 'mpemda_ros', 'planner')
+    environ = {'AMENT_PREFIX_PATH': path, 'PATH': ''}
+    assert ros_helpers.package_prefix(environ) == first
+    assert ros_helpers.planner_executable(environ) == expected
+    monkeypatch.setenv('AMENT_PREFIX_PATH', path)
+    assert ros_helpers.package_prefix() == first      # ament_index_python where installed
+    assert ros_helpers.planner_executable() == expected
+    # Not in the index: the console script beside the interpreter, else PATH.
+    beside = os.path.join(os.path.dirname(sys.executable), 'planner')
+    environ = {'AMENT_PREFIX_PATH': other, 'PATH': os.path.join(first, 'lib', 'mpemda_ros')}
+    assert ros_helpers.package_prefix(environ) is None
+    assert ros_helpers.planner_executable(environ) == (
+        beside if os.path.isfile(beside) else expected)

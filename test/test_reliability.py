@@ -26,9 +26,14 @@ from mpemda_ros import conversions as conv, follow, invariants, pipeline
 from mpemda_ros import resources, scene as scene_mod
 from mpemda_ros.node import core, planning
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
-from ros_helpers import (extra_domain, paper_scene, path_of, planner_in_process, point_at_x,
-                         sphere_marker, status_values, wait_idle, wait_status, wait_until)
+from ros_helpers import (extra_domain, NO_EXECUTABLE, paper_scene, path_of, planner_executable,
+                         planner_in_process, point_at_x, sphere_marker, status_values,
+                         wait_idle, wait_status, wait_until)
 import soak
+
+# soak's node processes start the executable that every process test starts (the ament
+# index first, as ros2 run), also under colcon test.
+soak.planner_executable = planner_executable
 
 # The in-process planner (on the session's domain) lives until the end of the module: the
 # node processes of the shutdown runs and of the soak run on domains of their own.
@@ -335,8 +340,8 @@ def soak_marker(i, extra=None, delete_all=False):
 
 # ------------------------------------------------------------------ processes
 def _require_console_script():
-    if soak.planner_executable() is None:
-        pytest.skip('console script planner not installed (run scripts/bootstrap.sh)')
+    if planner_executable() is None:
+        pytest.skip(NO_EXECUTABLE)
 
 
 @pytest.fixture(scope='module')
