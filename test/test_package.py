@@ -109,9 +109,15 @@ def test_installed_data_files_and_launcher():
     assert os.path.isfile(marker)
     launcher = os.path.join(PREFIX, 'lib', 'mpemda_ros', 'planner')
     assert os.stat(launcher).st_mode & stat.S_IXUSR
-    # The launcher that `ros2 run` would start runs the node module with this venv's python.
-    text = open(launcher).read()
-    assert '-m mpemda_ros.node' in text and '../../bin/python3' in text
+    # The launcher that `ros2 run` starts: scripts/planner (pip: the node module with the
+    # venv's python), or, from colcon's setup.py install, whose install_scripts goes to the
+    # same folder, the console script of the ``planner`` entry point.
+    with open(launcher) as fh:
+        text = fh.read()
+    with open(os.path.join(ROOT, 'scripts', 'planner')) as fh:
+        ours = fh.read()
+    assert '-m mpemda_ros.node' in ours and '../../bin/python3' in ours
+    assert text == ours or "'console_scripts', 'planner'" in text, text[:300]
 
 
 def test_entry_point_and_module_run_the_node_package_main():
