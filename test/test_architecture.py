@@ -16,7 +16,7 @@ import pytest
 # subpackages): a new module fails test_every_module_is_placed until it is placed.
 LAYERS = (
     ('geometry and kinematics', ('__init__', 'scene', 'scene_families', 'potential',
-                                 'selection', 'follow', 'cables', 'resources')),
+                                 'selection', 'follow', 'cables', 'resources', 'urdf')),
     ('problem types', ('problem',)),
     ('path sweep and evaluation', ('sweep', 'evaluation', 'bounds', 'invariants')),
     ('planners', ('planners', 'planners.*', 'refine')),
@@ -41,6 +41,7 @@ FUNCTION_LEVEL_IMPORTS = {
     ('plotting', 'matplotlib'), ('plotting', 'matplotlib.pyplot'),
     ('refine', 'matplotlib'), ('refine', 'matplotlib.pyplot'),
     ('resources', 'ament_index_python.packages'),
+    ('cables', 'scipy.optimize'), ('refine', 'scipy.optimize'), ('scene', 'scipy.spatial'),
 }
 
 PACKAGE_NAME = 'mpemda_ros'
