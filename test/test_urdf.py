@@ -35,7 +35,7 @@ def paper_motion(paper_problem):
     result = plan(paper_problem)
     assert result.status == PlanStatus.SUCCEEDED
     config = paper_problem.config
-    arm = follow.ArmModel(num_links=config.num_links, link_length=config.link_length)
+    arm = follow.ArmModel(num_links=config.robot.num_links, link_length=config.robot.link_length)
     motion = follow.compute_motion(result.path, arm, paper_problem.straight_length)
     return paper_problem, arm, motion
 
@@ -110,7 +110,7 @@ def test_urdf_chain_matches_forward_kinematics_along_the_paper_motion(paper_moti
     """At every setpoint of the planned paper motion the URDF frames are Eq. 1's joints."""
     problem, arm, motion = paper_motion
     config = problem.config
-    text = urdf.robot_description(arm.num_links, arm.link_length, config.psi_limit_deg,
+    text = urdf.robot_description(arm.num_links, arm.link_length, config.robot.psi_limit_deg,
                                   start=problem.start, straight_length=problem.straight_length)
     manager = _manager(text)
     positions = motion.positions
@@ -119,7 +119,7 @@ def test_urdf_chain_matches_forward_kinematics_along_the_paper_motion(paper_moti
     # The motion's own joints are the same chain (its angles were read from them).
     np.testing.assert_allclose(fk, motion.joints, rtol=0, atol=1e-9)
     # Every setpoint is inside the URDF's limits (the library would clip it otherwise).
-    assert np.all(np.abs(positions[:, 1:]) <= math.radians(config.psi_limit_deg))
+    assert np.all(np.abs(positions[:, 1:]) <= math.radians(config.robot.psi_limit_deg))
     # 120 setpoints spread over the motion and the one of its largest deflection (the
     # library's Python chain takes ~20 ms a setpoint).
     psi = np.arccos(np.clip(np.cos(motion.alpha) * np.cos(motion.theta), -1.0, 1.0))
