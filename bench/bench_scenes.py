@@ -12,10 +12,11 @@ method is its wall time to its first feasible path; at a budget b a scene counts
 when that time is <= b (an anytime method, BIT*, reports the solution it had at each of
 :data:`BIT_CHECKPOINTS_S`, simplified, at that budget plus its simplification time).
 
-* ES3 n = 1.2 and AUTO: ``common.plan`` with the node's configuration
-  (``common.NODE_CONFIG``).
-* The new pipeline: :data:`PIPELINE_STAGE`, a hook (problem -> PlanResult) that is not
-  connected yet; until it is, its row says so.
+* ES3 n = 1.2 alone (no fallback) and AUTO as it was before the time budget
+  (:data:`AUTO_BEFORE_CONFIG`: the MPE-MDA grid, no COMPLETE stage, no deadline):
+  ``common.plan`` with the node's configuration (``common.NODE_CONFIG``).
+* The pipeline (:data:`PIPELINE_CONFIG`): the node's configured ES3 with its fallback to
+  the staged AUTO in a 1 s budget; its time is that to its first feasible path.
 * OMPL RRTConnect (first solution, capped at :data:`RRT_CAP_S`) and BIT*
   (:data:`BIT_BUDGET_S`) at the clearance margins :data:`OMPL_CLEARANCES`, set up, checked
   (sphere tracing on the exact distance), simplified and evaluated as in bench_peers
@@ -59,8 +60,12 @@ BIT_CHECKPOINTS_S = (0.1, 0.25, 1.0)
 SEED = 1
 #: A path ends at the goal when its last point is this close (m).
 GOAL_TOLERANCE = 1e-6
-#: The new pipeline's complete stage, problem -> PlanResult; None until it is connected.
-PIPELINE_STAGE = None
+#: The new pipeline: the node's configured variant (ES3 n = 1.2) with its fallback to the
+#: staged AUTO (MPE-MDA grid, then COMPLETE while nothing is feasible) in a 1 s budget.
+PIPELINE_CONFIG = {'variant': 'ES3', 'n': 1.2, 'fallback': True, 'time_budget': 1.0}
+#: AUTO as it was before the time budget and the COMPLETE stage: the MPE-MDA grid alone,
+#: with no deadline.
+AUTO_BEFORE_CONFIG = {'variant': 'AUTO', 'complete_stage': False, 'time_budget': 3600.0}
 #: The metrics kept of each solution in the per-scene rows (rounded to 4 decimals).
 METRIC_KEYS = ('P_long', 'max_psi_deg', 'min_d_obs', 'J100', 'min_body_clearance')
 
@@ -84,11 +89,20 @@ def plan_variant(problem, **config) -> tuple:
     return _timed(common.plan, changed)
 
 
-def plan_pipeline(problem):
-    """Plan with :data:`PIPELINE_STAGE` (None, not run, while it is not connected)."""
-    if PIPELINE_STAGE is None:
-        return None
-    return _timed(PIPELINE_STAGE, problem)
+def plan_pipeline(problem) -> tuple:
+    """Plan with the pipeline (:data:`PIPELINE_CONFIG`): (path or None, seconds to it).
+
+    The time is that of the first feasible path (``info['first_feasible_ms']``) when the
+    result records it, else the whole request's.
+    """
+    changed = dataclasses.replace(problem, config=problem.config.replace(**PIPELINE_CONFIG))
+    t0 = time.perf_counter()
+    result = common.plan(changed)
+    seconds = time.perf_counter() - t0
+    first = result.info.get('first_feasible_ms')
+    if first is not None:
+        seconds = min(seconds, first / 1e3)
+    return (result.path if len(result.path) >= 2 else None), seconds
 
 
 _OMPL = []   # the OMPL modules of this process, once loaded
@@ -130,8 +144,8 @@ def ompl_bit(problem, clearance: float):
 
 #: The methods, one line each: (label, function problem -> see the section's title).
 METHODS = (
-    ('ES3 n=1.2', functools.partial(plan_variant, variant='ES3', n=1.2)),
-    ('AUTO', functools.partial(plan_variant, variant='AUTO')),
+    ('ES3 n=1.2', functools.partial(plan_variant, variant='ES3', n=1.2, fallback=False)),
+    ('AUTO', functools.partial(plan_variant, **AUTO_BEFORE_CONFIG)),
     ('pipeline', plan_pipeline),
 ) + tuple(('RRTConnect c=%.1f' % c, functools.partial(ompl_rrt, clearance=c))
           for c in OMPL_CLEARANCES) + tuple(
