@@ -70,8 +70,14 @@ LATCHED = node_mod.LATCHED_QOS
 RELIABLE_1 = node_mod.GOAL_QOS
 
 
+#: The planner executable to start; None: the console script of this environment.
+EXECUTABLE = [None]
+
+
 def planner_executable():
-    """Return the installed console script ``planner`` of this interpreter's environment."""
+    """Return the planner executable: ``--executable``, else this environment's ``planner``."""
+    if EXECUTABLE[0]:
+        return EXECUTABLE[0]
     candidate = os.path.join(os.path.dirname(sys.executable), 'planner')
     return candidate if os.path.exists(candidate) else shutil.which('planner')
 
@@ -538,15 +544,21 @@ def main(argv=None):
     parser.add_argument('--shutdown', type=int, default=None, help='number of stop runs')
     parser.add_argument('--domain', type=int, default=None, help='ROS_DOMAIN_ID')
     parser.add_argument('--output', default=None, help='JSON file (default bench/results)')
+    parser.add_argument('--warmup', type=float, default=None,
+                        help='soak warm-up before the RSS baseline (s; default a third, <= 60)')
+    parser.add_argument('--executable', default=None,
+                        help="the planner executable (default: this environment's planner)")
     args = parser.parse_args(argv)
-    os.makedirs(RESULTS, exist_ok=True)
+    EXECUTABLE[0] = args.executable
+    if args.output is None:
+        os.makedirs(RESULTS, exist_ok=True)
     if args.shutdown:
         result = run_shutdown(args.shutdown, args.domain or 142)
         output = args.output or os.path.join(RESULTS, 'shutdown.json')
         passed = result['ok'] == result['runs']
     else:
         minutes = 10.0 if args.minutes is None else args.minutes
-        result = run_soak(minutes * 60.0, args.domain or 141)
+        result = run_soak(minutes * 60.0, args.domain or 141, warmup_s=args.warmup)
         output = args.output or os.path.join(RESULTS, 'soak.json')
         passed = (result['crashes'] == 0 and result['staleness']['ok'] and
                   not result['traceback_in_output'] and result['rss_growth_mb'] is not None

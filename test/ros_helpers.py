@@ -39,7 +39,6 @@ from mpemda_ros import evaluation, node as node_mod, resources
 from mpemda_ros import scene as scene_mod
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, 'bench'))
 
 TIMEOUT = 10.0
 NODE = node_mod.NODE_NAME

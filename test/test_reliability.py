@@ -11,8 +11,10 @@
 """
 
 import dataclasses
+import json
 import os
-import signal
+import subprocess
+import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -27,13 +29,8 @@ from mpemda_ros import resources, scene as scene_mod
 from mpemda_ros.node import core, planning
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from ros_helpers import (extra_domain, NO_EXECUTABLE, paper_scene, path_of, planner_executable,
-                         planner_in_process, point_at_x, sphere_marker, status_values,
+                         planner_in_process, point_at_x, ROOT, sphere_marker, status_values,
                          wait_idle, wait_status, wait_until)
-import soak
-
-# soak's node processes start the executable that every process test starts (the ament
-# index first, as ros2 run), also under colcon test.
-soak.planner_executable = planner_executable
 
 # The in-process planner (on the session's domain) lives until the end of the module: the
 # node processes of the shutdown runs and of the soak run on domains of their own.
@@ -343,30 +340,39 @@ def _require_console_script():
         pytest.skip(NO_EXECUTABLE)
 
 
-@pytest.fixture(scope='module')
-def process_context():
-    """Yield a private rclpy context (with a spinning executor) on the shutdown domain."""
-    ctx = soak.Context(SHUTDOWN_DOMAIN_ID)
-    yield ctx
-    ctx.close()
+def run_soak_script(tmp_path, *args):
+    """Run ``bench/soak.py`` as a user runs it, on the planner every process test starts.
+
+    The planner is found as ros2 run finds it (the ament index first), also under colcon
+    test; the script's JSON result is returned.
+    """
+    output = os.path.join(str(tmp_path), 'soak.json')
+    command = [sys.executable, os.path.join(ROOT, 'bench', 'soak.py'), '--output', output,
+               '--executable', planner_executable()] + list(args)
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert os.path.exists(output), done.stdout + done.stderr
+    with open(output) as handle:
+        return json.load(handle), done
 
 
-@pytest.mark.parametrize('state', ['planning', 'streaming', 'idle'])
-@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM])
-def test_signal_ends_process_within_a_second(process_context, state, signum):
+def test_signal_ends_process_within_a_second(tmp_path):
+    """SIGINT and SIGTERM while planning, streaming and idle, twice each: exit 0 within 1 s."""
     _require_console_script()
-    for repeat in range(2):
-        record = soak.shutdown_once(process_context, repeat, state, signum,
-                                    SHUTDOWN_DOMAIN_ID)
-        print('shutdown %s/%s: exit %s after %.3f s' % (state, record['signal'],
-                                                        record['exit_code'], record['seconds']))
-        assert record['state_reached'], record
-        assert record['exit_code'] == 0, record
-        assert record['seconds'] < 1.0, record
-        assert not record['traceback'], record
+    result, done = run_soak_script(tmp_path, '--shutdown', '12', '--domain',
+                                   str(SHUTDOWN_DOMAIN_ID))
+    print(json.dumps(result['by_state'], indent=1))
+    assert result['runs'] == 12, done.stdout + done.stderr
+    for state in ('planning', 'streaming', 'idle'):
+        for signame in ('SIGINT', 'SIGTERM'):
+            assert result['by_state']['%s/%s' % (state, signame)]['runs'] == 2
+    assert result['state_reached'] == 12, result['failures']
+    assert result['exit_code_0'] == 12, result['failures']
+    assert result['within_1s'] == 12, result['failures']
+    assert result['tracebacks'] == 0, result['failures']
+    assert done.returncode == 0, done.stdout + done.stderr
 
 
-def test_short_soak():
+def test_short_soak(tmp_path):
     """30 s of the soak: obstacles 50 Hz, goals 5 Hz, parameters 1 Hz, the same checks.
 
     RSS: warm-up 10 s, then the median of the last 10 s against that of the 10 s after
@@ -374,7 +380,8 @@ def test_short_soak():
     short run needs no looser bound).
     """
     _require_console_script()
-    result = soak.run_soak(30.0, SOAK_DOMAIN_ID, warmup_s=10.0, log=lambda _: None)
+    result, _ = run_soak_script(tmp_path, '--minutes', '0.5', '--warmup', '10', '--domain',
+                                str(SOAK_DOMAIN_ID))
     print('short soak: %s' % {k: result[k] for k in (
         'plans_published', 'goals_answered', 'rss_growth_mb', 'latency_goal_to_path_s')})
     assert result['crashes'] == 0 and result['exit_code'] == 0, result
