@@ -1,4 +1,5 @@
-"""Point clouds of 1e3 .. 1e6 points: time from the cloud message to the new plan, by stage.
+"""
+Point clouds of 1e3 .. 1e6 points: time from the cloud message to the new plan, by stage.
 
 Run: ``python bench/bench_cloud.py [--quick] [--repeats R] [--no-dds]``.
 
@@ -34,13 +35,12 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
-
 import json  # noqa: E402
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 
+import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
 import numpy as np  # noqa: E402
 
 SIZES = (1000, 10000, 100000, 1000000)
@@ -50,7 +50,8 @@ VARIANT = 'ES3'
 
 
 def surface_points(scene, count: int, seed: int = 0, base: int = 50000) -> np.ndarray:
-    """Return ``count`` points within 3 cm outside the scene's obstacles, plus 1 cm noise.
+    """
+    Return ``count`` points within 3 cm outside the scene's obstacles, plus 1 cm noise.
 
     Each obstacle gets points in proportion to its bounding-sphere area; candidates are
     drawn in the bounding cube and kept when 0 < distance <= 0.03. At most ``base`` points
@@ -155,7 +156,8 @@ SHM_PROFILE = '''<?xml version="1.0" encoding="UTF-8" ?>
 
 
 def over_dds_large_shm(clouds: dict, repeats: int) -> dict:
-    """Run :func:`over_dds` in a child process whose publisher has a larger SHM segment.
+    """
+    Run :func:`over_dds` in a child process whose publisher has a larger SHM segment.
 
     The segment is 4x the largest message (>= 1 MB). Returns the rows of
     :func:`over_dds` with ``shm_segment_bytes``, or None when the child failed.
@@ -189,7 +191,8 @@ def over_dds_large_shm(clouds: dict, repeats: int) -> dict:
 
 def over_dds(clouds: dict, repeats: int, timeout: float = 5.0,
              publisher_profile: str = '') -> dict:
-    """Publish each cloud to the node in its own process; time publish -> new path.
+    """
+    Publish each cloud to the node in its own process; time publish -> new path.
 
     ``publisher_profile``: a Fast DDS XML file for this process's participant only (the
     node starts without it); it must be the first ROS participant of the process.

@@ -1,4 +1,5 @@
-"""Benchmark d_obs throughput on the paper scene: fused Scene.distance vs per-obstacle numpy.
+"""
+Benchmark d_obs throughput on the paper scene: fused Scene.distance vs per-obstacle numpy.
 
 Run: ``python bench/bench_distance.py [--quick]`` (single core).  Prints a markdown table and
 writes it as JSON to ``bench/results/distance.json``.
@@ -122,7 +123,7 @@ def table(rows):
 
 def main():
     """Run the benchmark, print the table and write the JSON."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--quick', action='store_true', help='fewer repeats')
     ap.add_argument('--sizes', type=int, nargs='*',
                     default=[500, 1000, 3000, 10000, 100000, 1000000])

@@ -1,4 +1,5 @@
-"""End-to-end replanning latency over DDS, with the planner node in its own process.
+"""
+End-to-end replanning latency over DDS, with the planner node in its own process.
 
 Run: ``python bench/bench_latency.py [--quick] [--updates N]`` (needs the venv's
 ``.venv/bin/planner``: ``bash scripts/bootstrap.sh``). Uses ROS_DOMAIN_ID (150-199 from the
@@ -33,10 +34,9 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
-
 import time  # noqa: E402
 
+import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
 import numpy as np  # noqa: E402
 
 VARIANT = 'ES3'
@@ -68,7 +68,8 @@ def _near_path(path, rng, count):
 
 
 def obstacle_pair(scene, seed: int = 0):
-    """Return sphere centres (A, B): A invalidates B's plan and B invalidates A's plan.
+    """
+    Return sphere centres (A, B): A invalidates B's plan and B invalidates A's plan.
 
     Both plans (paper scene plus one sphere of radius SPHERE_RADIUS, ES3 n = 1.5) succeed.
     """
@@ -121,7 +122,8 @@ def goal_msg(goal):
 
 @contextlib.contextmanager
 def no_full_collections():
-    """Keep this (client) process from full garbage collections meanwhile.
+    """
+    Keep this (client) process from full garbage collections meanwhile.
 
     Measured: a few 20-45 ms full collections of the client per 200 updates, which were
     timed as the node's latency. The node does the same (docs/interface.md, Timers).
@@ -138,7 +140,8 @@ def no_full_collections():
 
 def measure(client, messages, publish, accept, count: int, warmup: int = 3,
             timeout: float = 10.0) -> dict:
-    """Publish ``messages`` alternately and time each until the matching new path arrives.
+    """
+    Publish ``messages`` alternately and time each until the matching new path arrives.
 
     ``accept(index, path)`` says whether a received path answers update ``index``.
     """
@@ -295,7 +298,8 @@ def run(updates: int) -> dict:
 
 
 class _Client(common.RosClient):
-    """The bench client, whose planned_path callback also gets the DDS message info.
+    """
+    The bench client, whose planned_path callback also gets the DDS message info.
 
     ``path_infos`` maps a path's stamp (ns) to its (source_timestamp, received_timestamp)
     in ns (system clock): when the node wrote it and when this client's DDS layer received
@@ -315,7 +319,8 @@ class _Client(common.RosClient):
 
 
 def node_stages(scene, ca, cb, repeats: int) -> dict:
-    """Time, in this process, the steps the node takes for one obstacle update (A -> B).
+    """
+    Time, in this process, the steps the node takes for one obstacle update (A -> B).
 
     The same calls as the node's Pipeline.handle (mpemda_ros.node.planning), in its
     order. Before the path is published: the validity check of the current plan (path

@@ -1,4 +1,5 @@
-"""Peers on the paper problem: OMPL RRTConnect and BIT* against MPE-MDA AUTO, same metrics.
+"""
+Peers on the paper problem: OMPL RRTConnect and BIT* against MPE-MDA AUTO, same metrics.
 
 Run: ``python bench/bench_peers.py [--quick] [--repeats R]`` (needs ``pip install ompl``;
 without it the benchmark says so and writes a result that records the skip).
@@ -28,9 +29,8 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
-import ompl_peers  # noqa: E402,I100
-
 import numpy as np  # noqa: E402
+import ompl_peers  # noqa: E402,I100
 
 #: The OMPL RNG seed (set once per process: OMPL seeds each planner's RNG from it).
 SEED = 1

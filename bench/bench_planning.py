@@ -1,4 +1,5 @@
-"""Planning time of every variant on the paper scene, with the path metrics beside it.
+"""
+Planning time of every variant on the paper scene, with the path metrics beside it.
 
 Run: ``python bench/bench_planning.py [--quick] [--repeats R]`` (one core for BLAS).
 ES1..VS3 plan with n = 1.5 (VS: n_1 = 1.5), APF1..APF4 with their defaults, AUTO runs the
@@ -19,10 +20,10 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
-
 import dataclasses  # noqa: E402
 import time  # noqa: E402
+
+import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
 
 GOAL_SINGLE_MS = 5.0
 GOAL_AUTO_MS = 100.0
@@ -43,7 +44,8 @@ ROUNDS = 4
 
 
 def time_cases(problems: dict, repeats: int) -> dict:
-    """Plan every case ``repeats`` times in rounds; return {label: (results, walls)}.
+    """
+    Plan every case ``repeats`` times in rounds; return {label: (results, walls)}.
 
     Each of :data:`ROUNDS` rounds plans every case ``repeats / ROUNDS`` times in a row
     (after one untimed plan, so that each block starts warm), so that the minutes-long slow

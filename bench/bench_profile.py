@@ -1,4 +1,5 @@
-"""Profile the slowest planning cases and write the top entries to bench/results/profile.txt.
+"""
+Profile the slowest planning cases and write the top entries to bench/results/profile.txt.
 
 Run: ``python bench/bench_profile.py [--quick]``.
 
@@ -14,9 +15,9 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
-
 import io  # noqa: E402
+
+import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
 
 PROFILE_TXT = os.path.join(common.RESULTS_DIR, 'profile.txt')
 

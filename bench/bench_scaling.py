@@ -1,4 +1,5 @@
-"""How planning cost grows: with the number of obstacles and with the path length.
+"""
+How planning cost grows: with the number of obstacles and with the path length.
 
 Run: ``python bench/bench_scaling.py [--quick] [--repeats R]``.
 
@@ -31,7 +32,8 @@ KNEE = np.array([7.0, 0.0, 0.0])
 
 
 def random_obstacles(count: int, x_range, keep_clear, seed: int = 0) -> tuple:
-    """Return ``count`` random spheres and cuboids in x_range x [-3.5, 5.5] x [-2.5, 3.5].
+    """
+    Return ``count`` random spheres and cuboids in x_range x [-3.5, 5.5] x [-2.5, 3.5].
 
     Obstacles closer than 1.5 m (plus their size) to a point of ``keep_clear`` are redrawn.
     """

@@ -1,4 +1,5 @@
-"""Scene families: the share of seeded scenes each method solves, how fast, and its J.
+"""
+Scene families: the share of seeded scenes each method solves, how fast, and its J.
 
 Run: ``python bench/bench_scenes.py [--quick] [--scenes N] [--jobs J]``.
 
@@ -30,9 +31,6 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
-import ompl_peers  # noqa: E402,I100
-
 import dataclasses  # noqa: E402
 import functools  # noqa: E402
 import importlib.util  # noqa: E402
@@ -41,7 +39,9 @@ import multiprocessing  # noqa: E402
 import time  # noqa: E402
 import traceback  # noqa: E402
 
+import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
 import numpy as np  # noqa: E402
+import ompl_peers  # noqa: E402,I100
 
 FAMILIES = ('paper', 'clutter', 'sensor', 'narrow')
 SCENES = 100

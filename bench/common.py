@@ -1,4 +1,5 @@
-"""Shared helpers of the benchmarks in bench/: threads, machine info, statistics, output.
+"""
+Shared helpers of the benchmarks in bench/: threads, machine info, statistics, output.
 
 Import this module before numpy (``import common`` first): it pins BLAS/OpenMP to one
 thread, as bench_distance.py does, so that the numbers do not depend on how many cores the
@@ -198,7 +199,8 @@ NODE_CONFIG = {'body_clearance': False}
 
 
 def problem_for(scene, **config):
-    """Return the PlanningProblem of a scene (its start, goal, straight feed) and config.
+    """
+    Return the PlanningProblem of a scene (its start, goal, straight feed) and config.
 
     The config starts from :data:`NODE_CONFIG`.
     """
@@ -207,7 +209,8 @@ def problem_for(scene, **config):
 
 
 def plan(problem):
-    """Plan a problem with the package's one entry point; return its PlanResult.
+    """
+    Plan a problem with the package's one entry point; return its PlanResult.
 
     The one place the benches name that entry point (``mpemda_ros.pipeline.plan``).
     """
@@ -216,7 +219,8 @@ def plan(problem):
 
 
 def evaluate(problem, path):
-    """Return the honest PathMetrics of a whole path with the whole-body clearance.
+    """
+    Return the honest PathMetrics of a whole path with the whole-body clearance.
 
     ``evaluate_path(problem, path, body=True)``: Eq. 8 over the follow-the-leader motion;
     None when there is no path (None or fewer than two points).
@@ -266,7 +270,8 @@ def profile_call(fn):
 
 
 def term_split(st: pstats.Stats) -> dict:
-    """Split the profiled time into distance, motion and planner terms (ms, inclusive).
+    """
+    Split the profiled time into distance, motion and planner terms (ms, inclusive).
 
     * distance: time inside mpemda_ros/scene.py entered from any other module (with the numpy
       calls it makes), whoever calls it (planner candidates, evaluation, body clearance).
@@ -467,7 +472,8 @@ class PlannerProcess:
 
 
 class RosClient:
-    """A client rclpy node (own context, executor thread) that talks to the planner node.
+    """
+    A client rclpy node (own context, executor thread) that talks to the planner node.
 
     Publishes ``goal_pose``, ``obstacles`` and ``obstacle_cloud`` with the QoS of the
     contract, and records every ``planned_path`` (receive time, content, header stamp) and

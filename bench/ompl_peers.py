@@ -1,4 +1,5 @@
-"""OMPL RRTConnect and BIT* as reference planners, shared by bench_peers and bench_scenes.
+"""
+OMPL RRTConnect and BIT* as reference planners, shared by bench_peers and bench_scenes.
 
 The planned part of a problem runs from the end of its straight feed (the knee) to its goal,
 in RealVectorStateSpace(3) over the free box :func:`space_bounds`. A state is valid when
@@ -56,7 +57,8 @@ def version() -> str:
 
 
 def quiet(ou, seed: Optional[int] = None) -> None:
-    """Silence OMPL's log and seed its RNG once (``RNG.setSeed``).
+    """
+    Silence OMPL's log and seed its RNG once (``RNG.setSeed``).
 
     Its errors too: a start or goal within the clearance margin (RRTConnect's 'start tree
     could not be initialized') is a result, a run without a path.
@@ -67,7 +69,8 @@ def quiet(ou, seed: Optional[int] = None) -> None:
 
 
 def space_bounds(problem) -> tuple:
-    """Return the free box ((x_lo, x_hi), (y_lo, y_hi), (z_lo, z_hi)) of a problem.
+    """
+    Return the free box ((x_lo, x_hi), (y_lo, y_hi), (z_lo, z_hi)) of a problem.
 
     X runs from the knee (or the goal, if behind it) to :data:`X_BEYOND_GOAL` past the
     farther of the two; Y and Z span the knee and the goal :data:`OPEN_MARGIN` either side,
@@ -123,7 +126,8 @@ class ValidityChecker:
 
 def trace_segment(distance, a: np.ndarray, b: np.ndarray, clearance: float,
                   eps: float = SPHERE_EPS) -> tuple:
-    """Sphere-trace the segment a -> b; return (valid, distance evaluations).
+    """
+    Sphere-trace the segment a -> b; return (valid, distance evaluations).
 
     ``distance`` is a 1-Lipschitz lower bound of d_obs (here the exact d_obs). The trace
     advances from both ends in turn: at the current point, with d = ``distance(point)``,
@@ -158,7 +162,8 @@ def validator_class(ob):
     """Return the :class:`SphereTracingValidator` class, an ``ob.MotionValidator``."""
 
     class SphereTracingValidator(ob.MotionValidator):
-        """OMPL motion check by sphere tracing on the exact distance (:func:`trace_segment`).
+        """
+        OMPL motion check by sphere tracing on the exact distance (:func:`trace_segment`).
 
         OMPL's binding routes the ``lastValid`` overload to ``checkMotion(s1, s2)``;
         RRTConnect, BIT* and the PathSimplifier steps used here call this one.
@@ -243,7 +248,8 @@ class _Run:
 
 def solve_once(mods, problem, planner: str, clearance: float, budget_s: float,
                checkpoints: Sequence[float] = ()) -> dict:
-    """Plan once with OMPL (``planner`` 'RRTConnect' or 'BITstar') and simplify the path.
+    """
+    Plan once with OMPL (``planner`` 'RRTConnect' or 'BITstar') and simplify the path.
 
     Returns the OMPL times (ms: solve, simplify, total), the distance evaluations
     (``checks``; ``solve_checks`` for the solve alone) and the whole path (start point

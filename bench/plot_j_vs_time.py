@@ -1,4 +1,5 @@
-"""Plot J x 100 against planning time for ours and the OMPL peers (issue 9, item 5).
+"""
+Plot J x 100 against planning time for ours and the OMPL peers (issue 9, item 5).
 
 Reads bench/results/peers.json (written by bench_peers.py) and draws one point per planner
 (median time, median and best J x 100 of its runs) with mpemda_ros.refine.plot_J_vs_time.
@@ -18,7 +19,8 @@ from mpemda_ros.refine import plot_J_vs_time  # noqa: E402
 
 
 def entries_from_peers(data: dict) -> list:
-    """Return [(name, ms, J100)]: ours, each OMPL configuration's median, BIT*'s best run.
+    """
+    Return [(name, ms, J100)]: ours, each OMPL configuration's median, BIT*'s best run.
 
     Medians of J x 100 at 0 (infeasible in most runs) are drawn once per planner, so that
     their labels do not pile up on the axis.
@@ -47,7 +49,7 @@ def entries_from_peers(data: dict) -> list:
 
 def main() -> int:
     """Write the figure; return 0, or 1 when the peers results are missing."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     parser.add_argument('--results', default=os.path.join(ROOT, 'bench', 'results',
                                                           'peers.json'))
     parser.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results',

@@ -1,4 +1,5 @@
-"""Soak and shutdown runs of the planner node in its own process (issue 8).
+"""
+Soak and shutdown runs of the planner node in its own process (issue 8).
 
 Soak: the console script ``planner`` runs in a child process; this process loads it from
 another DDS participant with obstacle updates at 50 Hz (a sphere moving beside the path),
@@ -45,6 +46,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from mpemda_ros import node as node_mod
 from nav_msgs.msg import Path
 import numpy as np
 import psutil
@@ -55,8 +57,6 @@ from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
-
-from mpemda_ros import node as node_mod
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, 'bench', 'results')
@@ -281,7 +281,8 @@ class LoadClient:
 
 
 def check_staleness(goals, paths, plans, allowance_s=1.0):
-    """Check that every published plan answers inputs no older than the newest at its start.
+    """
+    Check that every published plan answers inputs no older than the newest at its start.
 
     Parameters
     ----------
@@ -298,6 +299,7 @@ def check_staleness(goals, paths, plans, allowance_s=1.0):
     -------
     dict
         Counts of the checks and of their violations, with examples.
+
     """
     stamps = np.array([g[0] for g in goals], dtype=np.int64)
     goal_of = {g[0]: g[1] for g in goals}
@@ -532,7 +534,7 @@ def run_shutdown(count, domain_id=142, log=print):
 
 def main(argv=None):
     """Run the soak (``--minutes``) or the shutdown series (``--shutdown N``)."""
-    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    parser = argparse.ArgumentParser(description=__doc__.strip().split('\n')[0])
     parser.add_argument('--minutes', type=float, default=None, help='soak duration')
     parser.add_argument('--shutdown', type=int, default=None, help='number of stop runs')
     parser.add_argument('--domain', type=int, default=None, help='ROS_DOMAIN_ID')

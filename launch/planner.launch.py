@@ -1,4 +1,5 @@
-"""Start the mpemda_planner node with the installed config/planner.yaml.
+"""
+Start the mpemda_planner node with the installed config/planner.yaml.
 
 The file's parameters are under the key ``/**``: they also reach the node when this launch
 file is included under a namespace or the node is renamed.

@@ -1,4 +1,5 @@
-"""Bounds of J (Eq. 8) that let a search skip work: used by AUTO and by the COMPLETE stage.
+"""
+Bounds of J (Eq. 8) that let a search skip work: used by AUTO and by the COMPLETE stage.
 
 * :func:`J_upper_bound`: J of a whole path from a lower bound of its max psi and its
   coarse path clearance, without its motion;
@@ -13,16 +14,16 @@ them: AUTO in :mod:`mpemda_ros.pipeline` and the COMPLETE planner.
 import math
 from typing import Any, Optional
 
-import numpy as np
-
 from mpemda_ros.evaluation import arm_model, objective_J, path_length, path_min_distance
 from mpemda_ros.problem import PlanningProblem
 from mpemda_ros.sweep import sweep_limits
+import numpy as np
 
 
 def J_upper_bound(problem: PlanningProblem, path: np.ndarray,
                   max_psi_lower: float = 0.0, min_d_obs: Optional[float] = None) -> float:
-    """Return an upper bound of J for a path without computing its whole motion.
+    """
+    Return an upper bound of J for a path without computing its whole motion.
 
     Used to skip the motion of sweep candidates that cannot beat the best one found.
 
@@ -37,6 +38,7 @@ def J_upper_bound(problem: PlanningProblem, path: np.ndarray,
         :func:`max_psi_lower_bound`).
     min_d_obs : float, optional
         :func:`~mpemda_ros.evaluation.path_min_distance` of ``path`` if already known.
+
     """
     cfg = problem.config
     P_long = path_length(path)
@@ -47,7 +49,8 @@ def J_upper_bound(problem: PlanningProblem, path: np.ndarray,
 
 
 class CompletionBound:
-    """An upper bound of J over every completion of unfinished walks (AUTO's early stop).
+    """
+    An upper bound of J over every completion of unfinished walks (AUTO's early stop).
 
     A walk from its origin to its target has so far ``travelled`` and is ``remaining``
     away; the path it would end with passes through every discrete point chosen so far.
@@ -80,7 +83,8 @@ class CompletionBound:
 
     def upper(self, travelled: np.ndarray, remaining: np.ndarray,
               min_d_obs: np.ndarray, max_psi_low: Any = 0.0) -> np.ndarray:
-        """Return the bound of J for walks (W,) from their travelled, remaining and min d_obs.
+        """
+        Return the bound of J for walks (W,) from their travelled, remaining and min d_obs.
 
         Parameters
         ----------
@@ -89,6 +93,7 @@ class CompletionBound:
             at the chosen points (inf while none is chosen).
         max_psi_low : float or ndarray, shape (W,)
             A lower bound of each completion's max psi (degrees, class docstring).
+
         """
         p_long = self._feed + np.asarray(travelled, float) + np.asarray(remaining, float)
         excess = np.asarray(min_d_obs, float) - self._clearance
@@ -133,7 +138,8 @@ class CompletionBound:
 
 def max_psi_lower_bound(problem: PlanningProblem, path: np.ndarray,
                         subsample: int = 12) -> float:
-    """Return a lower bound of the evaluated max psi (degrees) from a coarse sample.
+    """
+    Return a lower bound of the evaluated max psi (degrees) from a coarse sample.
 
     Every ``subsample``-th chord of the sweep's grid (:func:`mpemda_ros.sweep.sweep_limits`):
     a subset of the samples of the full evaluation, so its largest deflection cannot exceed

@@ -1,4 +1,5 @@
-"""Cable routing model of the cable-driven arm: cable lengths and slider displacements.
+"""
+Cable routing model of the cable-driven arm: cable lengths and slider displacements.
 
 Model (shared/design.md, "Cables"; paper Section II.A)
 --------------------------------------------------------
@@ -28,15 +29,15 @@ import dataclasses
 import math
 from typing import Any, Dict, Optional, Tuple
 
+from mpemda_ros.follow import joint_rotation, Motion
 import numpy as np
 from scipy.optimize import least_squares
-
-from mpemda_ros.follow import joint_rotation, Motion
 
 
 @dataclasses.dataclass(frozen=True)
 class CableModel:
-    """Geometry of the cable drive (per_link cables per link, disc radius and offset).
+    """
+    Geometry of the cable drive (per_link cables per link, disc radius and offset).
 
     Attributes
     ----------
@@ -49,6 +50,7 @@ class CableModel:
     stagger : float or None
         Angular offset between the hole patterns of consecutive links, radians; None:
         ``2 pi / (per_link * num_links)``.
+
     """
 
     per_link: int = 3
@@ -90,7 +92,8 @@ def _angles_in(alpha: Any, theta: Any) -> Tuple[np.ndarray, np.ndarray, bool]:
 
 def joint_contributions(alpha: np.ndarray, theta: np.ndarray, phi: np.ndarray,
                         model: CableModel) -> np.ndarray:
-    """Return ``2 d - |bent segment|`` of holes at angles phi across joints (alpha, theta).
+    """
+    Return ``2 d - |bent segment|`` of holes at angles phi across joints (alpha, theta).
 
     Parameters
     ----------
@@ -103,6 +106,7 @@ def joint_contributions(alpha: np.ndarray, theta: np.ndarray, phi: np.ndarray,
     Returns
     -------
     ndarray, shape S + (M,)
+
     """
     r, d = model.radius, model.disc_offset
     phi = np.asarray(phi, dtype=float)
@@ -116,7 +120,8 @@ def joint_contributions(alpha: np.ndarray, theta: np.ndarray, phi: np.ndarray,
 
 def slider_displacements(alpha: Any, theta: Any, model: CableModel = CableModel()) \
         -> np.ndarray:
-    """Return the slider displacement of every cable (positive = pulled in).
+    """
+    Return the slider displacement of every cable (positive = pulled in).
 
     Parameters
     ----------
@@ -129,6 +134,7 @@ def slider_displacements(alpha: Any, theta: Any, model: CableModel = CableModel(
     ndarray, shape (F, N, C) (or (N, C) for a single setpoint)
         Row i-1 holds the cables of link i; the sum over joints 1..i of
         ``2 d - |bent segment|``.
+
     """
     a, t, single = _angles_in(alpha, theta)
     n = a.shape[1]
@@ -147,7 +153,8 @@ def slider_displacements(alpha: Any, theta: Any, model: CableModel = CableModel(
 
 def _hole_products(alpha: np.ndarray, theta: np.ndarray, phi: np.ndarray,
                    model: CableModel) -> np.ndarray:
-    """Return ``b . Q a`` of (F, N) joints and M holes (for the bent segment lengths).
+    """
+    Return ``b . Q a`` of (F, N) joints and M holes (for the bent segment lengths).
 
     With the hole after the joint ``a = (d, r cos phi, r sin phi)``, the hole before it
     ``b = (-d, r cos phi, r sin phi)`` and ``Q = Rz(alpha) Ry(theta)``:
@@ -164,6 +171,7 @@ def _hole_products(alpha: np.ndarray, theta: np.ndarray, phi: np.ndarray,
     Returns
     -------
     ndarray, shape (F, N, M)
+
     """
     r, d = model.radius, model.disc_offset
     ca, sa, ct, st = np.cos(alpha), np.sin(alpha), np.cos(theta), np.sin(theta)
@@ -177,7 +185,8 @@ def _hole_products(alpha: np.ndarray, theta: np.ndarray, phi: np.ndarray,
 
 def cable_lengths(alpha: Any, theta: Any, model: CableModel = CableModel(),
                   link_length: float = 2.0) -> np.ndarray:
-    """Return the absolute length of every cable (platform disc to its anchor).
+    """
+    Return the absolute length of every cable (platform disc to its anchor).
 
     ``length = (i - 1) L + 2 d - displacement`` for the cables of link i (module docstring).
 
@@ -191,6 +200,7 @@ def cable_lengths(alpha: Any, theta: Any, model: CableModel = CableModel(),
     Returns
     -------
     ndarray, shape (F, N, C) (or (N, C))
+
     """
     if not (math.isfinite(link_length) and link_length > 2.0 * model.disc_offset):
         raise ValueError(f'link_length must be finite and > 2 * disc_offset, got '
@@ -203,7 +213,8 @@ def cable_lengths(alpha: Any, theta: Any, model: CableModel = CableModel(),
 
 def joint_angles_from_displacements(disp: Any, model: CableModel = CableModel()) \
         -> Tuple[np.ndarray, np.ndarray]:
-    """Recover (alpha_j, theta_j) joint by joint from the slider displacements (inverse).
+    """
+    Recover (alpha_j, theta_j) joint by joint from the slider displacements (inverse).
 
     Link 1's cables cross joint 1 only: solve its C equations for (alpha_1, theta_1)
     (linearized start, then Levenberg-Marquardt to machine precision); for link j
@@ -225,6 +236,7 @@ def joint_angles_from_displacements(disp: Any, model: CableModel = CableModel())
     ------
     ValueError
         Bad shape, non-finite values, or displacements no joint angles reproduce.
+
     """
     dd = np.asarray(disp, dtype=float)
     if dd.ndim != 2 or dd.shape[1] != model.per_link or dd.shape[0] < 1:
@@ -263,7 +275,8 @@ def _json_float(value: float) -> Optional[float]:
 
 def motion_to_dict(motion: Motion, cable_model: CableModel = CableModel(),
                    feed_speed: float = 0.1) -> Dict[str, Any]:
-    """Return the motion as plain JSON-ready data (the ``motion`` object of the CLI).
+    """
+    Return the motion as plain JSON-ready data (the ``motion`` object of the CLI).
 
     Parameters
     ----------
@@ -279,6 +292,7 @@ def motion_to_dict(motion: Motion, cable_model: CableModel = CableModel(),
         ``time_from_start`` (F, s), ``joint_points`` (F x (N+1) x 3), ``cable_displacements``
         (F x N x C, metres), ``max_psi_deg``, ``min_body_clearance`` (None when not
         computed, JSON has no nan).
+
     """
     disp = slider_displacements(motion.alpha, motion.theta, cable_model)
     return {

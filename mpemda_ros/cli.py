@@ -1,4 +1,5 @@
-"""Offline planning from the command line: ``mpemda-plan``.
+"""
+Offline planning from the command line: ``mpemda-plan``.
 
 Examples
 --------
@@ -9,6 +10,7 @@ Examples
 ``mpemda-plan --plot paths.png``      the paths in 3D and d_obs against x_end (Fig. 10-12)
 ``mpemda-plan --json --motion``       adds the follow-the-leader motion and cable commands
 ``mpemda-plan --generate clutter --seed 3 --out scene.yaml``  writes a random scene file
+
 """
 
 import argparse
@@ -17,13 +19,12 @@ import sys
 import time
 from typing import List, Optional, Sequence
 
-import numpy as np
-import yaml
-
 from mpemda_ros import cables, follow, pipeline, plotting, scene_families
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
 from mpemda_ros.resources import default_scene_path
 from mpemda_ros.scene import load_scene, SceneError
+import numpy as np
+import yaml
 
 #: Table 4 of the paper: P_long, max psi (deg), min d_obs, 100 J (None where not printed).
 PAPER_TABLE4 = {

@@ -1,4 +1,5 @@
-"""Conversions between ROS messages and the domain objects of mpemda_ros.
+"""
+Conversions between ROS messages and the domain objects of mpemda_ros.
 
 Pure functions, testable without DDS: besides :mod:`mpemda_ros.node` this is the only module
 that imports ROS messages. Every function that reads a message validates it and raises
@@ -20,14 +21,13 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, Pose as PoseMsg, PoseStamped, Quaternion
+from mpemda_ros import scene as scene_mod
 from nav_msgs.msg import Path
 import numpy as np
 from sensor_msgs.msg import JointState, PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from visualization_msgs.msg import Marker, MarkerArray
-
-from mpemda_ros import scene as scene_mod
 
 #: Obstacle key of a marker: (namespace, id), as RViz identifies markers.
 MarkerKey = Tuple[str, int]
@@ -89,7 +89,8 @@ def _quaternion_of(m: List[List[float]]) -> Tuple[float, float, float, float]:
 
 
 def quaternion_to_matrix(quat_xyzw: Sequence[float]) -> np.ndarray:
-    """Return the rotation matrix of a quaternion (normalised first).
+    """
+    Return the rotation matrix of a quaternion (normalised first).
 
     Parameters
     ----------
@@ -104,6 +105,7 @@ def quaternion_to_matrix(quat_xyzw: Sequence[float]) -> np.ndarray:
     ------
     ConversionError
         If the quaternion is non-finite or (close to) zero.
+
     """
     q = np.asarray(quat_xyzw, dtype=float)
     norm = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else float('nan')
@@ -122,7 +124,8 @@ def matrix_to_quaternion(rotation: np.ndarray) -> Tuple[float, float, float, flo
 
 
 def rotation_x_to(direction: np.ndarray) -> np.ndarray:
-    """Return a rotation matrix whose x axis points along ``direction`` (minimal twist).
+    """
+    Return a rotation matrix whose x axis points along ``direction`` (minimal twist).
 
     The helper axis is world z unless the direction is (nearly) vertical, then world y; a
     zero or non-finite direction gives the identity.
@@ -131,12 +134,14 @@ def rotation_x_to(direction: np.ndarray) -> np.ndarray:
 
 
 def pose_msg_to_arrays(pose: PoseMsg) -> Tuple[np.ndarray, np.ndarray]:
-    """Return ``(position (3,), quaternion_xyzw (4,))`` of a geometry_msgs/Pose.
+    """
+    Return ``(position (3,), quaternion_xyzw (4,))`` of a geometry_msgs/Pose.
 
     Raises
     ------
     ConversionError
         If a value is NaN or infinite or the quaternion is zero.
+
     """
     position = np.array([pose.position.x, pose.position.y, pose.position.z], dtype=float)
     quat = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z,
@@ -158,7 +163,8 @@ def pose_to_msg(matrix: np.ndarray) -> PoseMsg:
 
 
 def check_frame(frame_id: str, expected: str, what: str) -> None:
-    """Raise :class:`ConversionError` naming both frames unless ``frame_id == expected``.
+    """
+    Raise :class:`ConversionError` naming both frames unless ``frame_id == expected``.
 
     tf2 is not available from the wheels, so nothing is transformed: a message in another
     frame is rejected.
@@ -174,7 +180,8 @@ def check_frame(frame_id: str, expected: str, what: str) -> None:
 
 def goal_from_pose_stamped(msg: PoseStamped, frame_id: str, use_orientation: bool
                            ) -> Tuple[np.ndarray, Optional[np.ndarray]]:
-    """Return the goal position and, when wanted, the approach direction of a goal pose.
+    """
+    Return the goal position and, when wanted, the approach direction of a goal pose.
 
     Parameters
     ----------
@@ -194,6 +201,7 @@ def goal_from_pose_stamped(msg: PoseStamped, frame_id: str, use_orientation: boo
     ------
     ConversionError
         Wrong frame, non-finite values, or a zero quaternion when the orientation is used.
+
     """
     check_frame(msg.header.frame_id, frame_id, 'goal_pose')
     p = msg.pose.position
@@ -211,7 +219,8 @@ def goal_from_pose_stamped(msg: PoseStamped, frame_id: str, use_orientation: boo
 
 
 def marker_to_obstacle(marker: Marker, frame_id: str) -> Tuple[object, List[str]]:
-    """Return the obstacle a CUBE, SPHERE, CYLINDER or TRIANGLE_LIST marker describes.
+    """
+    Return the obstacle a CUBE, SPHERE, CYLINDER or TRIANGLE_LIST marker describes.
 
     Parameters
     ----------
@@ -235,6 +244,7 @@ def marker_to_obstacle(marker: Marker, frame_id: str) -> Tuple[object, List[str]
     ConversionError
         Wrong frame, unsupported type (named), non-finite or non-positive sizes, a
         TRIANGLE_LIST whose point count is not a positive multiple of 3.
+
     """
     name = '%s/%d' % (marker.ns, marker.id)
     kind = MARKER_TYPE_NAMES.get(marker.type, 'type %d' % marker.type)
@@ -264,7 +274,8 @@ def marker_to_obstacle(marker: Marker, frame_id: str) -> Tuple[object, List[str]
 
 def _marker_solid(marker: Marker, name: str, what: str, scale: np.ndarray,
                   position: np.ndarray, quat: np.ndarray, warnings: List[str]):
-    """Return the obstacle of a checked marker (:func:`marker_to_obstacle`).
+    """
+    Return the obstacle of a checked marker (:func:`marker_to_obstacle`).
 
     Notes go to ``warnings``; the scene's constructors raise ValueError for a degenerate
     solid.
@@ -303,7 +314,8 @@ def _marker_solid(marker: Marker, name: str, what: str, scale: np.ndarray,
 
 def apply_marker_array(current: Dict[MarkerKey, object], msg: MarkerArray, frame_id: str
                        ) -> Tuple[Dict[MarkerKey, object], List[str]]:
-    """Apply a MarkerArray to the obstacles kept by (ns, id), as RViz applies markers.
+    """
+    Apply a MarkerArray to the obstacles kept by (ns, id), as RViz applies markers.
 
     ADD/MODIFY replace the obstacle of the same (ns, id), DELETE removes it, DELETEALL clears
     everything added before it (in the message order). A marker that cannot be converted is
@@ -323,6 +335,7 @@ def apply_marker_array(current: Dict[MarkerKey, object], msg: MarkerArray, frame
         (ns, id) -> obstacle after the message.
     warnings : list of str
         One per skipped marker or approximation.
+
     """
     result = dict(current)
     warnings: List[str] = []
@@ -347,7 +360,8 @@ def apply_marker_array(current: Dict[MarkerKey, object], msg: MarkerArray, frame
 
 
 def pointcloud2_to_xyz(msg: PointCloud2, frame_id: str) -> Tuple[np.ndarray, int]:
-    """Return the finite x, y, z points of a PointCloud2 and the number of dropped ones.
+    """
+    Return the finite x, y, z points of a PointCloud2 and the number of dropped ones.
 
     The fields x, y, z may be FLOAT32 or FLOAT64 at any offsets, with any ``point_step`` and
     ``row_step`` padding and either byte order; the data are read through strided numpy
@@ -373,6 +387,7 @@ def pointcloud2_to_xyz(msg: PointCloud2, frame_id: str) -> Tuple[np.ndarray, int
     ConversionError
         Wrong frame, missing or non-float x/y/z fields, fields beyond ``point_step``,
         ``row_step`` or ``data`` too short for ``width * height`` points.
+
     """
     check_frame(msg.header.frame_id, frame_id, 'obstacle_cloud')
     fields = {f.name: f for f in msg.fields}
@@ -422,7 +437,8 @@ def pointcloud2_to_xyz(msg: PointCloud2, frame_id: str) -> Tuple[np.ndarray, int
 
 def _xyz_block(raw: np.ndarray, count: int, point_step: int, formats: List[str],
                offsets: List[int]) -> np.ndarray:
-    """Return the x, y, z fields of ``count`` packed records as a new (count, 3) float64 array.
+    """
+    Return the x, y, z fields of ``count`` packed records as a new (count, 3) float64 array.
 
     Parameters
     ----------
@@ -438,6 +454,7 @@ def _xyz_block(raw: np.ndarray, count: int, point_step: int, formats: List[str],
     -------
     ndarray, shape (count, 3) float64, C-contiguous
         Exactly the stored values (float32 widened without rounding).
+
     """
     size = np.dtype(formats[0]).itemsize
     if (formats[0] == formats[1] == formats[2] and offsets[1] == offsets[0] + size
@@ -457,7 +474,8 @@ def _xyz_block(raw: np.ndarray, count: int, point_step: int, formats: List[str],
 def xyz_to_pointcloud2(points: np.ndarray, frame_id: str, stamp: Optional[Time] = None,
                        dtype: str = 'f4', point_step: Optional[int] = None,
                        big_endian: bool = False) -> PointCloud2:
-    """Return an unorganised PointCloud2 (height 1) holding ``points`` as fields x, y, z.
+    """
+    Return an unorganised PointCloud2 (height 1) holding ``points`` as fields x, y, z.
 
     Parameters
     ----------
@@ -470,6 +488,7 @@ def xyz_to_pointcloud2(points: np.ndarray, frame_id: str, stamp: Optional[Time] 
         Bytes per point (padding after z when larger than 3 * size).
     big_endian : bool
         Byte order of the data.
+
     """
     points = np.asarray(points, dtype=float).reshape(-1, 3)
     size = 4 if dtype == 'f4' else 8
@@ -498,7 +517,8 @@ def xyz_to_pointcloud2(points: np.ndarray, frame_id: str, stamp: Optional[Time] 
 # --------------------------------------------------------------------------------------
 
 def path_to_msg(path: np.ndarray, frame_id: str, stamp: Optional[Time] = None) -> Path:
-    """Return the nav_msgs/Path of a polyline; each pose's x axis points along the path.
+    """
+    Return the nav_msgs/Path of a polyline; each pose's x axis points along the path.
 
     The orientations are computed for all poses at once (the x axis along the segment to
     the next point, the last pose as the one before it; a zero segment gives identity).
@@ -568,7 +588,8 @@ def duration_from_seconds(seconds: float) -> Duration:
 def joint_trajectory_msg(joint_names: Sequence[str], positions: np.ndarray,
                          times: np.ndarray, frame_id: str,
                          stamp: Optional[Time] = None) -> JointTrajectory:
-    """Return a trajectory_msgs/JointTrajectory with positions and velocities.
+    """
+    Return a trajectory_msgs/JointTrajectory with positions and velocities.
 
     Parameters
     ----------
@@ -580,6 +601,7 @@ def joint_trajectory_msg(joint_names: Sequence[str], positions: np.ndarray,
     frame_id : str
     stamp : builtin_interfaces/Time, optional
         Zero (the default) means "start now" for trajectory controllers.
+
     """
     positions = np.asarray(positions, dtype=float)
     times = np.asarray(times, dtype=float)
@@ -672,7 +694,8 @@ def joint_state_msg(joint_names: Sequence[str], positions: Sequence[float],
 
 
 def cable_commands_msg(displacements: np.ndarray) -> Float64MultiArray:
-    """Return the slider displacements of one setpoint as a Float64MultiArray.
+    """
+    Return the slider displacements of one setpoint as a Float64MultiArray.
 
     Parameters
     ----------
@@ -684,6 +707,7 @@ def cable_commands_msg(displacements: np.ndarray) -> Float64MultiArray:
     std_msgs/Float64MultiArray
         Row-major data of N * C values, layout dims ``link`` (size N, stride N*C) and
         ``cable`` (size C, stride C).
+
     """
     disp = np.asarray(displacements, dtype=float)
     links, cables = disp.shape
@@ -707,7 +731,8 @@ def _fmt(value: object) -> str:
 def diagnostics_msg(level: str, message: str, values: Dict[str, object],
                     stamp: Optional[Time] = None, name: str = 'mpemda_planner: plan',
                     hardware_id: str = 'mpemda_planner') -> DiagnosticArray:
-    """Return a DiagnosticArray with one status.
+    """
+    Return a DiagnosticArray with one status.
 
     Parameters
     ----------
@@ -717,6 +742,7 @@ def diagnostics_msg(level: str, message: str, values: Dict[str, object],
         The summary (status and reason).
     values : dict
         Key -> value; floats are printed with 6 significant digits.
+
     """
     levels = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
               'ERROR': DiagnosticStatus.ERROR, 'STALE': DiagnosticStatus.STALE}
@@ -775,7 +801,8 @@ def _triangles_of_solid(kind: str, radius: float, height: float, segments: int =
 
 def obstacle_to_marker(obstacle: object, marker_id: int, frame_id: str,
                        stamp: Optional[Time] = None) -> Optional[Marker]:
-    """Return an RViz marker drawing a scene obstacle (None for kinds not drawable).
+    """
+    Return an RViz marker drawing a scene obstacle (None for kinds not drawable).
 
     Spheres, cuboids and cylinders become the matching primitives; cones and incomplete
     cylinders triangle lists (the incomplete cylinder drawn whole, a conservative look);
@@ -828,7 +855,8 @@ def obstacle_to_marker(obstacle: object, marker_id: int, frame_id: str,
 def planner_markers_msg(obstacles: Iterable[object], path: np.ndarray,
                         joints: Optional[np.ndarray], frame_id: str,
                         stamp: Optional[Time] = None) -> MarkerArray:
-    """Return the RViz markers of a plan: obstacles, the path and the arm's final pose.
+    """
+    Return the RViz markers of a plan: obstacles, the path and the arm's final pose.
 
     Parameters
     ----------
@@ -838,6 +866,7 @@ def planner_markers_msg(obstacles: Iterable[object], path: np.ndarray,
         The arm's joint positions to draw (e.g. at the end of the motion).
     frame_id : str
     stamp : builtin_interfaces/Time, optional
+
     """
     header = Header(frame_id=frame_id, stamp=stamp or Time())
     markers = [Marker(header=header, action=Marker.DELETEALL)]  # drop markers of old plans

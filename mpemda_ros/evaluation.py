@@ -1,4 +1,5 @@
-"""Honest evaluation of a path, shared by every planner (Eq. 8, Table 4).
+"""
+Honest evaluation of a path, shared by every planner (Eq. 8, Table 4).
 
 * P_long: the length of the whole path from the start point, through the straight feed, to
   the goal (Table 4's P_long includes the 7 of the straight feed: 20 < P_long < 23).
@@ -23,10 +24,9 @@
 
 from typing import Optional, Sequence, Tuple
 
-import numpy as np
-
 from mpemda_ros import follow, sweep
 from mpemda_ros.problem import PathMetrics, PlanningProblem
+import numpy as np
 
 #: Sampling spacing along the path for min d_obs.
 PATH_SPACING = 0.01
@@ -41,7 +41,8 @@ def path_length(path: np.ndarray) -> float:
 
 
 def path_min_distance(scene, path: np.ndarray, spacing: float = PATH_SPACING) -> float:
-    """Return the minimum obstacle distance along a polyline (a lower bound within ``spacing``).
+    """
+    Return the minimum obstacle distance along a polyline (a lower bound within ``spacing``).
 
     Parameters
     ----------
@@ -51,6 +52,7 @@ def path_min_distance(scene, path: np.ndarray, spacing: float = PATH_SPACING) ->
         The polyline; a single point is evaluated as such.
     spacing : float
         Sampling spacing along the segments.
+
     """
     path = np.asarray(path, float)
     if len(path) == 0:
@@ -63,7 +65,8 @@ def path_min_distance(scene, path: np.ndarray, spacing: float = PATH_SPACING) ->
 def objective_J(P_long: float, max_psi_deg: float, min_d_obs: float,
                 length_bounds: Tuple[float, float], psi_limit_deg: float = 42.5,
                 clearance: float = 0.6) -> Tuple[float, bool, bool, bool]:
-    """Return (J, psi_ok, clearance_ok, length_ok) of Eq. 8.
+    """
+    Return (J, psi_ok, clearance_ok, length_ok) of Eq. 8.
 
     Parameters
     ----------
@@ -73,6 +76,7 @@ def objective_J(P_long: float, max_psi_deg: float, min_d_obs: float,
         (P_min, P_max), 20 and 23 in the paper.
     psi_limit_deg, clearance : float
         The limits of Eq. 8.
+
     """
     psi_ok = bool(max_psi_deg < psi_limit_deg)
     clearance_ok = bool(min_d_obs > clearance)
@@ -86,7 +90,8 @@ def objective_J(P_long: float, max_psi_deg: float, min_d_obs: float,
 
 def paths_min_distance(scene, paths: Sequence[np.ndarray], spacing: float = PATH_SPACING,
                        with_upper: bool = False):
-    """Return :func:`path_min_distance` of several polylines, shape (P,).
+    """
+    Return :func:`path_min_distance` of several polylines, shape (P,).
 
     All their segments go through one ``segment_distance`` call (a sweep evaluates dozens of
     candidate paths: one call instead of one per path, same values).
@@ -102,6 +107,7 @@ def paths_min_distance(scene, paths: Sequence[np.ndarray], spacing: float = PATH
     with_upper : bool
         Also return the smallest sampled distance of each path (P,), an upper bound of its
         true minimum, hence of :func:`path_min_distance` at any spacing: ``(lower, upper)``.
+
     """
     arrays = [np.asarray(p, float).reshape(-1, 3) for p in paths]
     out = np.full(len(arrays), np.nan)
@@ -131,7 +137,8 @@ def evaluate_path(problem: PlanningProblem, path: np.ndarray,
                   motion: Optional['follow.Motion'] = None,
                   body: bool = False, with_motion: bool = True,
                   min_d_obs: Optional[float] = None) -> PathMetrics:
-    """Evaluate a whole path (start point -> straight feed -> goal) honestly.
+    """
+    Evaluate a whole path (start point -> straight feed -> goal) honestly.
 
     Parameters
     ----------
@@ -154,6 +161,7 @@ def evaluate_path(problem: PlanningProblem, path: np.ndarray,
     -------
     PathMetrics
         With J = 0 when a constraint fails.
+
     """
     cfg = problem.config
     path = np.asarray(path, float)

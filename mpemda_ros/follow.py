@@ -1,4 +1,5 @@
-"""Follow-the-leader motion of the hyper-redundant arm along a polyline path.
+"""
+Follow-the-leader motion of the hyper-redundant arm along a polyline path.
 
 Model (shared/design.md, "The manipulator model"; paper Section II.A, Eq. 1)
 -------------------------------------------------------------------------------
@@ -85,7 +86,8 @@ def _as_points(array: Any, name: str, min_rows: int = 1) -> np.ndarray:
 
 
 class _ExtendedPath:
-    """The path with the straight run of length N*L prepended behind the start (-X).
+    """
+    The path with the straight run of length N*L prepended behind the start (-X).
 
     A sentinel vertex far beyond the goal continues the last segment straight (the chain
     past the goal), so that the search for the next joint always ends on a vertex and the
@@ -148,7 +150,8 @@ class _ExtendedPath:
     # -- vectorized chain -------------------------------------------------------------
     def _step(self, m: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) \
             -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Return segment, s_next and x, y, z (F,) of the joints after the joints x, y, z.
+        """
+        Return segment, s_next and x, y, z (F,) of the joints after the joints x, y, z.
 
         ``m`` (F,) int is the first vertex that may end the next joint's segment: beyond
         the current joint's segment and not beyond the first vertex at distance >= L (see
@@ -181,7 +184,8 @@ class _ExtendedPath:
         return seg, self._scum[seg] + t, ax + t * ux, ay + t * uy, az + t * uz
 
     def _start(self, s: np.ndarray) -> np.ndarray:
-        """Return the first vertex (F,) int at least ``_skip`` of arc beyond s (F,).
+        """
+        Return the first vertex (F,) int at least ``_skip`` of arc beyond s (F,).
 
         For joints on the path at the parameters s: the vertices before it are inside the
         ball (chord <= arc), and it lies beyond the joint's segment.
@@ -190,7 +194,8 @@ class _ExtendedPath:
 
     def next_joint(self, s: np.ndarray, joint: np.ndarray) \
             -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Return (segment (F,), s_next (F,), joint_next (F, 3)) of the next joint.
+        """
+        Return (segment (F,), s_next (F,), joint_next (F, 3)) of the next joint.
 
         ``joint`` (F, 3) lies on the path at the parameters ``s`` (F,); the next joint is
         where the L-sphere about it first meets the path beyond: on the segment ending at
@@ -204,7 +209,8 @@ class _ExtendedPath:
         return seg, s1, out
 
     def chain(self, feeds: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """Return path parameters (F, N+1) and joint positions (F, N+1, 3) at the feeds.
+        """
+        Return path parameters (F, N+1) and joint positions (F, N+1, 3) at the feeds.
 
         Beyond the goal the path is continued straight along its last segment.
         """
@@ -229,14 +235,16 @@ class _ExtendedPath:
 
     # -- scalar chain (fast for the root finder) ---------------------------------------
     def tip_param(self, feed: float) -> float:
-        """Return the tip's path parameter at one feed (pure Python, no numpy overhead).
+        """
+        Return the tip's path parameter at one feed (pure Python, no numpy overhead).
 
         Same construction as :meth:`chain`, for the root finder of ``feed_end``.
         """
         return self.params_at(feed)[-1]
 
     def params_at(self, feed: float) -> List[float]:
-        """Return the path parameters of joints 0..N at one feed (pure Python).
+        """
+        Return the path parameters of joints 0..N at one feed (pure Python).
 
         Same construction as :meth:`chain` (one feed, no numpy overhead).
         """
@@ -271,7 +279,8 @@ class _ExtendedPath:
         return out
 
     def rail_feed_at_goal(self) -> Optional[float]:
-        """Return the feed at which the tip reaches the goal, by the chain run backward.
+        """
+        Return the feed at which the tip reaches the goal, by the chain run backward.
 
         While joint 0 rides its rail (the straight run behind and beyond the start, where
         its path parameter is the feed), joint i is ``n(s_{i-1})`` and the tip ``n^N(feed)``
@@ -325,7 +334,8 @@ def _as_feeds(feeds: Any) -> np.ndarray:
 
 
 def joint_positions(path: Any, feeds: Any, arm: ArmModel = ArmModel()) -> np.ndarray:
-    """Return the joint positions of the follow-the-leader arm at the given feeds.
+    """
+    Return the joint positions of the follow-the-leader arm at the given feeds.
 
     Parameters
     ----------
@@ -342,6 +352,7 @@ def joint_positions(path: Any, feeds: Any, arm: ArmModel = ArmModel()) -> np.nda
     -------
     ndarray, shape (F, N+1, 3)
         Joint 0 (platform) to joint N (tip).
+
     """
     ext = _ExtendedPath(path, arm)
     return ext.chain(_as_feeds(feeds))[1]
@@ -376,7 +387,8 @@ def joint_rotation(alpha: np.ndarray, theta: np.ndarray) -> np.ndarray:
 
 
 def _hypot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Return ``hypot(a, b)`` of unit-vector components (same shape), to 1 ulp.
+    """
+    Return ``hypot(a, b)`` of unit-vector components (same shape), to 1 ulp.
 
     ``sqrt(a^2 + b^2)`` (np.hypot is several times slower); np.hypot where the squares
     could underflow (never in practice, but alpha is taken from a / rho, b / rho).
@@ -389,7 +401,8 @@ def _hypot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _frames(joints: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return alpha, theta, psi (F, N) by Eq. 1, carrying the frame axes as columns.
+    """
+    Return alpha, theta, psi (F, N) by Eq. 1, carrying the frame axes as columns.
 
     With ``u = R_{i-1}^T d_i``: ``cos a = u_x / rho``, ``sin a = u_y / rho``,
     ``cos t = rho``, ``sin t = -u_z`` (``rho = hypot(u_x, u_y)``), and the columns of
@@ -443,7 +456,8 @@ def _frames(joints: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def yaw_pitch(joints: Any) -> Tuple[np.ndarray, np.ndarray]:
-    """Return the yaw and pitch angles of every link by Eq. 1.
+    """
+    Return the yaw and pitch angles of every link by Eq. 1.
 
     ``R_0 = I``, ``R_i = R_{i-1} Rz(alpha_i) Ry(theta_i)``, ``R_i e_x`` = unit axis of
     link i (joint i-1 to joint i). The angles of link i are read from its axis in frame
@@ -457,13 +471,15 @@ def yaw_pitch(joints: Any) -> Tuple[np.ndarray, np.ndarray]:
     -------
     alpha, theta : ndarray, shape (F, N)
         Radians; theta in [-pi/2, pi/2], alpha in (-pi, pi] (0 where theta = +-pi/2).
+
     """
     alpha, theta, _ = _frames(_as_joints(joints))
     return alpha, theta
 
 
 def deflection_angles(joints: Any) -> np.ndarray:
-    """Return psi_i, the angle between link i and link i-1 (link 0 = +X), radians.
+    """
+    Return psi_i, the angle between link i and link i-1 (link 0 = +X), radians.
 
     Parameters
     ----------
@@ -472,6 +488,7 @@ def deflection_angles(joints: Any) -> np.ndarray:
     Returns
     -------
     ndarray, shape (F, N)
+
     """
     axes = _link_axes(_as_joints(joints))
     prev = np.concatenate([np.broadcast_to(_E_X, axes[:, :1].shape), axes[:, :-1]], axis=1)
@@ -481,7 +498,8 @@ def deflection_angles(joints: Any) -> np.ndarray:
 
 def forward_kinematics(base_x: Any, alpha: Any, theta: Any, link_length: float = 2.0,
                        start: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
-    """Return the joint positions from the platform position and the joint angles (Eq. 1).
+    """
+    Return the joint positions from the platform position and the joint angles (Eq. 1).
 
     Parameters
     ----------
@@ -495,6 +513,7 @@ def forward_kinematics(base_x: Any, alpha: Any, theta: Any, link_length: float =
     Returns
     -------
     ndarray, shape (F, N+1, 3)
+
     """
     bx = np.atleast_1d(np.asarray(base_x, dtype=float))
     a = np.atleast_2d(np.asarray(alpha, dtype=float))
@@ -527,7 +546,8 @@ def joint_names(num_links: int) -> List[str]:
 
 @dataclasses.dataclass
 class Motion:
-    """The sampled follow-the-leader motion from the straight arm to the tip on the goal.
+    """
+    The sampled follow-the-leader motion from the straight arm to the tip on the goal.
 
     Attributes
     ----------
@@ -567,6 +587,7 @@ class Motion:
         L of a joint (a hairpin), the first meeting of the sphere can leap forward along
         the path. Detected as ``tip_error > 1e-9`` or a joint travelling more than
         ``5 * feed_step`` along the path between two consecutive samples.
+
     """
 
     feeds: np.ndarray
@@ -620,7 +641,8 @@ class Motion:
 
 
 def _merge(parts: List[Tuple[np.ndarray, ...]], feed_end: float) -> Tuple[np.ndarray, ...]:
-    """Return the samples of all parts sorted by feed, in [0, feed_end], finite, distinct.
+    """
+    Return the samples of all parts sorted by feed, in [0, feed_end], finite, distinct.
 
     Every part is ``(feeds (S,), params (S, N+1), *rows)``, the rows holding one entry per
     sample (joints (S, N+1, 3), peak keys (S,)); returns ``(feeds, params, *rows)``. Of
@@ -638,7 +660,8 @@ def _merge(parts: List[Tuple[np.ndarray, ...]], feed_end: float) -> Tuple[np.nda
 
 
 class _Events:
-    """Feeds at which a joint passes an interior path vertex (where psi has its kinks).
+    """
+    Feeds at which a joint passes an interior path vertex (where psi has its kinks).
 
     Bracketed on the sampled path parameters (monotone in the feed), located by linear
     interpolation and improved by one vectorized regula-falsi step.
@@ -689,7 +712,8 @@ def _refine_peaks(feeds: np.ndarray, peak: np.ndarray, count: int, points: int) 
 
 
 def _peak_key(joints: np.ndarray) -> np.ndarray:
-    """Return a key increasing with max_i psi_i (F,): minus the smallest cos psi_i.
+    """
+    Return a key increasing with max_i psi_i (F,): minus the smallest cos psi_i.
 
     Cheap stand-in for ``deflection_angles(joints).max(axis=1)`` to place the refinement.
     """
@@ -702,7 +726,8 @@ def _peak_key(joints: np.ndarray) -> np.ndarray:
 
 
 def _feed_end(ext: _ExtendedPath, lo: float, hi: float, f_lo: float, f_hi: float) -> float:
-    """Return the feed in [lo, hi] at which the tip parameter reaches the goal.
+    """
+    Return the feed in [lo, hi] at which the tip parameter reaches the goal.
 
     Illinois (regula falsi with halving of the retained end) on the scalar chain, started
     from the bracket values ``f_lo < 0 <= f_hi`` already known on the grid, to 1e-13 (the
@@ -733,7 +758,8 @@ def _feed_end(ext: _ExtendedPath, lo: float, hi: float, f_lo: float, f_hi: float
 
 def _reach_goal(ext: _ExtendedPath, feed_step: float) \
         -> Tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:
-    """Sample the chain on a uniform feed grid up to the goal and find ``feed_end``.
+    """
+    Sample the chain on a uniform feed grid up to the goal and find ``feed_end``.
 
     Returns the grid (G,), its params (G, N+1) and joints (G, N+1, 3), the index j of the
     first sample whose tip is at or beyond the goal, and ``feed_end`` (in closed form,
@@ -773,7 +799,8 @@ def compute_motion(path: Any, arm: ArmModel = ArmModel(), straight_length: float
                    scene: Optional[Any] = None, feed_step: float = 0.05, *,
                    spacing: float = 0.02, refine: bool = True,
                    clearance_threshold: Optional[float] = None) -> Motion:
-    """Sample the whole follow-the-leader motion and evaluate max psi and clearance.
+    """
+    Sample the whole follow-the-leader motion and evaluate max psi and clearance.
 
     Parameters
     ----------
@@ -800,6 +827,7 @@ def compute_motion(path: Any, arm: ArmModel = ArmModel(), straight_length: float
     Returns
     -------
     Motion
+
     """
     if not (math.isfinite(feed_step) and feed_step > 0):
         raise ValueError(f'feed_step must be finite and > 0, got {feed_step!r}')
@@ -861,7 +889,8 @@ _MIN_FEED_GAP = 1e-4  # no sampler refinement below this feed gap (jumps of the 
 
 def _piece_bound(da: np.ndarray, db: np.ndarray, length: np.ndarray,
                  set_distance: bool) -> np.ndarray:
-    """Return a lower bound of the distance on segments with end distances da, db.
+    """
+    Return a lower bound of the distance on segments with end distances da, db.
 
     1-Lipschitz: ``(da + db - l) / 2``. Distance to a closed set S (0 inside): ``d(x)^2 =
     |x|^2 + min_{o in S} (|o|^2 - 2 x.o)`` minus ``|x|^2`` is concave (a minimum of affine
@@ -894,7 +923,8 @@ def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float
                sampler: Optional[Tuple[np.ndarray, np.ndarray, Any]] = None,
                set_distance: bool = True, block: int = _BLOCK,
                pieces: int = 1) -> float:
-    """Branch and bound of the link-to-obstacle distance over the sampled motion.
+    """
+    Branch and bound of the link-to-obstacle distance over the sampled motion.
 
     A *cell* is a time block ``[a, b]`` of samples times a piece ``[l0, l1]`` of one link
     (fractions of the link from joint i-1). With the scene distance d (1-Lipschitz) at its
@@ -1043,7 +1073,8 @@ def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float
 def body_clearance(scene: Any, joints: Any, spacing: float = 0.02,
                    joint_travel: Optional[Any] = None, *,
                    threshold: Optional[float] = None, set_distance: bool = True) -> float:
-    """Return a guaranteed lower bound of the link-to-obstacle distance over the motion.
+    """
+    Return a guaranteed lower bound of the link-to-obstacle distance over the motion.
 
     On a piece of length l of a link with end distances d_a, d_b the distance is at least
     ``(d_a + d_b - l) / 2`` (1-Lipschitz) and, for the distance to a closed set, at least
@@ -1087,6 +1118,7 @@ def body_clearance(scene: Any, joints: Any, spacing: float = 0.02,
     -------
     float
         The bound (may be negative: the arm penetrates an obstacle or grazes it).
+
     """
     pts = _as_joints(joints)
     if not (math.isfinite(spacing) and spacing > 0):

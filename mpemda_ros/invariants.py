@@ -1,4 +1,5 @@
-"""The last check before a plan is published: it keeps the limits its result claims.
+"""
+The last check before a plan is published: it keeps the limits its result claims.
 
 :func:`check_plan` recomputes, independently of the planner and of the metrics it
 attached to the result, what the published messages will carry:
@@ -23,9 +24,8 @@ node reports it on ``/diagnostics`` (ERROR ``INVARIANT_VIOLATED``) and in its lo
 import math
 from typing import List, Optional
 
-import numpy as np
-
 from mpemda_ros import evaluation
+import numpy as np
 
 #: Sampling spacing of the sampled clearance check (m): an independent cross-check of the
 #: planner's guaranteed bound, not a second bound (0.02: ~700 queries for the paper path,
@@ -40,7 +40,8 @@ GEOMETRY_TOLERANCE = 1e-5
 
 
 def dense_min_distance(scene, path: np.ndarray, spacing: float = DENSE_SPACING) -> float:
-    """Return the smallest ``scene.distance`` over points sampled every ``spacing`` on a path.
+    """
+    Return the smallest ``scene.distance`` over points sampled every ``spacing`` on a path.
 
     An upper estimate of the true minimum (it is a minimum over samples), computed without
     the Lipschitz segment bound that the planner's evaluation uses.
@@ -57,7 +58,8 @@ def dense_min_distance(scene, path: np.ndarray, spacing: float = DENSE_SPACING) 
 
 
 def _link_cosines(joints: np.ndarray) -> tuple:
-    """Return the link lengths (F, N) and cos psi_i (F, N) of joints (F, N+1, 3).
+    """
+    Return the link lengths (F, N) and cos psi_i (F, N) of joints (F, N+1, 3).
 
     Column 0 is link 1 against the platform axis +X, column i (i > 0) link i+1 against
     link i; nan where a link has zero length.
@@ -81,7 +83,8 @@ def _degrees(cosines: np.ndarray) -> np.ndarray:
 
 
 def psi_from_joints(joints: np.ndarray) -> np.ndarray:
-    """Return the deflections psi_i (F, N) in degrees from joint positions (F, N+1, 3).
+    """
+    Return the deflections psi_i (F, N) in degrees from joint positions (F, N+1, 3).
 
     psi_1 is the angle of link 1 against the platform axis +X, psi_i (i > 1) the angle
     between link i and link i-1.
@@ -95,7 +98,8 @@ def psi_from_angles(positions: np.ndarray) -> np.ndarray:
 
 
 def check_plan(problem, result, motion: Optional[object]) -> List[str]:
-    """Return the invariant violations of a plan about to be published (empty: publish).
+    """
+    Return the invariant violations of a plan about to be published (empty: publish).
 
     Parameters
     ----------
@@ -110,6 +114,7 @@ def check_plan(problem, result, motion: Optional[object]) -> List[str]:
     -------
     list of str
         One message per violated invariant.
+
     """
     config = problem.config
     path = np.asarray(result.path, float).reshape(-1, 3)

@@ -1,4 +1,5 @@
-"""The planning pipeline: the one entry point :func:`plan`, the n sweep and AUTO.
+"""
+The planning pipeline: the one entry point :func:`plan`, the n sweep and AUTO.
 
 ``plan(problem, cancel)`` validates the problem, runs the planner that
 ``problem.config.variant`` names, evaluates the path honestly
@@ -26,8 +27,6 @@ import dataclasses
 import time
 from typing import List, Optional
 
-import numpy as np
-
 from mpemda_ros.bounds import CompletionBound, J_upper_bound, max_psi_lower_bound
 from mpemda_ros.evaluation import evaluate_path, path_length, paths_min_distance
 from mpemda_ros.planners import apf
@@ -36,6 +35,7 @@ from mpemda_ros.planners.registry import (PlannerFunction, register, registry,
                                           unknown_variant, unregister, variants)
 from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanResult, PlanStatus
 from mpemda_ros.refine import refine_path
+import numpy as np
 
 __all__ = ['APF', 'AUTO', 'MPE_MDA', 'PRUNE_SPACING', 'cancel_requested', 'plan', 'plan_auto',
            'register', 'registry', 'sweep', 'unknown_variant', 'unregister', 'variants']
@@ -53,7 +53,8 @@ PRUNE_SPACING = 0.1
 
 
 def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> PlanResult:
-    """Plan a path for ``problem`` with the planner that its config names.
+    """
+    Plan a path for ``problem`` with the planner that its config names.
 
     Parameters
     ----------
@@ -68,6 +69,7 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
     PlanResult
         With the honest metrics of the path and the wall time from the request to the
         evaluated result in ``planning_ms``.
+
     """
     started = time.perf_counter()
     try:
@@ -90,7 +92,8 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
 
 def sweep(problem: PlanningProblem, variant: str, n_values: Optional[List[float]] = None,
           cancel: Optional[CancelCallback] = None) -> PlanResult:
-    """Run one variant over an n grid and return the feasible result of highest J.
+    """
+    Run one variant over an n grid and return the feasible result of highest J.
 
     Parameters
     ----------
@@ -107,6 +110,7 @@ def sweep(problem: PlanningProblem, variant: str, n_values: Optional[List[float]
     -------
     PlanResult
         The best result, with every evaluated candidate in ``sweep``.
+
     """
     started = time.perf_counter()
     reason = unknown_variant(variant, MPE_MDA) or problem.validate()
@@ -120,7 +124,8 @@ def sweep(problem: PlanningProblem, variant: str, n_values: Optional[List[float]
 
 
 def plan_auto(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> PlanResult:
-    """Run all the MPE-MDA variants and keep the feasible path of highest J.
+    """
+    Run all the MPE-MDA variants and keep the feasible path of highest J.
 
     ES1-3 run over the n grid (``n_sweep``), VS1-3 with each n_1 of ``vs_n_set``; the
     candidates that cannot win are pruned (:func:`_run_grid`). The result is finished
@@ -138,7 +143,8 @@ def plan_auto(problem: PlanningProblem, cancel: Optional[CancelCallback] = None)
 def _finish(problem: PlanningProblem, result: PlanResult, started: float,
             body: bool = True, failed_motion: bool = False,
             min_d_obs: Optional[float] = None) -> PlanResult:
-    """Evaluate a raw planner result and set its final status and timing.
+    """
+    Evaluate a raw planner result and set its final status and timing.
 
     A search that failed (ORBITING, COLLISION, ...) keeps its status; its partial path gets
     the cheap metrics, and with ``failed_motion`` also the max psi of the motion along it
@@ -191,7 +197,8 @@ def _invalid(problem: PlanningProblem, reason: str, started: float) -> PlanResul
 
 def _apply_refinement(problem: PlanningProblem, result: PlanResult,
                       cancel: Optional[CancelCallback]) -> None:
-    """With ``config.refine``, replace a result's path by its J-optimal refinement.
+    """
+    With ``config.refine``, replace a result's path by its J-optimal refinement.
 
     See :mod:`mpemda_ros.refine`. Only a SUCCEEDED result is refined (the refinement needs a
     feasible input); the refined path is kept only when the same honest evaluation
@@ -219,7 +226,8 @@ def _apply_refinement(problem: PlanningProblem, result: PlanResult,
 
 def _run_grid(problem: PlanningProblem, variant_names, n_values, cancel,
               prune: bool = False, vs_values=None) -> List[PlanResult]:
-    """Plan every (variant, n) of the grid and evaluate the results.
+    """
+    Plan every (variant, n) of the grid and evaluate the results.
 
     ES variants run over ``n_values`` (default: the config's n grid); VS variants over
     ``vs_values`` (their first-step n_1) when given, else over the same grid.

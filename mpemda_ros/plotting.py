@@ -1,4 +1,5 @@
-"""Figures of the package (matplotlib is optional and imported lazily, Agg backend).
+"""
+Figures of the package (matplotlib is optional and imported lazily, Agg backend).
 
 * :func:`plot_arm_motion`: the arm drawn along the path at several feed positions with the
   obstacles, like the paper's Fig. 13;
@@ -12,7 +13,8 @@ import numpy as np
 
 
 def _obstacle_shells(scene: Any, lo: np.ndarray, hi: np.ndarray, cells: int = 48) -> list:
-    """Return [(name, points (M, 3))]: grid points in a thin shell around each obstacle.
+    """
+    Return [(name, points (M, 3))]: grid points in a thin shell around each obstacle.
 
     Isosurface-free: points of a regular grid over the box [lo, hi] whose distance to the
     obstacle lies in (0, one cell]. Uses the scene's ``obstacles`` (each with ``distance``)
@@ -37,7 +39,8 @@ def _obstacle_shells(scene: Any, lo: np.ndarray, hi: np.ndarray, cells: int = 48
 def plot_arm_motion(motion: Any, scene: Optional[Any] = None, path: Optional[Any] = None,
                     filename: str = 'arm_motion.png', count: int = 6,
                     title: Optional[str] = None, feeds: Optional[Sequence[float]] = None) -> str:
-    """Draw the arm along the path at ``count`` feed positions (paper Fig. 13) to a file.
+    """
+    Draw the arm along the path at ``count`` feed positions (paper Fig. 13) to a file.
 
     Parameters
     ----------
@@ -58,6 +61,7 @@ def plot_arm_motion(motion: Any, scene: Optional[Any] = None, path: Optional[Any
     -------
     str
         The file written.
+
     """
     if count < 1:
         raise ValueError(f'count must be >= 1, got {count}')
@@ -110,7 +114,8 @@ def plot_arm_motion(motion: Any, scene: Optional[Any] = None, path: Optional[Any
 
 
 def path_distance_profile(scene: Any, path: Any, spacing: float = 0.05):
-    """Return (x (S,), d_obs (S,)) sampled along a path every ``spacing`` (Fig. 12).
+    """
+    Return (x (S,), d_obs (S,)) sampled along a path every ``spacing`` (Fig. 12).
 
     Parameters
     ----------
@@ -120,6 +125,7 @@ def path_distance_profile(scene: Any, path: Any, spacing: float = 0.05):
         The polyline.
     spacing : float
         Arc-length spacing of the samples.
+
     """
     path = np.asarray(path, dtype=float)
     pieces = []
@@ -134,7 +140,8 @@ def path_distance_profile(scene: Any, path: Any, spacing: float = 0.05):
 
 def plot_paths(scene: Any, results: Sequence[Any], filename: str = 'paths.png',
                title: Optional[str] = None, clearance: float = 0.6) -> str:
-    """Draw planned paths in 3D and their d_obs against x_end (paper Fig. 10-12) to a file.
+    """
+    Draw planned paths in 3D and their d_obs against x_end (paper Fig. 10-12) to a file.
 
     Parameters
     ----------
@@ -153,6 +160,7 @@ def plot_paths(scene: Any, results: Sequence[Any], filename: str = 'paths.png',
     -------
     str
         ``filename``.
+
     """
     # Imported here for start-up time: matplotlib is optional and slow to import.
     import matplotlib

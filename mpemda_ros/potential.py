@@ -1,4 +1,5 @@
-"""Distance -> potential conversion of Eq. 7 and the total potential E = f(d_aim) - f(d_obs).
+"""
+Distance -> potential conversion of Eq. 7 and the total potential E = f(d_aim) - f(d_obs).
 
 Eq. 7 maps a distance d to a potential in four sections::
 
@@ -34,7 +35,8 @@ _JUMP = (-18811.0 * np.exp(-9.0 * D_CUBIC) + D_CUBIC) - (
 
 
 def distance_potential(distance: np.ndarray, join: str = 'paper') -> np.ndarray:
-    """Convert distances to potentials by Eq. 7.
+    """
+    Convert distances to potentials by Eq. 7.
 
     Parameters
     ----------
@@ -47,6 +49,7 @@ def distance_potential(distance: np.ndarray, join: str = 'paper') -> np.ndarray:
     -------
     ndarray, shape (M,)
         f(d).
+
     """
     if join not in JOINS:
         raise ValueError('join must be one of %s, got %r' % (JOINS, join))
@@ -77,7 +80,8 @@ def distance_potential(distance: np.ndarray, join: str = 'paper') -> np.ndarray:
 
 
 def aim_distance(points: np.ndarray, target: np.ndarray, form: str = 'squared') -> np.ndarray:
-    """Return d_aim of Section II.C for points, shape (M,).
+    """
+    Return d_aim of Section II.C for points, shape (M,).
 
     Parameters
     ----------
@@ -87,6 +91,7 @@ def aim_distance(points: np.ndarray, target: np.ndarray, form: str = 'squared') 
         The attraction point (the goal, or the end of the straight feed for backward plans).
     form : {'squared', 'euclidean'}
         ``'squared'``: |p - target|^2 as printed; ``'euclidean'``: |p - target|.
+
     """
     delta = np.asarray(points, float) - np.asarray(target, float)
     squared = np.einsum('ij,ij->i', delta, delta)
@@ -98,7 +103,8 @@ def aim_distance(points: np.ndarray, target: np.ndarray, form: str = 'squared') 
 
 
 def total_potential(d_aim: np.ndarray, d_obs: np.ndarray, join: str = 'paper') -> np.ndarray:
-    """Return E = f(d_aim) - f(d_obs) of Section II.D, shape (M,).
+    """
+    Return E = f(d_aim) - f(d_obs) of Section II.D, shape (M,).
 
     Parameters
     ----------
@@ -106,5 +112,6 @@ def total_potential(d_aim: np.ndarray, d_obs: np.ndarray, join: str = 'paper') -
         Distance to the attraction point (already in the chosen form) and to the obstacles.
     join : {'paper', 'continuous'}
         Treatment of the jump of Eq. 7 at 0.8.
+
     """
     return distance_potential(d_aim, join) - distance_potential(d_obs, join)

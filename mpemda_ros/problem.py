@@ -1,4 +1,5 @@
-"""The problem types: configuration, problem, path metrics, result and status.
+"""
+The problem types: configuration, problem, path metrics, result and status.
 
 They depend only on the scene. Every planner is a function
 ``plan(problem, cancel) -> PlanResult``. Failure is a value: a planner returns a result
@@ -11,9 +12,8 @@ import enum
 import math
 from typing import Callable, Optional, Tuple
 
-import numpy as np
-
 from mpemda_ros.scene import Scene
+import numpy as np
 
 #: A callable that returns True when the caller wants the planner to stop.
 CancelCallback = Callable[[], bool]
@@ -36,7 +36,8 @@ class PlanStatus(enum.Enum):
 
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
-    """Parameters of every planner (defaults: the paper's values).
+    """
+    Parameters of every planner (defaults: the paper's values).
 
     Attributes
     ----------
@@ -93,6 +94,7 @@ class PlannerConfig:
         How VS picks n_{w+1} (docs/paper_notes.md, point 6): ``'greedy'`` (minimum E over the
         union of the caps: collapses to n = 1), ``'rate'`` (largest potential decrease per
         unit step length) or ``'lookahead'`` (the same over two steps).
+
     """
 
     variant: str = 'ES3'
@@ -117,7 +119,8 @@ class PlannerConfig:
     vs_rule: str = 'lookahead'
 
     def validate(self) -> Optional[str]:
-        """Return None when the configuration is valid, else the reason it is not.
+        """
+        Return None when the configuration is valid, else the reason it is not.
 
         Whether a planner is registered as ``variant`` is the registry's question
         (:func:`mpemda_ros.pipeline.unknown_variant`), asked by the pipeline and the shells.
@@ -185,7 +188,8 @@ class PlannerConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PlanningProblem:
-    """One planning request.
+    """
+    One planning request.
 
     Attributes
     ----------
@@ -202,6 +206,7 @@ class PlanningProblem:
     goal_direction : ndarray, shape (3,), optional
         Approach direction at the goal (the goal pose's x axis) for ES2/VS2; None uses
         ``config.first_direction``.
+
     """
 
     scene: Scene
@@ -214,7 +219,8 @@ class PlanningProblem:
     @classmethod
     def from_scene(cls, scene: Scene, config: Optional[PlannerConfig] = None,
                    **changes) -> 'PlanningProblem':
-        """Return the problem of a scene: its start, goal and straight feed.
+        """
+        Return the problem of a scene: its start, goal and straight feed.
 
         Parameters
         ----------
@@ -224,6 +230,7 @@ class PlanningProblem:
             Base configuration (default ``PlannerConfig()``).
         **changes
             PlannerConfig fields to override, e.g. ``variant='AUTO'``.
+
         """
         config = dataclasses.replace(config or PlannerConfig(), **changes)
         return cls(scene=scene, start=np.asarray(scene.start, float),
@@ -237,7 +244,8 @@ class PlanningProblem:
 
     @property
     def length_bounds(self) -> Tuple[float, float]:
-        """Bounds of P_long in Eq. 8: the straight distance start-goal and the feed reach.
+        """
+        Bounds of P_long in Eq. 8: the straight distance start-goal and the feed reach.
 
         In the paper these are 20 and 23 = straight_length + N L: a longer path pushes the
         platform past its straight feed before the tip reaches the goal.
@@ -269,7 +277,8 @@ class PlanningProblem:
 
 @dataclasses.dataclass(frozen=True)
 class PathMetrics:
-    """The honest evaluation of a path (see :mod:`mpemda_ros.evaluation`).
+    """
+    The honest evaluation of a path (see :mod:`mpemda_ros.evaluation`).
 
     Attributes
     ----------
@@ -289,6 +298,7 @@ class PathMetrics:
         Smallest distance from any link to the obstacles over the motion (beyond the paper).
     platform_ok : bool
         The platform stays on its straight feed for the whole motion.
+
     """
 
     P_long: float
@@ -311,7 +321,8 @@ class PathMetrics:
 
 @dataclasses.dataclass
 class PlanResult:
-    """Result of one planning request.
+    """
+    Result of one planning request.
 
     Attributes
     ----------
@@ -336,6 +347,7 @@ class PlanResult:
         Planner steps taken.
     info : dict
         Planner-specific extras (e.g. J before refinement).
+
     """
 
     status: PlanStatus
@@ -369,7 +381,8 @@ class PlanResult:
 
 
 def assemble_path(problem: PlanningProblem, planned: np.ndarray, forward: bool) -> np.ndarray:
-    """Return the whole path start -> knee -> planned points -> goal, shape (K, 3).
+    """
+    Return the whole path start -> knee -> planned points -> goal, shape (K, 3).
 
     Parameters
     ----------
@@ -379,6 +392,7 @@ def assemble_path(problem: PlanningProblem, planned: np.ndarray, forward: bool) 
         The discrete points in planning order (forward: knee first; backward: goal first).
     forward : bool
         Planning direction; backward points are reversed.
+
     """
     pts = np.asarray(planned, float)
     if not forward:

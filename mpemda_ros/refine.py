@@ -1,4 +1,5 @@
-"""J-optimal refinement of a planned path (beyond the paper).
+"""
+J-optimal refinement of a planned path (beyond the paper).
 
 The greedy MPE-MDA step rule stops at a path whose score J of Eq. 8 is far from the best
 that the scene allows (docs/paper_notes.md, point 10). :func:`refine_path` moves the path's
@@ -62,12 +63,11 @@ import threading
 import time
 from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple
 
+from mpemda_ros.evaluation import evaluate_path, path_length
+from mpemda_ros.problem import PathMetrics, PlanningProblem
 import numpy as np
 from scipy.optimize import minimize
 from threadpoolctl import ThreadpoolController
-
-from mpemda_ros.evaluation import evaluate_path, path_length
-from mpemda_ros.problem import PathMetrics, PlanningProblem
 
 #: Segments per link length L of the resampled path (h ~ L / m).
 STEPS_PER_LINK = 4
@@ -102,7 +102,8 @@ _blas_users: List[Any] = [0, None]   # refinements running, the limiter they sha
 
 @contextlib.contextmanager
 def _single_blas_thread() -> Iterator[None]:
-    """Run the block with one BLAS thread (restored when the last such block ends).
+    """
+    Run the block with one BLAS thread (restored when the last such block ends).
 
     SLSQP works on small dense matrices: on a loaded 2-core machine OpenBLAS's worker
     threads make it several times slower (measured 500 ms against 80 ms for 40
@@ -134,7 +135,8 @@ class _Stop(Exception):
 
 @dataclasses.dataclass
 class RefineResult:
-    """Outcome of :func:`refine_path`.
+    """
+    Outcome of :func:`refine_path`.
 
     Attributes
     ----------
@@ -153,6 +155,7 @@ class RefineResult:
         SLSQP iterations.
     refine_ms : float
         Wall time of the whole refinement, verification included.
+
     """
 
     path: np.ndarray
@@ -165,7 +168,8 @@ class RefineResult:
 
 
 def _anchor_index(path: np.ndarray, straight_length: float) -> int:
-    """Return the index of the last leading vertex on the +X ray within the straight feed.
+    """
+    Return the index of the last leading vertex on the +X ray within the straight feed.
 
     The vertices before it (start, knee) stay fixed; the planned part begins there.
     """
@@ -201,7 +205,8 @@ def _blend(index: np.ndarray, size: int) -> np.ndarray:
 
 
 class _Surrogate:
-    """Smooth constraint functions of the epigraph problem and their Jacobians.
+    """
+    Smooth constraint functions of the epigraph problem and their Jacobians.
 
     Full vertex array ``V`` (shape (n_full, 3)): ``2m`` virtual points behind the anchor
     along -X (spacing h), the anchor, the ``K - 1`` interior vertices, the goal.
@@ -363,7 +368,8 @@ class _Surrogate:
 
 def _acceptable(before: PathMetrics, after: PathMetrics, clearance: float,
                 body: bool = True) -> Optional[str]:
-    """Return None when ``after`` may replace ``before``, else the reason it may not.
+    """
+    Return None when ``after`` may replace ``before``, else the reason it may not.
 
     ``body`` False skips the whole-body clearance (a cheap first check without it).
     """
@@ -386,7 +392,8 @@ def refine_path(problem: PlanningProblem, path: np.ndarray,
                 cancel: Optional[Callable[[], bool]] = None,
                 max_iter: int = MAX_ITER, time_limit_ms: float = TIME_LIMIT_MS,
                 steps_per_link: Optional[int] = None) -> RefineResult:
-    """Move the points of a path to maximise J of Eq. 8 under its three constraints.
+    """
+    Move the points of a path to maximise J of Eq. 8 under its three constraints.
 
     Parameters
     ----------
@@ -411,6 +418,7 @@ def refine_path(problem: PlanningProblem, path: np.ndarray,
     -------
     RefineResult
         Never raises: a degenerate or infeasible input comes back unchanged with a reason.
+
     """
     started = time.perf_counter()
     path_in = np.asarray(path, dtype=float) if path is not None else np.zeros((0, 3))
@@ -520,7 +528,8 @@ def _refine_feasible(problem, path_in, before, cancel, max_iter, time_limit_ms, 
 
 def plot_J_vs_time(entries: Sequence[Tuple[str, float, float]], filename: str,
                    title: str = 'J x 100 against planning time') -> str:
-    """Plot J x 100 (Eq. 8) against planning time for several planners to a PNG file.
+    """
+    Plot J x 100 (Eq. 8) against planning time for several planners to a PNG file.
 
     Parameters
     ----------
@@ -536,6 +545,7 @@ def plot_J_vs_time(entries: Sequence[Tuple[str, float, float]], filename: str,
     -------
     str
         The file written.
+
     """
     # Imported here for start-up time: matplotlib is optional and slow to import.
     import matplotlib

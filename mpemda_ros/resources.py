@@ -7,7 +7,8 @@ PACKAGE_NAME = 'mpemda_ros'
 
 
 def share_directory() -> str:
-    """Return the package's share directory.
+    """
+    Return the package's share directory.
 
     Looked up, in order, in the ament index (a ROS install or workspace, when
     ``AMENT_PREFIX_PATH`` is set), under ``sys.prefix/share/mpemda_ros`` (``pip install .``
@@ -22,6 +23,7 @@ def share_directory() -> str:
     ------
     FileNotFoundError
         If none of the candidates holds ``config/paper_scene.yaml``.
+
     """
     candidates = []
     if os.environ.get('AMENT_PREFIX_PATH'):

@@ -1,4 +1,5 @@
-"""Obstacle scene: poses (Eq. 2), exact vectorized distances (Eq. 3-6), meshes, clouds, YAML.
+"""
+Obstacle scene: poses (Eq. 2), exact vectorized distances (Eq. 3-6), meshes, clouds, YAML.
 
 The distance d_obs of Section II.C is the minimum over all obstacles of the exact Euclidean
 distance from a point to the obstacle's solid, 0 inside any of them.  Every obstacle lives in
@@ -33,8 +34,8 @@ All arrays are float64.  Points are ``(M, 3)`` arrays; distances are ``(M,)``.
 import dataclasses
 import math
 import os
-import warnings as _warnings
 from typing import Any, Dict, List, Optional, Sequence, Tuple
+import warnings as _warnings
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -123,12 +124,14 @@ def _rot_z(a: float) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Pose:
-    """Rigid transform body -> world, ``p_world = R p_body + t``.
+    """
+    Rigid transform body -> world, ``p_world = R p_body + t``.
 
     Attributes
     ----------
     matrix : ndarray, shape (4, 4)
         Homogeneous body->world matrix (read-only); ``R = matrix[:3, :3]`` is a rotation.
+
     """
 
     matrix: np.ndarray
@@ -163,7 +166,8 @@ class Pose:
 
     @classmethod
     def from_xyz_rpy(cls, xyz: Sequence[float], rpy: Sequence[float]) -> 'Pose':
-        """Build the pose of Eq. 2, ``Trans(xyz) Rot(Z, rz) Rot(Y, ry) Rot(X, rx)``.
+        """
+        Build the pose of Eq. 2, ``Trans(xyz) Rot(Z, rz) Rot(Y, ry) Rot(X, rx)``.
 
         Parameters
         ----------
@@ -175,6 +179,7 @@ class Pose:
         Returns
         -------
         Pose
+
         """
         t = np.asarray(xyz, dtype=np.float64)
         a = np.asarray(rpy, dtype=np.float64)
@@ -189,12 +194,14 @@ class Pose:
 
     @classmethod
     def from_xyz_quat(cls, xyz: Sequence[float], quat_xyzw: Sequence[float]) -> 'Pose':
-        """Build a pose from a translation and a quaternion ``[x, y, z, w]`` (normalised).
+        """
+        Build a pose from a translation and a quaternion ``[x, y, z, w]`` (normalised).
 
         Raises
         ------
         ValueError
             For a zero or non-finite quaternion or a bad translation.
+
         """
         t = np.asarray(xyz, dtype=np.float64)
         q = np.asarray(quat_xyzw, dtype=np.float64)
@@ -269,7 +276,8 @@ class Pose:
 # ---------------------------------------------------------------------------------------
 
 def _radial(b: np.ndarray, n: int) -> np.ndarray:
-    """Return sqrt(x^2 + y^2) (n, m) in the x rows of a block (its y rows are overwritten).
+    """
+    Return sqrt(x^2 + y^2) (n, m) in the x rows of a block (its y rows are overwritten).
 
     (np.hypot is exact too, but several times slower per element.)
     """
@@ -321,7 +329,8 @@ def _k_cylinder(b, n, p):
 
 
 def _k_cone(b, n, p):
-    """Squared distance to cones: apex at the origin, axis +z, base radius r at z = h.
+    """
+    Squared distance to cones: apex at the origin, axis +z, base radius r at z = h.
 
     The cone is a solid of revolution, so the distance is the 2D distance in the meridian
     half-plane (rho = sqrt(x^2 + y^2) >= 0, z) to the triangle (0, 0), (r, h), (0, h).  Its
@@ -360,7 +369,8 @@ def _k_cone(b, n, p):
 
 
 def _k_incyl(b, n, p):
-    """Squared distance to incomplete cylinders (see :class:`IncompleteCylinder`).
+    """
+    Squared distance to incomplete cylinders (see :class:`IncompleteCylinder`).
 
     Parameters ``p``: radius r, cut a, half chord s = sqrt(r^2 - a^2), half height h/2.
     """
@@ -444,7 +454,8 @@ class _Primitive:
 
 @dataclasses.dataclass(frozen=True)
 class Sphere(_Primitive):
-    """Sphere of radius ``radius`` centred at the body origin.
+    """
+    Sphere of radius ``radius`` centred at the body origin.
 
     Distance: ``max(|p_b| - r, 0)`` with ``p_b`` the body coordinates.
     """
@@ -474,7 +485,8 @@ class Sphere(_Primitive):
 
 @dataclasses.dataclass(frozen=True)
 class Cuboid(_Primitive):
-    """Box centred at the body origin with edges ``size = (a, b, c)`` along body x, y, z.
+    """
+    Box centred at the body origin with edges ``size = (a, b, c)`` along body x, y, z.
 
     Distance: ``|max(|p_b| - size / 2, 0)|`` (component-wise max).
     """
@@ -507,7 +519,8 @@ class Cuboid(_Primitive):
 
 @dataclasses.dataclass(frozen=True)
 class _RoundSolid(_Primitive):
-    """Base of the solids of revolution about body +z from z = 0 to ``height``.
+    """
+    Base of the solids of revolution about body +z from z = 0 to ``height``.
 
     Fields ``radius``, ``height`` (both finite and > 0), ``pose``, ``name``; the solid lies
     within ``hypot(radius, height)`` of the body origin.
@@ -535,7 +548,8 @@ class _RoundSolid(_Primitive):
 
 @dataclasses.dataclass(frozen=True)
 class Cylinder(_RoundSolid):
-    """Cylinder of ``radius`` and ``height``: bottom face centred at the origin, axis +z.
+    """
+    Cylinder of ``radius`` and ``height``: bottom face centred at the origin, axis +z.
 
     Distance (a product of a disc and a slab): ``sqrt(max(rho - r, 0)^2 + dz^2)`` with
     ``rho = sqrt(x^2 + y^2)`` and ``dz = max(-z, z - h, 0)``.
@@ -549,7 +563,8 @@ class Cylinder(_RoundSolid):
 
 @dataclasses.dataclass(frozen=True)
 class Cone(_RoundSolid):
-    """Cone: apex at the body origin, axis +z, base disc of ``radius`` at ``z = height``.
+    """
+    Cone: apex at the body origin, axis +z, base disc of ``radius`` at ``z = height``.
 
     Eq. 3 splits the meridian half-plane (rho, z) into five areas: 4-1 above the base disc
     (``d = z - h``; the paper prints ``d = h``, a misprint, see paper_notes point 8), 4-2
@@ -569,7 +584,8 @@ class Cone(_RoundSolid):
 
 @dataclasses.dataclass(frozen=True)
 class IncompleteCylinder(_Primitive):
-    """Cylinder (``radius`` r, ``height`` h, bottom face at the origin, axis +z) cut flat.
+    """
+    Cylinder (``radius`` r, ``height`` h, bottom face at the origin, axis +z) cut flat.
 
     The cutting plane is parallel to the axis at distance ``cut`` = a (0 <= a < r): the flat
     face lies at body ``x = -a`` and the solid is ``{x^2 + y^2 <= r^2, x >= -a, 0 <= z <= h}``
@@ -637,7 +653,8 @@ class IncompleteCylinder(_Primitive):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class HalfSpace:
-    """A wall: the obstacle is the side opposite to ``normal`` of the plane through ``point``.
+    """
+    A wall: the obstacle is the side opposite to ``normal`` of the plane through ``point``.
 
     Distance: ``max(0, (p - point) . n)`` with ``n`` the unit normal (the free side is where
     the normal points).
@@ -685,7 +702,8 @@ class HalfSpace:
 # ---------------------------------------------------------------------------------------
 
 def _closest_barycentric(d1, d2, aa, ab, cc):
-    """Return (v, w) of the closest triangle point ``a + v (b - a) + w (c - a)``.
+    """
+    Return (v, w) of the closest triangle point ``a + v (b - a) + w (c - a)``.
 
     Ericson, Real-Time Collision Detection, 5.1.5, vectorized: ``d1 = ab . ap``,
     ``d2 = ac . ap`` per (point, triangle) pair; ``aa = |ab|^2``, ``ab = ab . ac``,
@@ -738,7 +756,8 @@ def _closest_barycentric(d1, d2, aa, ab, cc):
 
 
 def _pair_sq(apx, apy, apz, e1, e2, aa, ab, cc):
-    """Squared point-triangle distances; ``ap`` components and triangle data broadcast.
+    """
+    Squared point-triangle distances; ``ap`` components and triangle data broadcast.
 
     ``e1 = b - a``, ``e2 = c - a`` have shape (..., 3) (last axis x, y, z); the others
     broadcast against the ``ap`` components.
@@ -754,7 +773,8 @@ def _pair_sq(apx, apy, apz, e1, e2, aa, ab, cc):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class TriangleMesh:
-    """Closed triangle mesh posed by ``pose``: exact point-triangle distance, 0 inside.
+    """
+    Closed triangle mesh posed by ``pose``: exact point-triangle distance, 0 inside.
 
     The distance is the minimum over triangles of the exact point-triangle distance
     (Ericson's Voronoi regions, vectorized over points x triangles and chunked so that at
@@ -769,6 +789,7 @@ class TriangleMesh:
         Body-frame vertices.
     faces : ndarray of int, shape (F, 3)
         Vertex indices of the triangles.
+
     """
 
     vertices: np.ndarray
@@ -823,7 +844,8 @@ class TriangleMesh:
         return bool(np.all(counts == 2))
 
     def surface_distance(self, points: np.ndarray) -> np.ndarray:
-        """Return the unsigned distance of world points to the surface: (M, 3) -> (M,).
+        """
+        Return the unsigned distance of world points to the surface: (M, 3) -> (M,).
 
         Small meshes (up to :data:`MESH_TREE_MIN` triangles): all point x triangle pairs, in
         chunks.  Larger meshes use an exact KD-tree prefilter over the triangle centroids
@@ -883,7 +905,8 @@ class TriangleMesh:
                         pre['aa'][tri], pre['ab'][tri], pre['cc'][tri])
 
     def winding_number(self, points: np.ndarray) -> np.ndarray:
-        """Return the generalized winding number of world points: (M, 3) -> (M,).
+        """
+        Return the generalized winding number of world points: (M, 3) -> (M,).
 
         ``w = sum_t Omega_t / (4 pi)``, with the signed solid angle of each triangle
         ``tan(Omega / 2) = a . (b x c) / (|a||b||c| + (a.b)|c| + (a.c)|b| + (b.c)|a|)``
@@ -949,7 +972,8 @@ VOXEL_DENSE_RATIO = 8
 
 
 def _group_labels(keys: np.ndarray, cells: int) -> Tuple[np.ndarray, np.ndarray]:
-    """Label equal keys by their rank among the distinct keys (as ``np.unique`` does).
+    """
+    Label equal keys by their rank among the distinct keys (as ``np.unique`` does).
 
     Parameters
     ----------
@@ -964,6 +988,7 @@ def _group_labels(keys: np.ndarray, cells: int) -> Tuple[np.ndarray, np.ndarray]
         ``labels[i]`` = the rank of ``keys[i]`` among the sorted distinct keys.
     counts : ndarray, shape (Q,) intp
         How many keys have each label.
+
     """
     if cells <= VOXEL_DENSE_RATIO * keys.shape[0]:
         # O(P + cells), no sort: mark the occupied cells, rank them in key order.
@@ -988,7 +1013,8 @@ def _group_labels(keys: np.ndarray, cells: int) -> Tuple[np.ndarray, np.ndarray]
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Replace the points of each voxel of edge ``voxel_size`` by their centroid.
+    """
+    Replace the points of each voxel of edge ``voxel_size`` by their centroid.
 
     Parameters
     ----------
@@ -1001,6 +1027,7 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     ndarray, shape (Q, 3), Q <= P
         One point per occupied voxel (each within half a voxel diagonal of its points),
         in the order of the voxels' (x, y, z) indices.
+
     """
     p = _as_points(points)
     if p.shape[0] == 0:
@@ -1036,12 +1063,14 @@ _IDENTITY4 = np.eye(4)
 
 
 def _cloud_tree(points: np.ndarray) -> Optional[cKDTree]:
-    """Return the KD-tree of a cloud (None when empty), see :data:`CLOUD_TREE_OPTIONS`.
+    """
+    Return the KD-tree of a cloud (None when empty), see :data:`CLOUD_TREE_OPTIONS`.
 
     Parameters
     ----------
     points : ndarray, shape (Q, 3)
         C-contiguous float64 (the tree keeps a reference, no copy).
+
     """
     if points.shape[0] == 0:
         return None
@@ -1053,7 +1082,8 @@ def _cloud_tree(points: np.ndarray) -> Optional[cKDTree]:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class PointCloud:
-    """Sensed obstacle points, each inflated to a ball of radius ``inflation``.
+    """
+    Sensed obstacle points, each inflated to a ball of radius ``inflation``.
 
     Distance: ``max(nearest-point distance - inflation, 0)``, exact (scipy cKDTree built
     with :data:`CLOUD_TREE_OPTIONS`, one worker).  ``voxel_size > 0`` first replaces the
@@ -1065,6 +1095,7 @@ class PointCloud:
     points : ndarray, shape (P, 3)
         Points in the cloud's frame (as given, a read-only copy; ``pose`` takes them to
         the world).
+
     """
 
     points: np.ndarray
@@ -1137,7 +1168,8 @@ _KINDS = (
 
 
 def _cull_table(primitives: Sequence[Any]) -> np.ndarray:
-    """Return the broad-phase table (2, K, 6) of :class:`_Evaluator`.
+    """
+    Return the broad-phase table (2, K, 6) of :class:`_Evaluator`.
 
     Row k of the first half is ``[lo_k, -hi_k]`` of the world box A_k holding primitive k
     (its body box's eight corners taken to the world), of the second ``[c_k, -c_k]`` with
@@ -1156,7 +1188,8 @@ def _cull_table(primitives: Sequence[Any]) -> np.ndarray:
 
 
 class _Evaluator:
-    """Precomputed stacked transforms of a scene (see :meth:`Scene.distance`).
+    """
+    Precomputed stacked transforms of a scene (see :meth:`Scene.distance`).
 
     Broad phase.  With ``cull`` and at least :data:`CULL_MIN_PRIMITIVES` primitives, each
     chunk of query points first leaves out the primitives that cannot be nearest to any of
@@ -1243,7 +1276,8 @@ class _Evaluator:
         return out
 
     def _kept_groups(self, loc: np.ndarray, walls: Optional[np.ndarray]) -> list:
-        """Return the groups to evaluate for a chunk whose product is ``loc`` (class doc).
+        """
+        Return the groups to evaluate for a chunk whose product is ``loc`` (class doc).
 
         ``walls`` (m,), the chunk's distances to the nearest wall (None without walls),
         tightens the upper bound: ``ub <= max_p walls``.
@@ -1325,7 +1359,8 @@ def _vec3(value: Any, what: str) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Scene:
-    """Obstacles, walls, start, straight feed length and goal of a planning problem.
+    """
+    Obstacles, walls, start, straight feed length and goal of a planning problem.
 
     Attributes
     ----------
@@ -1344,6 +1379,7 @@ class Scene:
     warnings : tuple of str
         Computed: start or goal inside or within :data:`OVERLAP_MARGIN` of an obstacle, or
         an open mesh.  :func:`scene_from_dict` also emits them with ``warnings.warn``.
+
     """
 
     obstacles: tuple
@@ -1396,7 +1432,8 @@ class Scene:
         return tuple(out)
 
     def distance(self, points: np.ndarray) -> np.ndarray:
-        """Return d_obs = min over obstacles and walls, 0 inside any: (M, 3) -> (M,).
+        """
+        Return d_obs = min over obstacles and walls, 0 inside any: (M, 3) -> (M,).
 
         Section II.C: ``d_obs = min_i d_obsi``.  All primitives and walls are evaluated for a
         chunk of :data:`CHUNK_ROWS` points by one (R, 4) x (4, m) matrix product that takes
@@ -1421,7 +1458,8 @@ class Scene:
 
     def segment_distance(self, p0: np.ndarray, p1: np.ndarray,
                          spacing: float = 0.02, with_upper: bool = False) -> Any:
-        """Return a guaranteed lower bound of min d_obs over each segment: (S,).
+        """
+        Return a guaranteed lower bound of min d_obs over each segment: (S,).
 
         Each segment is sampled at ``k >= ceil(|p1 - p0| / spacing) + 1`` equally spaced
         points (gap ``delta <= spacing``).  d_obs is 1-Lipschitz, so on the piece between two
@@ -1438,6 +1476,7 @@ class Scene:
         with_upper : bool
             Also return the smallest sampled distance of each segment (S,), an upper bound
             of its minimum: ``(lower, upper)``.
+
         """
         a = _as_points(p0)
         b = _as_points(p1)
@@ -1529,13 +1568,15 @@ def _read_obj(path: str) -> Tuple[np.ndarray, np.ndarray]:
 
 
 def load_mesh_file(path: str) -> Tuple[np.ndarray, np.ndarray]:
-    """Read a triangle mesh from ``.stl`` (ASCII or binary), ``.obj`` or ``.npz``.
+    """
+    Read a triangle mesh from ``.stl`` (ASCII or binary), ``.obj`` or ``.npz``.
 
     Returns
     -------
     vertices : ndarray, shape (V, 3)
     faces : ndarray of int, shape (F, 3)
         (``.npz`` holds the arrays ``vertices`` and ``faces``.)
+
     """
     ext = os.path.splitext(path)[1].lower()
     if ext == '.stl':
@@ -1549,7 +1590,8 @@ def load_mesh_file(path: str) -> Tuple[np.ndarray, np.ndarray]:
 
 
 def load_cloud_file(path: str) -> np.ndarray:
-    """Read cloud points from ``.npy`` (P, 3), ``.xyz`` (whitespace) or ``.csv`` (commas).
+    """
+    Read cloud points from ``.npy`` (P, 3), ``.xyz`` (whitespace) or ``.csv`` (commas).
 
     Text files: the first three columns are x, y, z; a non-numeric header line and lines
     starting with ``#`` are skipped.
@@ -1557,6 +1599,7 @@ def load_cloud_file(path: str) -> np.ndarray:
     Returns
     -------
     ndarray, shape (P, 3)
+
     """
     ext = os.path.splitext(path)[1].lower()
     if ext == '.npy':
@@ -1813,7 +1856,8 @@ def _parse_wall(d: Any, index: int, source: str) -> HalfSpace:
 
 def scene_from_dict(data: Any, source: str = '<dict>',
                     base_dir: Optional[str] = None) -> Scene:
-    """Build a :class:`Scene` from the parsed YAML mapping (format: docs/scene_format.md).
+    """
+    Build a :class:`Scene` from the parsed YAML mapping (format: docs/scene_format.md).
 
     Parameters
     ----------
@@ -1835,6 +1879,7 @@ def scene_from_dict(data: Any, source: str = '<dict>',
     -----
     UserWarning
         For each entry of ``Scene.warnings`` (start or goal overlapping an obstacle, ...).
+
     """
     ctx = _Ctx(source)
     if not isinstance(data, dict):
@@ -1876,7 +1921,8 @@ def scene_from_dict(data: Any, source: str = '<dict>',
 
 
 def load_scene(path: str) -> Scene:
-    """Load a YAML scene file (format: docs/scene_format.md).
+    """
+    Load a YAML scene file (format: docs/scene_format.md).
 
     Relative ``file:`` entries of meshes and clouds are resolved against the folder of
     ``path``.
@@ -1886,6 +1932,7 @@ def load_scene(path: str) -> Scene:
     SceneError
         The file cannot be read or parsed, or it describes an invalid scene; the message
         names the file, the obstacle and the field.
+
     """
     path = os.fspath(path)
     try:
@@ -1910,7 +1957,8 @@ def _pose_dict(pose: Pose) -> Dict[str, List[float]]:
 
 
 def scene_to_dict(scene: Scene) -> Dict[str, Any]:
-    """Return the YAML-ready mapping of ``scene`` (``scene_from_dict`` rebuilds it).
+    """
+    Return the YAML-ready mapping of ``scene`` (``scene_from_dict`` rebuilds it).
 
     Meshes and clouds are written inline (vertices/faces, points as given in their frame).
     """

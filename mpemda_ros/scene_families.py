@@ -1,4 +1,5 @@
-"""Families of random planning scenes, as YAML scene mappings (docs/scene_format.md).
+"""
+Families of random planning scenes, as YAML scene mappings (docs/scene_format.md).
 
 ``generate(family, seed)`` returns the mapping that :func:`mpemda_ros.scene.scene_from_dict`
 reads, drawn deterministically from ``numpy.random.default_rng(seed)``. Every family keeps the
@@ -27,9 +28,8 @@ import math
 from typing import Any, Callable, Dict, List, Optional, Tuple
 import warnings
 
-import numpy as np
-
 from mpemda_ros.scene import Pose, Scene, scene_from_dict
+import numpy as np
 
 __all__ = ['FAMILIES', 'generate', 'EXCLUSION', 'GOAL_BOX', 'PAPER_WALLS', 'PAPER_SIZES',
            'PRIMITIVE_TYPES', 'NARROW_CLEARANCE', 'NARROW_EXTRA']
@@ -112,7 +112,8 @@ def _count(rng: np.random.Generator, bounds: Tuple[int, int]) -> int:
 
 
 def random_rpy(rng: np.random.Generator) -> List[float]:
-    """Return ``[phi_x, phi_y, phi_z]`` of a uniformly random rotation (Haar measure).
+    """
+    Return ``[phi_x, phi_y, phi_z]`` of a uniformly random rotation (Haar measure).
 
     In the Z-Y-X angles of Eq. 2 the Haar measure has density ``cos(phi_y)``: phi_x and
     phi_z are uniform on [-pi, pi) and ``sin(phi_y)`` is uniform on [-1, 1].
@@ -168,7 +169,8 @@ def _probe(obstacle: Dict[str, Any]) -> Scene:
 
 
 def clear_of_start_and_goal(obstacle: Dict[str, Any], goal: np.ndarray) -> bool:
-    """Return True when ``obstacle`` keeps :data:`EXCLUSION` from the straight run and goal.
+    """
+    Return True when ``obstacle`` keeps :data:`EXCLUSION` from the straight run and goal.
 
     The straight run start -> K is measured by the guaranteed lower bound of d_obs along it
     (:meth:`Scene.segment_distance`), the goal by its exact d_obs.
@@ -252,7 +254,8 @@ def _blobs(rng: np.random.Generator, goal: np.ndarray) -> List[Dict[str, Any]]:
 
 
 def _narrow(rng: np.random.Generator, goal: np.ndarray) -> List[Dict[str, Any]]:
-    """Draw the two cuboids of ``narrow``: parallel inner faces ``gap`` apart across the line.
+    """
+    Draw the two cuboids of ``narrow``: parallel inner faces ``gap`` apart across the line.
 
     Each cuboid's body axes are (along the line, across the gap, the third axis), so its
     inner face is the plane at ``gap / 2`` from the line on its side: the distance between
@@ -325,7 +328,8 @@ FAMILIES = tuple(_FAMILIES)
 
 
 def generate(family: str, seed: int) -> Dict[str, Any]:
-    """Return a random scene of ``family`` as a YAML scene mapping (docs/scene_format.md).
+    """
+    Return a random scene of ``family`` as a YAML scene mapping (docs/scene_format.md).
 
     Parameters
     ----------
@@ -345,6 +349,7 @@ def generate(family: str, seed: int) -> Dict[str, Any]:
     ------
     ValueError
         For an unknown family or a seed that is not a non-negative integer.
+
     """
     if family not in _FAMILIES:
         raise ValueError('unknown scene family %r (known: %s)' % (family, ', '.join(FAMILIES)))

@@ -1,4 +1,5 @@
-"""Selection ranges of MPE-MDA: small-link lengths and angles (Eq. 9-17, Table 3).
+"""
+Selection ranges of MPE-MDA: small-link lengths and angles (Eq. 9-17, Table 3).
 
 One link of length L is replaced by n virtual small links of length l_n (Fig. 7). When the
 link deflects by at most psi_max, each small link turns by at most gamma_n against the
@@ -42,7 +43,8 @@ def _check_n(n: Number) -> Number:
 
 
 def small_link_length(n: Number, psi_max: float, link_length: float) -> Number:
-    """Return l_n of Eq. 14, L sin(psi_max / 2n) / sin(psi_max / 2).
+    """
+    Return l_n of Eq. 14, L sin(psi_max / 2n) / sin(psi_max / 2).
 
     Parameters
     ----------
@@ -52,6 +54,7 @@ def small_link_length(n: Number, psi_max: float, link_length: float) -> Number:
         Design deflection angle, radians, in (0, pi).
     link_length : float
         L.
+
     """
     n_arr = _check_n(n)
     return link_length * np.sin(psi_max / (2.0 * n_arr)) / math.sin(psi_max / 2.0)
@@ -59,7 +62,8 @@ def small_link_length(n: Number, psi_max: float, link_length: float) -> Number:
 
 def small_link_length_by_sum(n: int, psi_max: float, link_length: float,
                              as_printed: bool = False) -> float:
-    """Return l_n from the projection sums of Eq. 12 (odd n) and Eq. 13 (even n).
+    """
+    Return l_n from the projection sums of Eq. 12 (odd n) and Eq. 13 (even n).
 
     Parameters
     ----------
@@ -72,6 +76,7 @@ def small_link_length_by_sum(n: int, psi_max: float, link_length: float,
     as_printed : bool
         For even n, use Eq. 13 exactly as printed (without the factor 2 in front of the
         sum), which disagrees with Eq. 14; the default applies the factor.
+
     """
     if int(n) != n or n < 1:
         raise ValueError('Eq. 12/13 need an integer n >= 1, got %r' % (n,))
@@ -107,7 +112,8 @@ def joint_deflection_bound(psi_max: float) -> float:
 
 def variable_step_angle(n_prev: float, gamma_prev: float, n_next: Number,
                         psi_max: float) -> Number:
-    """Return gamma_{n_{w+1}} of Eq. 17 after a step with (n_w, gamma_{n_w}).
+    """
+    Return gamma_{n_{w+1}} of Eq. 17 after a step with (n_w, gamma_{n_w}).
 
     (n_w - 1) gamma_{n_w} / 2 + (n_{w+1} + 1) gamma_{n_{w+1}} / 2 = psi_max. For the first
     point (no small link before it) pass ``n_prev = 1``, which gives 2 psi_max / (n + 1).
@@ -118,7 +124,8 @@ def variable_step_angle(n_prev: float, gamma_prev: float, n_next: Number,
 
 
 def cap_directions(axis: np.ndarray, half_angle: float, count: int) -> np.ndarray:
-    """Return unit directions spread evenly over a spherical cap, shape (count + 1, 3).
+    """
+    Return unit directions spread evenly over a spherical cap, shape (count + 1, 3).
 
     A Fibonacci spiral in equal-area steps of cos(angle), so candidates are uniform on the
     selection surface; the axis itself is the first row. ``half_angle >= pi`` gives the
@@ -132,6 +139,7 @@ def cap_directions(axis: np.ndarray, half_angle: float, count: int) -> np.ndarra
         Angle between the axis and the cap's rim, radians.
     count : int
         Number of spiral points besides the axis.
+
     """
     local = _cap_local(min(float(half_angle), math.pi), int(count))
     return local @ frame_from_axis(axis).T
@@ -168,7 +176,8 @@ def frame_from_axis(axis: np.ndarray) -> np.ndarray:
 
 
 def cap_local(half_angle: float, count: int) -> np.ndarray:
-    """Return the cap's directions about +Z (the cached spiral of :func:`cap_directions`).
+    """
+    Return the cap's directions about +Z (the cached spiral of :func:`cap_directions`).
 
     Rotating the result by ``frame_from_axis(axis)`` gives ``cap_directions(axis,
     half_angle, count)``; the array is shared and read-only, shape (count + 1, 3).
@@ -177,7 +186,8 @@ def cap_local(half_angle: float, count: int) -> np.ndarray:
 
 
 def frames_from_axes(axes: np.ndarray) -> np.ndarray:
-    """Return the rotations of :func:`frame_from_axis` for many axes, shape (K, 3, 3).
+    """
+    Return the rotations of :func:`frame_from_axis` for many axes, shape (K, 3, 3).
 
     The same operations in the same order, elementwise over the axes, so each frame equals
     ``frame_from_axis(axes[k])`` to the bit.
@@ -186,6 +196,7 @@ def frames_from_axes(axes: np.ndarray) -> np.ndarray:
     ----------
     axes : ndarray, shape (K, 3)
         Non-zero finite vectors (need not be unit).
+
     """
     axes = np.asarray(axes, dtype=float).reshape(-1, 3)
     if len(axes) <= 4:
@@ -211,7 +222,8 @@ def frames_from_axes(axes: np.ndarray) -> np.ndarray:
 
 
 def rotate_local(local: np.ndarray, axes: np.ndarray) -> np.ndarray:
-    """Rotate per-axis local direction sets: ``local[k] @ frame_from_axis(axes[k]).T``.
+    """
+    Rotate per-axis local direction sets: ``local[k] @ frame_from_axis(axes[k]).T``.
 
     Parameters
     ----------
@@ -223,6 +235,7 @@ def rotate_local(local: np.ndarray, axes: np.ndarray) -> np.ndarray:
     Returns
     -------
     ndarray, shape (K, M, 3)
+
     """
     if len(axes) == 1:
         # One axis (a walk run alone): a 2-D product, without the batched matmul's overhead.

@@ -1,4 +1,5 @@
-"""Max psi and whole-body clearance of a follow-the-leader motion from its chord family.
+"""
+Max psi and whole-body clearance of a follow-the-leader motion from its chord family.
 
 Why a one-parameter problem
 ---------------------------
@@ -43,10 +44,9 @@ import dataclasses
 import math
 from typing import Any, List, Optional, Tuple
 
-import numpy as np
-
 from mpemda_ros.follow import (_clearance, _ExtendedPath, _feed_end, _reach_goal,
                                _refine_peaks, ArmModel, compute_motion)
+import numpy as np
 
 #: Local maxima of psi within this many degrees of the largest sample are refined.
 PEAK_WINDOW_DEG = 0.5
@@ -64,7 +64,8 @@ _EVENT_TOL = 1e-9      # a preimage must map to its target within this (relative
 
 @dataclasses.dataclass(frozen=True)
 class Sweep:
-    """Max psi and whole-body clearance over a follow-the-leader motion.
+    """
+    Max psi and whole-body clearance over a follow-the-leader motion.
 
     Attributes
     ----------
@@ -87,6 +88,7 @@ class Sweep:
         :func:`mpemda_ros.follow.compute_motion`.
     samples : int
         Chords evaluated for max psi (grid, events and peak fill).
+
     """
 
     max_psi_deg: float
@@ -108,7 +110,8 @@ class _Chords:
         self.nseg = len(ext.seg_len)
 
     def point(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """Return the segment (M,) and the position (3, M) at the path parameters s (M,).
+        """
+        Return the segment (M,) and the position (3, M) at the path parameters s (M,).
 
         Components first (contiguous rows for the chain step of the extended path).
         """
@@ -140,7 +143,8 @@ class _Chords:
         return np.stack([s, s1], axis=1), np.stack([p.T, p1.T], axis=1)
 
     def preimages(self, targets: np.ndarray) -> np.ndarray:
-        """Return every s < target with ``n(s) = target`` (E,), for targets (T,).
+        """
+        Return every s < target with ``n(s) = target`` (E,), for targets (T,).
 
         On each segment ``|a + t u - p(target)|^2 = L^2`` is a quadratic in t; its roots in
         the segment are candidates, kept when the next joint of the candidate is the target
@@ -168,7 +172,8 @@ class _Chords:
 
 
 def _angle(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Return the angles (M,) between the columns of u and v (3, M).
+    """
+    Return the angles (M,) between the columns of u and v (3, M).
 
     By atan2 of ``sqrt(|u|^2 |v|^2 - (u.v)^2)`` and ``u.v`` (Lagrange's identity for the
     cross product): well conditioned at large angles, where the maximum is sought.
@@ -200,7 +205,8 @@ def _inside(s: np.ndarray, parts: List[Tuple[float, float]]) -> np.ndarray:
 
 def _deflections(chords: _Chords, s: np.ndarray, psi_parts: List[Tuple[float, float]],
                  first_end: float) -> Tuple[np.ndarray, ...]:
-    """Return the largest deflection (M,) at every sample, where it is, and the chord.
+    """
+    Return the largest deflection (M,) at every sample, where it is, and the chord.
 
     ``g(s)`` (angle of C(s) and C(n(s)), joint n(s)) inside ``psi_parts``, ``h(s)``
     (angle of +X and C(s), joint p(s)) for s <= ``first_end``; -inf elsewhere. Returns
@@ -221,7 +227,8 @@ def _deflections(chords: _Chords, s: np.ndarray, psi_parts: List[Tuple[float, fl
 
 
 def _goal_feed(ext: _ExtendedPath) -> float:
-    """Return the feed at which the tip reaches the goal (nan when it never does).
+    """
+    Return the feed at which the tip reaches the goal (nan when it never does).
 
     In closed form by the chain run backward from the goal
     (:meth:`mpemda_ros.follow._ExtendedPath.rail_feed_at_goal`) when joint 0 ends on its
@@ -258,7 +265,8 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
                  scene: Optional[Any] = None, *, param_step: float = 0.02,
                  spacing: float = 0.02,
                  clearance_threshold: Optional[float] = None, subsample: int = 1) -> Sweep:
-    """Return max psi and the whole-body clearance of a path's follow-the-leader motion.
+    """
+    Return max psi and the whole-body clearance of a path's follow-the-leader motion.
 
     Parameters
     ----------
@@ -291,6 +299,7 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
     ------
     ValueError
         Invalid path or parameters, or the tip never reaches the goal.
+
     """
     if not (math.isfinite(param_step) and param_step > 0):
         raise ValueError(f'param_step must be finite and > 0, got {param_step!r}')

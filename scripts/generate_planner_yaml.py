@@ -1,4 +1,5 @@
-"""Write config/planner.yaml from the node's parameter table (mpemda_ros/node/parameters.py).
+"""
+Write config/planner.yaml from the node's parameter table (mpemda_ros/node/parameters.py).
 
 Run from the repository root after changing a parameter or a default:
 ``.venv/bin/python scripts/generate_planner_yaml.py``. test/test_parameters.py fails

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Write test/data/reference_paths.json: every variant's plan of the reference scenes, to the bit.
+"""
+Write test/data/reference_paths.json: every variant's plan of the reference scenes, to the bit.
 
 Run it with the source tree to take the reference from on PYTHONPATH, e.g. a checkout of the
 commit before a restructuring::
@@ -28,10 +29,9 @@ import sys
 import time
 from typing import Any, Dict, List, Optional, Tuple
 
-import numpy as np
-
 from mpemda_ros import planners
 from mpemda_ros.scene import load_scene
+import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER_SCENE = os.path.join(ROOT, 'config', 'paper_scene.yaml')
@@ -87,7 +87,7 @@ def record(result: Any) -> Dict[str, Any]:
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Plan every (scene, variant) and write the JSON; return the exit code."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     parser.add_argument('--out', default=OUTPUT)
     parser.add_argument('--scenes', default=SCENES_DIR)
     parser.add_argument('--label', default='', help='where the reference comes from')

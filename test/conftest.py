@@ -2,10 +2,9 @@
 
 import os
 
-import pytest
-
 from mpemda_ros.problem import PlanningProblem
 from mpemda_ros.scene import load_scene, Scene
+import pytest
 
 # Tests that open DDS participants must not see other runs: the README's test command
 # sets these; this keeps a plain `pytest` run just as contained.

@@ -1,4 +1,5 @@
-"""Shared helpers of the node tests: a client node, message helpers, an in-process node.
+"""
+Shared helpers of the node tests: a client node, message helpers, an in-process node.
 
 The test modules import these (never each other): a client that records everything the
 planner publishes and talks to it through topics, services and the parameter services; a
@@ -14,6 +15,9 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from mpemda_ros import conversions as conv
+from mpemda_ros import evaluation, node as node_mod, resources
+from mpemda_ros import scene as scene_mod
 from nav_msgs.msg import Path
 import numpy as np
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
@@ -27,10 +31,6 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
-from mpemda_ros import conversions as conv
-from mpemda_ros import evaluation, node as node_mod, resources
-from mpemda_ros import scene as scene_mod
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, 'bench'))
 
@@ -39,7 +39,8 @@ NODE = node_mod.NODE_NAME
 
 
 def extra_domain(k):
-    """Return the k-th (1 or 2) extra ROS domain of this test session.
+    """
+    Return the k-th (1 or 2) extra ROS domain of this test session.
 
     Concurrent sessions on one machine are kept apart by their ROS_DOMAIN_ID (conftest.py
     sets one when it is unset); a module that runs node processes beside its in-process
@@ -220,7 +221,8 @@ def check_plan(path, goal, scene, clearance=0.6):
 
 @contextlib.contextmanager
 def planner_in_process(domain_id=None, parameter_overrides=None):
-    """Yield (planner node, client) spinning in one executor thread of a private context.
+    """
+    Yield (planner node, client) spinning in one executor thread of a private context.
 
     ``domain_id`` None uses the environment's ROS domain. The planner's startup plan has
     been received when this yields.

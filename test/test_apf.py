@@ -2,13 +2,12 @@
 
 import time
 
-import numpy as np
-import pytest
-
 from mpemda_ros.pipeline import plan
 from mpemda_ros.planners import apf
 from mpemda_ros.problem import PlanStatus
 from mpemda_ros.scene import Cuboid, Pose, Scene, Sphere
+import numpy as np
+import pytest
 
 APFS = ('APF1', 'APF2', 'APF3', 'APF4')
 PLANNERS = {'APF1': apf.plan_apf1, 'APF2': apf.plan_apf2, 'APF3': apf.plan_apf3,
@@ -73,7 +72,8 @@ def test_paper_scene_returns_a_defined_status_in_time(paper_scene, variant, prob
 
 
 def test_apf1_paper_scene_locks_in_a_local_minimum(paper_scene, problem_for):
-    """With d0 = 2.5 (Eq. 7's range) the goal, 2.08 from Obs2, is repelled: APF1 locks.
+    """
+    With d0 = 2.5 (Eq. 7's range) the goal, 2.08 from Obs2, is repelled: APF1 locks.
 
     As the paper's APF1, it does not reach the target; the lock is the classic field's
     minimum beside the goal. APF2's distance correction reaches the goal.
@@ -88,7 +88,8 @@ def test_apf1_paper_scene_locks_in_a_local_minimum(paper_scene, problem_for):
 
 
 def test_apf1_with_a_short_influence_slides_to_the_goal(paper_scene, problem_for):
-    """With d0 = 2 (below the goal's 2.08 from Obs2) the classic APF reaches the goal.
+    """
+    With d0 = 2 (below the goal's 2.08 from Obs2) the classic APF reaches the goal.
 
     The honest evaluation then finds the deflection limit broken (the paper's other finding
     about the APF paths).
@@ -102,7 +103,8 @@ def test_apf1_with_a_short_influence_slides_to_the_goal(paper_scene, problem_for
 
 
 def test_apf1_locks_when_goal_is_inside_an_obstacle_influence(paper_scene, problem_for):
-    """d0 = 3 puts the goal (2.08 from Obs2) inside the repulsion: the classic APF locks.
+    """
+    d0 = 3 puts the goal (2.08 from Obs2) inside the repulsion: the classic APF locks.
 
     The distance correction of Fan et al. (APF2) is made for exactly this case and reaches
     the goal with the same gains.

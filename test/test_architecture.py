@@ -1,4 +1,5 @@
-"""The layers of mpemda_ros: every module placed, imports only downward, ROS only in the shell.
+"""
+The layers of mpemda_ros: every module placed, imports only downward, ROS only in the shell.
 
 The checks parse the sources (ast), function-level imports included, so they hold whether
 or not a code path runs; each check is also shown to fail on a constructed violation.
@@ -78,7 +79,8 @@ def _ros_allowed(module, shell=ROS_SHELL):
 
 
 def imports_of(module, source, is_package, known):
-    """Yield (imported module, line, function_level) for every import in a module's source.
+    """
+    Yield (imported module, line, function_level) for every import in a module's source.
 
     Names inside the package come back relative to it ('scene', 'planners.apf', '__init__'
     for the package itself); others absolute ('numpy'). ``from a import b`` gives ``a.b``

@@ -3,14 +3,13 @@
 import math
 import os
 
-import numpy as np
-import pytest
-
+from mpemda_ros import selection
 from mpemda_ros.planners.mpemda import plan_mpemda, plan_mpemda_batch, PotentialField
 from mpemda_ros.planners.mpemda.search import search_caps_steps, serve, surfaces
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.scene import Cuboid, load_scene, Pose, Scene, Sphere
-from mpemda_ros import selection
+import numpy as np
+import pytest
 
 PAPER = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'config',
                      'paper_scene.yaml')

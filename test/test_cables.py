@@ -4,12 +4,11 @@ import json
 import math
 
 from hypothesis import given, settings, strategies as st
-import numpy as np
-import pytest
-
 from mpemda_ros.cables import (CableModel, cable_lengths, joint_angles_from_displacements,
                                joint_contributions, motion_to_dict, slider_displacements)
 from mpemda_ros.follow import compute_motion
+import numpy as np
+import pytest
 
 MODEL = CableModel()
 LIMIT = math.radians(42.5)

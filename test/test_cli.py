@@ -3,10 +3,9 @@
 import json
 import os
 
+from mpemda_ros import cli
 import numpy as np
 import pytest
-
-from mpemda_ros import cli
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')

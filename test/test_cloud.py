@@ -1,4 +1,5 @@
-"""Point clouds against independent truth: brute-force distances, a per-point decoder.
+"""
+Point clouds against independent truth: brute-force distances, a per-point decoder.
 
 The KD-tree of :class:`PointCloud` (sliding-midpoint splits, duplicate guard), the copy-free
 PointCloud2 decode of ``conversions.pointcloud2_to_xyz`` and :func:`voxel_downsample` (dense
@@ -10,14 +11,13 @@ import math
 import struct
 import time
 
+from mpemda_ros import conversions as conv
+from mpemda_ros import scene as scene_mod
+from mpemda_ros.scene import PointCloud, Pose, voxel_downsample
 import numpy as np
 import pytest
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
-
-from mpemda_ros import conversions as conv
-from mpemda_ros import scene as scene_mod
-from mpemda_ros.scene import PointCloud, Pose, voxel_downsample
 
 
 def brute_nearest(queries, points, chunk=256):

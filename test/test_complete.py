@@ -1,4 +1,5 @@
-"""The COMPLETE planner: feasible paths where the greedy walks fail, honest, bounded, complete.
+"""
+The COMPLETE planner: feasible paths where the greedy walks fail, honest, bounded, complete.
 
 Constructed scenes where every MPE-MDA walk fails while a path exists (a pocket, a narrow
 gap, a goal behind a large obstacle); every path returned passes the publication invariant
@@ -11,17 +12,16 @@ import math
 import os
 import time
 
-import numpy as np
-import pytest
-
 from mpemda_ros import evaluation, follow, invariants, selection, sweep
 from mpemda_ros.pipeline import plan
 from mpemda_ros.planners import complete
-from mpemda_ros.problem import PlanningProblem, PlanStatus
 from mpemda_ros.planners.complete import (
     build_lattice, CLEARANCE_MARGIN, plan_complete, PSI_MARGIN_DEG, segments_clear,
     turn_limit)
+from mpemda_ros.problem import PlanningProblem, PlanStatus
 from mpemda_ros.scene import Cuboid, HalfSpace, load_scene, Pose, Scene, Sphere
+import numpy as np
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')
@@ -53,7 +53,8 @@ PAPER_WALLS = (wall((0, -4, 0), (0, 1, 0)), wall((0, 6, 0), (0, -1, 0)),
 
 
 def pocket_scene():
-    """A square tube around the line knee-goal, closed in its middle.
+    """
+    A square tube around the line knee-goal, closed in its middle.
 
     Its front half is a cup open toward the knee (the forward walks run into it), its back
     half a cup open toward the goal (so do the backward walks); the way around the tube is
@@ -86,7 +87,8 @@ def behind_scene():
 
 
 def planar_scene():
-    """A 2-D-like scene: walls at z = -+0.8 leave the lattice only its plane z = 0.
+    """
+    A 2-D-like scene: walls at z = -+0.8 leave the lattice only its plane z = 0.
 
     A barrier at x = 13 from the wall y = -4 to the wall y = 6 has one gap, y in [1.5, 3.5].
     """
@@ -111,7 +113,8 @@ def enclosed_scene():
 
 
 def paper_like_scene(seed):
-    """Return a random scene like the paper's: its walls, a few spheres and cuboids.
+    """
+    Return a random scene like the paper's: its walls, a few spheres and cuboids.
 
     The goal lies in x [16, 23], y [-2.5, 3.5], z [-2, 2.5]; two to five obstacles are
     centred near the line from the knee to the goal; start, knee and goal keep 0.9 from
@@ -309,7 +312,8 @@ def test_the_hand_path_is_a_lattice_path_of_the_planar_scene():
 
 @pytest.mark.parametrize('weight', [None, 1.0])
 def test_the_search_finds_the_one_passage_at_its_resolution(monkeypatch, weight):
-    """The lattice holds the hand path, so the search must return a path through the gap.
+    """
+    The lattice holds the hand path, so the search must return a path through the gap.
 
     A* (weight 1) returns one no longer than the hand path; weighted A* one whose planned
     part is at most ``FIRST_WEIGHT`` times as long.

@@ -2,14 +2,13 @@
 
 import dataclasses
 
-import numpy as np
-import pytest
-
 from mpemda_ros.bounds import CompletionBound
 from mpemda_ros.evaluation import evaluate_path
 from mpemda_ros.pipeline import _run_grid, _select, plan
 from mpemda_ros.planners.mpemda import plan_mpemda_batch
 from mpemda_ros.problem import PlannerConfig, PlanStatus
+import numpy as np
+import pytest
 
 
 @pytest.fixture(scope='module')
@@ -126,7 +125,8 @@ def test_auto_without_body_clearance_reports_the_metrics_of_its_path(paper_probl
 
 
 def test_vertex_deflections_are_the_sweeps_event_samples(paper_problem, finished):
-    """vertex_deflections equals the sweep's chord deflection at every vertex event.
+    """
+    vertex_deflections equals the sweep's chord deflection at every vertex event.
 
     On every finished walk of the grid: the deflection of the chord pair from each vertex of
     the whole path (walked toward the goal) against the sweep's own chords at that vertex's

@@ -3,15 +3,14 @@
 import math
 
 from geometry_msgs.msg import Point, PoseStamped
+from mpemda_ros import conversions as conv
+from mpemda_ros import scene as scene_mod
 import numpy as np
 import pytest
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from visualization_msgs.msg import Marker, MarkerArray
-
-from mpemda_ros import conversions as conv
-from mpemda_ros import scene as scene_mod
 
 
 def _quat_z(angle):

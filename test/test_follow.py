@@ -3,11 +3,10 @@
 import math
 
 from hypothesis import given, settings, strategies as st
-import numpy as np
-import pytest
-
 from mpemda_ros.follow import (ArmModel, body_clearance, compute_motion, deflection_angles,
                                forward_kinematics, joint_names, joint_positions, yaw_pitch)
+import numpy as np
+import pytest
 
 ARM = ArmModel()
 
@@ -54,7 +53,8 @@ PAPER_PATHS = [paper_like_path(), paper_like_path(turns=(20, 20, -20, -20, 15, -
 # -- independent brute-force follow-the-leader --------------------------------------------
 
 def brute_joints(path, feed, arm=ARM, search_from=None):
-    """Joint chain by dense sampling + bisection on the arc parameter (no quadratics).
+    """
+    Joint chain by dense sampling + bisection on the arc parameter (no quadratics).
 
     ``search_from``: path parameter where the search for joint 1 starts (default: the feed,
     joint 0 on the path); the end of the straight run once joint 0 has left the path.

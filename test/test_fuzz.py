@@ -1,4 +1,5 @@
-"""Property-based fuzzing of scene loading and of every message conversion.
+"""
+Property-based fuzzing of scene loading and of every message conversion.
 
 Every input is either accepted (and then the result is sane: finite, the right shape,
 usable by the scene) or refused with the specific error of its layer: ``SceneError`` for
@@ -19,16 +20,15 @@ import warnings
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import Point, PoseStamped
 from hypothesis import HealthCheck, given, settings, strategies as st
+from mpemda_ros import conversions as conv, resources
+from mpemda_ros import scene as scene_mod
 import numpy as np
 import pytest
+from ros_helpers import path_of, planner_in_process, status_values, wait_idle, wait_status
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 import yaml
-
-from mpemda_ros import conversions as conv, resources
-from mpemda_ros import scene as scene_mod
-from ros_helpers import path_of, planner_in_process, status_values, wait_idle, wait_status
 
 #: Cases run per test, by test name (printed by the last test).
 CASES = collections.Counter()
@@ -110,7 +110,8 @@ def scene_dicts(draw):
 
 # ------------------------------------------------------------------------- scenes
 def _check_scene_outcome(call, raw=None):
-    """Run ``call``; return the Scene or the SceneError; fail on anything else.
+    """
+    Run ``call``; return the Scene or the SceneError; fail on anything else.
 
     Bytes that are not UTF-8 are refused with a SceneError too (checked against the decoder).
     """

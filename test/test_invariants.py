@@ -3,12 +3,11 @@
 import dataclasses
 import re
 
-import numpy as np
-import pytest
-
 from mpemda_ros import follow, invariants, pipeline
 from mpemda_ros.node import FEED_STEP
 from mpemda_ros.problem import PlanStatus
+import numpy as np
+import pytest
 
 
 @pytest.fixture(scope='module')

@@ -1,4 +1,5 @@
-"""In-process tests of the mpemda_planner node over real DDS.
+"""
+In-process tests of the mpemda_planner node over real DDS.
 
 The planner node and a client node share one executor spinning in a background thread;
 the client talks to the planner only through topics, services and the parameter services,
@@ -11,22 +12,21 @@ import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
+from mpemda_ros import conversions as conv
+from mpemda_ros import follow, node as node_mod, scene as scene_mod, sweep
+from mpemda_ros.node import core, worker as worker_mod
+from mpemda_ros.problem import PlanResult, PlanStatus
 from nav_msgs.msg import Path
 import numpy as np
 import pytest
 import rclpy
+from ros_helpers import (check_plan, NODE, paper_scene, path_of, planner_in_process,
+                         point_at_x, sphere_marker, TIMEOUT, wait_idle, wait_until)
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
-
-from mpemda_ros import conversions as conv
-from mpemda_ros import follow, node as node_mod, scene as scene_mod, sweep
-from mpemda_ros.node import core, worker as worker_mod
-from mpemda_ros.problem import PlanResult, PlanStatus
-from ros_helpers import (check_plan, NODE, paper_scene, path_of, planner_in_process,
-                         point_at_x, sphere_marker, TIMEOUT, wait_idle, wait_until)
 
 
 def use_auto(client):

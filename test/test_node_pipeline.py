@@ -1,4 +1,5 @@
-"""The node's inputs, pipeline and worker without DDS: no rclpy context, no node.
+"""
+The node's inputs, pipeline and worker without DDS: no rclpy context, no node.
 
 An :class:`Output` that records what the pipeline hands over stands in for the node's
 publishers and logger; the results are checked against the planning core called directly
@@ -9,14 +10,13 @@ import dataclasses
 import itertools
 import time
 
-import numpy as np
-import pytest
-
 from mpemda_ros import cables, follow, invariants, pipeline, resources
 from mpemda_ros import scene as scene_mod
 from mpemda_ros.node import core, parameters, planning, worker as worker_mod
 from mpemda_ros.node.inputs import IDLE, InputStore
 from mpemda_ros.problem import PlanningProblem, PlanResult, PlanStatus
+import numpy as np
+import pytest
 
 
 class Recorder(planning.Output):

@@ -1,4 +1,5 @@
-"""The planner node as a user runs it: its console script in a separate process.
+"""
+The planner node as a user runs it: its console script in a separate process.
 
 A client in this process talks to it over DDS only (topics, services, parameter services),
 then stops it with SIGINT or SIGTERM and checks a clean exit within one second.
@@ -14,16 +15,15 @@ import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
+from mpemda_ros import conversions as conv
+from mpemda_ros import scene as scene_mod
 import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from ros_helpers import check_plan, Client, paper_scene, path_of, point_at_x, sphere_marker
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
-
-from mpemda_ros import conversions as conv
-from mpemda_ros import scene as scene_mod
-from ros_helpers import check_plan, Client, paper_scene, path_of, point_at_x, sphere_marker
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STARTUP_TIMEOUT = 20.0

@@ -3,14 +3,13 @@
 import dataclasses
 import os
 
+from mpemda_ros import cables, resources
+from mpemda_ros.node import core, parameters
+from mpemda_ros.problem import PlannerConfig
 import pytest
 import rclpy
 from rclpy.node import Node
 import yaml
-
-from mpemda_ros import cables, resources
-from mpemda_ros.node import core, parameters
-from mpemda_ros.problem import PlannerConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PLANNER_YAML = os.path.join(ROOT, 'config', 'planner.yaml')

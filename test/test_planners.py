@@ -3,9 +3,6 @@
 import json
 import math
 
-import numpy as np
-import pytest
-
 from mpemda_ros import cli, follow
 from mpemda_ros.evaluation import objective_J, path_length
 from mpemda_ros.pipeline import (
@@ -13,6 +10,8 @@ from mpemda_ros.pipeline import (
 from mpemda_ros.planners.mpemda import plan_mpemda
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
 from mpemda_ros.scene import Scene, Sphere, Pose
+import numpy as np
+import pytest
 
 
 def empty_scene(goal=(20.0, 0.0, 0.0)):
@@ -125,7 +124,8 @@ def test_metrics_are_recomputed_independently(paper_scene, problem_for, sweeps, 
 
 @pytest.mark.slow
 def test_es3_at_the_papers_n_is_near_its_row(sweeps):
-    """Table 4, ES3 (n = 1.5): 20.73 / 35.71 deg / 0.95 (an independent reading: 20.98 /
+    """
+    Table 4, ES3 (n = 1.5): 20.73 / 35.71 deg / 0.95 (an independent reading: 20.98 /
     36.6 / 0.95 with the squared d_aim)."""
     row = [r for r in sweeps['ES3'].sweep if abs(r.n - 1.5) < 1e-9][0]
     m = row.metrics
@@ -269,7 +269,8 @@ def test_step_cap_is_no_path(paper_scene, problem_for):
 
 
 def test_orbiting_is_detected():
-    """A goal inside the smallest turning circle (radius 2.92) of a forward plan that may
+    """
+    A goal inside the smallest turning circle (radius 2.92) of a forward plan that may
     only close in range: the walk circles it, and that is detected within one turn."""
     scene = empty_scene((8.0, 2.5, 0.0))
     for variant in ('ES1', 'VS1'):

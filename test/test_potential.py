@@ -3,13 +3,12 @@
 import math
 
 from hypothesis import given, settings, strategies as st
-import numpy as np
-import pytest
-
 from mpemda_ros.planners.mpemda.field import D_OBS_CAP, energy_rows, PotentialField
 from mpemda_ros.potential import aim_distance, distance_potential, total_potential
 from mpemda_ros.resources import default_scene_path
 from mpemda_ros.scene import load_scene, Scene
+import numpy as np
+import pytest
 
 
 def printed_eq7(d):

@@ -1,4 +1,5 @@
-"""Every variant plans the reference scenes exactly as the reference commit did, to the bit.
+"""
+Every variant plans the reference scenes exactly as the reference commit did, to the bit.
 
 test/data/reference_paths.json was written by scripts/make_reference_paths.py with an
 earlier source tree on PYTHONPATH (its ``source``); this replays every stored (scene,
@@ -11,12 +12,11 @@ import dataclasses
 import json
 import os
 
-import numpy as np
-import pytest
-
 from mpemda_ros.pipeline import plan, variants
 from mpemda_ros.problem import PlannerConfig, PlanningProblem
 from mpemda_ros.scene import load_scene
+import numpy as np
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 with open(os.path.join(ROOT, 'test', 'data', 'reference_paths.json'), encoding='utf-8') as _fh:

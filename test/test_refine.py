@@ -3,16 +3,15 @@
 import json
 import math
 
-import numpy as np
-import pytest
-from threadpoolctl import threadpool_info, threadpool_limits
-
 from mpemda_ros import cli, follow
 from mpemda_ros.evaluation import evaluate_path
 from mpemda_ros.pipeline import MPE_MDA, plan, variants
 from mpemda_ros.problem import PlanStatus
 from mpemda_ros.refine import _single_blas_thread, plot_J_vs_time, refine_path
 from mpemda_ros.scene import HalfSpace, Pose, Scene, Sphere
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
 
 FLAGS = ('psi_ok', 'clearance_ok', 'length_ok', 'platform_ok')
 
@@ -204,7 +203,8 @@ def test_other_scenes(problem_for):
 
 
 def test_single_blas_thread_limits_and_restores_even_when_overlapping():
-    """Inside every guard BLAS has one thread; the last guard to end restores the original.
+    """
+    Inside every guard BLAS has one thread; the last guard to end restores the original.
 
     Independent truth: threadpoolctl's own report of the loaded BLAS libraries. Two guards
     that overlap (as two refinements in two threads do) must not leave the limit at 1.

@@ -1,4 +1,5 @@
-"""Reliability of the planner node: invariant, faults, shutdown, short soak.
+"""
+Reliability of the planner node: invariant, faults, shutdown, short soak.
 
 * The invariant (mpemda_ros/invariants.py) recomputes clearance and deflection of what
   will be published independently of the planner; a result with falsified metrics is
@@ -16,19 +17,18 @@ import signal
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
-import numpy as np
-import pytest
-from std_srvs.srv import Trigger
-from visualization_msgs.msg import Marker, MarkerArray
-import yaml
-
 from mpemda_ros import conversions as conv, follow, invariants, pipeline
 from mpemda_ros import resources, scene as scene_mod
 from mpemda_ros.node import core, planning
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
+import numpy as np
+import pytest
 from ros_helpers import (extra_domain, paper_scene, path_of, planner_in_process, point_at_x,
                          sphere_marker, status_values, wait_idle, wait_status, wait_until)
 import soak
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+import yaml
 
 # The in-process planner (on the session's domain) lives until the end of the module: the
 # node processes of the shutdown runs and of the soak run on domains of their own.
@@ -363,7 +363,8 @@ def test_signal_ends_process_within_a_second(process_context, state, signum):
 
 
 def test_short_soak():
-    """30 s of the soak: obstacles 50 Hz, goals 5 Hz, parameters 1 Hz, the same checks.
+    """
+    30 s of the soak: obstacles 50 Hz, goals 5 Hz, parameters 1 Hz, the same checks.
 
     RSS: warm-up 10 s, then the median of the last 10 s against that of the 10 s after
     warm-up; the bound is the soak's 20 MB (the 10-minute run measures about 0 MB, so the

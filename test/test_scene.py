@@ -5,15 +5,14 @@ import os
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
-import numpy as np
-import pytest
-from scipy.spatial import cKDTree
-import yaml
-
 from mpemda_ros.scene import (
     Cone, Cuboid, Cylinder, HalfSpace, IncompleteCylinder, load_scene, PointCloud, Pose,
     Scene, scene_from_dict, scene_to_dict, SceneError, Sphere, TriangleMesh,
 )
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')
@@ -266,7 +265,8 @@ def test_body_boxes_hold_the_solids():
 
 
 def test_broad_phase_is_bit_identical_and_culls(monkeypatch):
-    """Scene.distance with the broad phase equals it without, bit for bit.
+    """
+    Scene.distance with the broad phase equals it without, bit for bit.
 
     Random scenes of 2 to 40 primitives of every kind (so that groups are culled whole and
     in part), with and without walls; clusters of points of every width, inside and
@@ -828,7 +828,8 @@ def test_constructors_validate(make):
 
 
 def test_large_batches_equal_small_ones():
-    """Scene.distance evaluates big batches in chunks (serial BLAS): same values.
+    """
+    Scene.distance evaluates big batches in chunks (serial BLAS): same values.
 
     To rounding: the matrix product is not bit-identical across batch sizes.
     """

@@ -4,14 +4,13 @@ import math
 import os
 import warnings
 
-import numpy as np
-import pytest
-import yaml
-
 from mpemda_ros import cli, scene_families
 from mpemda_ros.problem import PlannerConfig
 from mpemda_ros.scene import (
     Cuboid, load_scene, PointCloud, scene_from_dict, scene_to_dict)
+import numpy as np
+import pytest
+import yaml
 
 SEEDS = range(50)
 KNEE = np.array([7.0, 0.0, 0.0])

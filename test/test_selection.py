@@ -3,11 +3,10 @@
 import math
 
 from hypothesis import given, settings, strategies as st
-import numpy as np
-import pytest
-
 from mpemda_ros import selection
 from mpemda_ros.planners.mpemda.search import patch_local, REFINE_CANDIDATES, REFINE_ROUNDS
+import numpy as np
+import pytest
 
 PSI = math.radians(40.0)
 L = 2.0
@@ -47,7 +46,8 @@ def test_table3_columns(n):
 @given(st.floats(min_value=1.0, max_value=12.0))
 @settings(max_examples=100, deadline=None)
 def test_eq14_is_the_chord_of_the_small_link_polygon(n):
-    """n small links of length l_n turning gamma_n each span a chord L for integer n.
+    """
+    n small links of length l_n turning gamma_n each span a chord L for integer n.
 
     For real n the same identity holds for the circular arc through them: chord of an arc of
     n small chords = 2 R sin(n gamma / 2) with R = l_n / (2 sin(gamma / 2)).
@@ -118,7 +118,8 @@ def test_cap_directions_cover_the_cap_evenly():
 
 @pytest.mark.parametrize('half', [math.radians(20.0), 0.7, math.pi])
 def test_refinement_patches_cover_the_grid_cell_of_a_candidate(half):
-    """The first refinement patch reaches every direction whose nearest candidate is +Z.
+    """
+    The first refinement patch reaches every direction whose nearest candidate is +Z.
 
     So refining about the best grid candidate searches its whole Voronoi cell; the patches
     are unit directions about +Z, each round a third of the radius of the last.

@@ -2,19 +2,19 @@
 
 import math
 
-import numpy as np
-import pytest
-
 from mpemda_ros import follow, sweep
 from mpemda_ros.pipeline import plan
 from mpemda_ros.problem import PlannerConfig, PlanningProblem
 from mpemda_ros.scene import Scene, Sphere
+import numpy as np
+import pytest
 
 ARM = follow.ArmModel()
 
 
 def _random_path(rng: np.random.Generator, segments: int = 12, turn_deg: float = 30.0):
-    """Return a path: the straight feed of 7 along +X, then a random walk of bounded turns.
+    """
+    Return a path: the straight feed of 7 along +X, then a random walk of bounded turns.
 
     At most ``segments`` segments and at most 15 long beyond the feed, so that the platform
     stays on its straight feed (P_long < 7 + N L).

@@ -1,4 +1,5 @@
-"""The ROS 2 node ``mpemda_planner``: the MPE-MDA planner as a component of a robot stack.
+"""
+The ROS 2 node ``mpemda_planner``: the MPE-MDA planner as a component of a robot stack.
 
 Run it with ``ros2 run mpemda_ros planner``, the console script ``planner`` or
 ``python -m mpemda_ros.node``. The ROS interface (topics, QoS, services, parameters) is

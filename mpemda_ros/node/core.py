@@ -1,4 +1,5 @@
-"""The node's one door into the planning core: :func:`plan` and the variant names.
+"""
+The node's one door into the planning core: :func:`plan` and the variant names.
 
 Every call of the node into the planners goes through the one import below, so that
 moving the planning entry point to another module changes one line here.

@@ -1,4 +1,5 @@
-"""The newest inputs of the node and the preemption rule (plain Python, no rclpy).
+"""
+The newest inputs of the node and the preemption rule (plain Python, no rclpy).
 
 :class:`InputStore` holds what the callbacks accepted (parameters, goal, marker obstacles,
 the last cloud, the base scene) and what the worker needs to know about it: every accepted
@@ -18,10 +19,9 @@ import threading
 import time
 from typing import Callable, Dict, FrozenSet, Optional, Set, Tuple, Union
 
-import numpy as np
-
 from mpemda_ros import scene as scene_mod
 from mpemda_ros.node.parameters import ParameterChange
+import numpy as np
 
 #: What :meth:`InputStore.next_request` returns when the worker stayed idle for its timeout.
 IDLE = 'idle'
@@ -29,7 +29,8 @@ IDLE = 'idle'
 
 @dataclasses.dataclass
 class Snapshot:
-    """The inputs a plan starts from (a consistent copy, taken under the store's lock).
+    """
+    The inputs a plan starts from (a consistent copy, taken under the store's lock).
 
     Attributes
     ----------
@@ -53,6 +54,7 @@ class Snapshot:
         The obstacles from ``obstacles`` markers.
     cloud : ndarray, shape (P, 3), or None
         The last obstacle_cloud.
+
     """
 
     version: int
@@ -71,7 +73,8 @@ class Snapshot:
 
 
 class InputStore:
-    """The node's newest inputs, their sequence numbers and the worker's wake-up.
+    """
+    The node's newest inputs, their sequence numbers and the worker's wake-up.
 
     Parameters
     ----------
@@ -81,6 +84,7 @@ class InputStore:
         The scene of ``settings['scene_file']``.
     clock_ns : callable
         Returns the node clock in integer nanoseconds (stamps of inputs without one).
+
     """
 
     def __init__(self, settings: Dict[str, object], base_scene: scene_mod.Scene,
@@ -250,7 +254,8 @@ class InputStore:
         return streaming, watching
 
     def check_cloud(self) -> Optional[Tuple[float, float]]:
-        """Mark the cloud stale when none came for ``cloud.timeout``.
+        """
+        Mark the cloud stale when none came for ``cloud.timeout``.
 
         Returns (age, timeout) when it just became stale, else None.
         """
@@ -295,7 +300,8 @@ class InputStore:
 
     def next_request(self, idle_timeout: Optional[float]
                      ) -> Union[None, str, Tuple[Set[str], Snapshot]]:
-        """Wait for inputs; return (what changed, snapshot), :data:`IDLE` or None on stop.
+        """
+        Wait for inputs; return (what changed, snapshot), :data:`IDLE` or None on stop.
 
         With ``idle_timeout`` (s), :data:`IDLE` is returned when no input came for that
         long. A returned request marks the worker as planning, until :meth:`finish`.
@@ -329,7 +335,8 @@ class InputStore:
             self._wake.notify_all()
 
     def stale(self, preempt: int) -> bool:
-        """Return whether a plan started at preemption counter ``preempt`` should stop.
+        """
+        Return whether a plan started at preemption counter ``preempt`` should stop.
 
         Read without the lock: planners call this at every step; a torn read is harmless.
         """
@@ -344,7 +351,8 @@ class InputStore:
         return self._version != version
 
     def restore_goal(self, version: int) -> None:
-        """Forget a goal that cannot be planned to, unless a newer input arrived meanwhile.
+        """
+        Forget a goal that cannot be planned to, unless a newer input arrived meanwhile.
 
         So that later obstacle updates do not retry it: the goal of the published plan is
         restored.

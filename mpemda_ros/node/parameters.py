@@ -1,4 +1,5 @@
-"""The node's ROS parameters: one table of names, defaults, descriptions and ranges.
+"""
+The node's ROS parameters: one table of names, defaults, descriptions and ranges.
 
 :data:`PARAMETERS` is the single source of the node's parameters. The defaults of the
 planner's parameters are not written here: they are the field defaults of
@@ -16,13 +17,12 @@ import math
 import textwrap
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-import yaml
-
 from mpemda_ros import cables, resources
 from mpemda_ros import scene as scene_mod
 from mpemda_ros.node import core
 from mpemda_ros.problem import PlannerConfig
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+import yaml
 
 NODE_NAME = 'mpemda_planner'
 REPLAN_POLICIES = ('on_invalid', 'always')
@@ -33,7 +33,8 @@ _CABLE_DEFAULTS = cables.CableModel()
 
 @dataclasses.dataclass(frozen=True)
 class ParameterSpec:
-    """One parameter: its name, default, description and coarse descriptor ranges.
+    """
+    One parameter: its name, default, description and coarse descriptor ranges.
 
     The ranges go into the ParameterDescriptor (shown by ``ros2 param describe``, enforced
     by rclpy); the exact rules are in :func:`validate_settings`.
@@ -132,7 +133,8 @@ def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
 
 
 def declare(node: object) -> Dict[str, object]:
-    """Declare every parameter on ``node`` (an rclpy Node); return the resulting values.
+    """
+    Declare every parameter on ``node`` (an rclpy Node); return the resulting values.
 
     The values are the defaults unless overridden (``--ros-args -p``, a params file).
     """
@@ -174,7 +176,8 @@ def cable_model(settings: Dict[str, object]) -> cables.CableModel:
 
 
 def validate_settings(settings: Dict[str, object]) -> Optional[str]:
-    """Return None when a full set of parameter values is valid, else the reason.
+    """
+    Return None when a full set of parameter values is valid, else the reason.
 
     The whole resulting configuration is checked (e.g. psi_max_deg against the current
     psi_limit_deg), through :meth:`PlannerConfig.validate` plus the node's own parameters.
@@ -214,7 +217,8 @@ def load_base_scene(scene_file: str) -> scene_mod.Scene:
 
 @dataclasses.dataclass(frozen=True)
 class ParameterChange:
-    """A validated parameter change, ready to apply.
+    """
+    A validated parameter change, ready to apply.
 
     Attributes
     ----------
@@ -224,6 +228,7 @@ class ParameterChange:
         The parameters the request set (a goal set to its current value still counts).
     base_scene : Scene or None
         The scene of ``scene_file`` when the request set it (loaded to validate it).
+
     """
 
     settings: Dict[str, object]
@@ -233,7 +238,8 @@ class ParameterChange:
 
 def check_change(settings: Dict[str, object], changes: Sequence[Tuple[str, object]]
                  ) -> Tuple[Optional[ParameterChange], str, bool]:
-    """Validate setting ``changes`` (name, value) on top of the full ``settings``.
+    """
+    Validate setting ``changes`` (name, value) on top of the full ``settings``.
 
     Returns ``(change, '', False)`` when valid, else ``(None, reason, logged)`` where
     ``logged`` says whether the node logs the refusal (not for an unknown name: another

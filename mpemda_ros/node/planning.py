@@ -1,4 +1,5 @@
-"""From the inputs to what the node publishes: plain code, testable without DDS.
+"""
+From the inputs to what the node publishes: plain code, testable without DDS.
 
 :class:`Pipeline` turns one request of the worker (what changed, an input
 :class:`~mpemda_ros.node.inputs.Snapshot`) into its outcome: the validity check of the
@@ -20,13 +21,12 @@ import math
 import time
 from typing import Dict, List, Optional, Set
 
-import numpy as np
-
 from mpemda_ros import cables, evaluation, follow, invariants, sweep
 from mpemda_ros import scene as scene_mod
 from mpemda_ros.node import core, parameters
 from mpemda_ros.node.inputs import InputStore, Snapshot
 from mpemda_ros.problem import PlanningProblem, PlanResult, PlanStatus
+import numpy as np
 
 #: Feed step of the published motion (metres of platform travel between two points).
 FEED_STEP = 0.02
@@ -96,7 +96,8 @@ def setpoint_index(times: np.ndarray, elapsed: float) -> int:
 def diagnostic_values(result: Optional[PlanResult], plan: Optional[Plan], cloud_stale: bool,
                       scene_warning: str = '', input_warning: str = '',
                       timing: Optional[Dict[str, float]] = None) -> Dict[str, object]:
-    """Return the key -> value pairs of the node's status (docs/interface.md, /diagnostics).
+    """
+    Return the key -> value pairs of the node's status (docs/interface.md, /diagnostics).
 
     ``result`` is the attempt the status reports (the published plan's when None).
     """
@@ -141,7 +142,8 @@ def diagnostic_values(result: Optional[PlanResult], plan: Optional[Plan], cloud_
 
 
 class Output:
-    """Where the pipeline's results go: the node's publishers and logger, or a recorder.
+    """
+    Where the pipeline's results go: the node's publishers and logger, or a recorder.
 
     Subclasses implement :meth:`log`, :meth:`diagnostics`, :meth:`publish_path` and
     :meth:`publish_plan`; :meth:`report` and :meth:`reject` are built on them.
@@ -181,7 +183,8 @@ class Output:
 
 
 class Pipeline:
-    """The worker's side of the node: one request in, its outcome out (worker thread only).
+    """
+    The worker's side of the node: one request in, its outcome out (worker thread only).
 
     Parameters
     ----------
@@ -189,6 +192,7 @@ class Pipeline:
         The inputs (snapshots, staleness, requeueing, the published plan).
     output : Output
         Where paths, plans, statuses and log lines go.
+
     """
 
     def __init__(self, store: InputStore, output: Output) -> None:
@@ -224,7 +228,8 @@ class Pipeline:
             pass
 
     def cloud_obstacle(self, points: np.ndarray, settings: dict) -> scene_mod.PointCloud:
-        """Return the PointCloud of a received cloud, built (KD-tree) once per message.
+        """
+        Return the PointCloud of a received cloud, built (KD-tree) once per message.
 
         Goal-only replans and the late-obstacle check reuse it.
         """

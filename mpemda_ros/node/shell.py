@@ -1,4 +1,5 @@
-"""The rclpy shell of the node: parameters, topics, services, timers, threads and main().
+"""
+The rclpy shell of the node: parameters, topics, services, timers, threads and main().
 
 Everything that decides is plain Python in the other modules of this package; this module
 wires it to rclpy. Subscription, service and parameter callbacks run in the executor
@@ -22,6 +23,11 @@ from typing import Dict, List, Optional
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from mpemda_ros import conversions
+from mpemda_ros.node import parameters, planning
+from mpemda_ros.node.inputs import InputStore
+from mpemda_ros.node.parameters import NODE_NAME
+from mpemda_ros.node.worker import GC_NO_AUTOMATIC_FULL, Worker
 from nav_msgs.msg import Path
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
@@ -38,12 +44,6 @@ from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
-
-from mpemda_ros import conversions
-from mpemda_ros.node import parameters, planning
-from mpemda_ros.node.inputs import InputStore
-from mpemda_ros.node.parameters import NODE_NAME
-from mpemda_ros.node.worker import GC_NO_AUTOMATIC_FULL, Worker
 
 #: Reliable, transient local, depth 1: late joiners (RViz, controllers) get the last plan.
 LATCHED_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
@@ -88,7 +88,8 @@ class _NodeOutput(planning.Output):
         self.pub_diagnostics = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
 
     def publish(self, publisher: object, msg: object) -> None:
-        """Publish ``msg``; a publisher whose context is already shut down is not an error.
+        """
+        Publish ``msg``; a publisher whose context is already shut down is not an error.
 
         Publishing on a shut-down context raises rclpy's RCLError ("publisher's context is
         invalid", e.g. ros-visualization/interactive_markers issue 88). It happens here
@@ -108,7 +109,8 @@ class _NodeOutput(planning.Output):
         return self._node.get_clock().now().to_msg()
 
     def log(self, level: str, text: str) -> None:
-        """Log ``text`` with the node's logger.
+        """
+        Log ``text`` with the node's logger.
 
         One call per severity: rclpy's logger keys its state on the calling line and
         raises ValueError when one line logs at two severities.
@@ -129,7 +131,8 @@ class _NodeOutput(planning.Output):
         self.publish(self.pub_diagnostics, msg)
 
     def publish_path(self, path: np.ndarray, frame_id: str, stamp_ns: int) -> None:
-        """Publish the path, stamped with the newest input it answers.
+        """
+        Publish the path, stamped with the newest input it answers.
 
         That is the header stamp of the goal_pose, obstacles or obstacle_cloud message,
         or the node's clock at receipt for a parameter change or ``~/replan``: clients can
@@ -154,7 +157,8 @@ class _NodeOutput(planning.Output):
 
 
 class PlannerNode(Node):
-    """The rclpy node ``mpemda_planner``: parameters, topics, services and the worker.
+    """
+    The rclpy node ``mpemda_planner``: parameters, topics, services and the worker.
 
     Attributes
     ----------
@@ -164,6 +168,7 @@ class PlannerNode(Node):
         What the worker runs for each request.
     worker : Worker
         The planning thread.
+
     """
 
     def __init__(self, **kwargs) -> None:
@@ -200,7 +205,8 @@ class PlannerNode(Node):
     # ------------------------------------------------------------------ parameters
     def _check_parameters(self, params: List[Parameter]
                           ) -> SetParametersResult:
-        """Validate a parameter change (on-set callback): no side effect on the node.
+        """
+        Validate a parameter change (on-set callback): no side effect on the node.
 
         The validated change (with the scene of a newly set scene_file, loaded to validate
         it) is kept for :meth:`_apply_parameters`, which rclpy calls right after this one
@@ -228,7 +234,8 @@ class PlannerNode(Node):
         self._update_timers()
 
     def _update_timers(self) -> None:
-        """Run the stream timer only while streaming, the cloud watchdog only while watching.
+        """
+        Run the stream timer only while streaming, the cloud watchdog only while watching.
 
         Every executor wake-up holds the GIL for ~0.7 ms (rclpy's Python executor), time
         the worker loses while planning: an idle node wakes once a second, not 31 times.
@@ -366,7 +373,8 @@ def _on_stop_signal(signum: int, frame: object) -> None:
 
 
 def main(args: Optional[List[str]] = None, exit_process: bool = True) -> int:
-    """Run the node until Ctrl-C or SIGTERM; exit with code 0 on a clean stop, 1 on bad input.
+    """
+    Run the node until Ctrl-C or SIGTERM; exit with code 0 on a clean stop, 1 on bad input.
 
     Shutdown is done in this (main) thread, in order: the worker is stopped, the executor
     shut down, the node destroyed and rclpy shut down; then the process ends with

@@ -1,4 +1,5 @@
-"""The worker thread: plans the newest inputs, one request at a time, and collects garbage.
+"""
+The worker thread: plans the newest inputs, one request at a time, and collects garbage.
 
 Plain Python (threading and gc, no rclpy). Callbacks never plan: they store inputs in the
 :class:`~mpemda_ros.node.inputs.InputStore` and wake this thread, which hands each request
@@ -34,7 +35,8 @@ GC_NO_AUTOMATIC_FULL = 1 << 30
 
 
 class Worker:
-    """The planning thread of the node.
+    """
+    The planning thread of the node.
 
     Parameters
     ----------
@@ -44,6 +46,7 @@ class Worker:
         What answers them.
     name : str
         The thread's name.
+
     """
 
     def __init__(self, store: InputStore, pipeline: Pipeline, name: str) -> None:

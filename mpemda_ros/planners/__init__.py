@@ -1,4 +1,5 @@
-"""The planners: functions ``plan(problem, cancel) -> PlanResult`` and their registry.
+"""
+The planners: functions ``plan(problem, cancel) -> PlanResult`` and their registry.
 
 * :mod:`mpemda_ros.planners.mpemda`: the MPE-MDA variants ES1-3 and VS1-3 (one walk, and
   the batched walks of a sweep);

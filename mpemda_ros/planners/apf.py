@@ -1,4 +1,5 @@
-"""The four artificial-potential-field (APF) baselines of Section IV (Table 4, Fig. 10-12).
+"""
+The four artificial-potential-field (APF) baselines of Section IV (Table 4, Fig. 10-12).
 
 All four treat the tip as a point robot that starts at the end of the straight feed
 (``problem.knee``, (7, 0, 0) in the paper) and is attracted to the goal in 3D; the
@@ -74,10 +75,9 @@ import math
 import time
 from typing import Callable, List, Optional, Tuple
 
-import numpy as np
-
 from mpemda_ros.problem import (
     assemble_path, CancelCallback, PlanningProblem, PlanResult, PlanStatus)
+import numpy as np
 
 #: The 6 central-difference offsets (unit), shape (6, 3).
 _FD_DIRECTIONS = np.vstack([np.eye(3), -np.eye(3)])
@@ -85,7 +85,8 @@ _FD_DIRECTIONS = np.vstack([np.eye(3), -np.eye(3)])
 
 @dataclasses.dataclass(frozen=True)
 class ApfParams:
-    """Parameters of the APF baselines (defaults: the textbook values of the module doc).
+    """
+    Parameters of the APF baselines (defaults: the textbook values of the module doc).
 
     Attributes
     ----------
@@ -140,6 +141,7 @@ class ApfParams:
         APF4 samples the box around knee and goal grown by this margin (cut by the walls).
     output_spacing : float
         Minimum vertex spacing of the returned descent paths.
+
     """
 
     k_att: float = 1.0
@@ -173,7 +175,8 @@ DEFAULT_PARAMS = ApfParams()
 
 def distance_gradient(scene, points: np.ndarray, h: float = 1e-5
                       ) -> Tuple[np.ndarray, np.ndarray]:
-    """Return d_obs and its gradient by central finite differences, in one distance call.
+    """
+    Return d_obs and its gradient by central finite differences, in one distance call.
 
     grad d(p) ~ [d(p + h e_i) - d(p - h e_i)] / (2 h), i = x, y, z. ``scene.distance`` is
     1-Lipschitz and exact, so the error is O(h^2) where d is smooth (the error bound is
@@ -195,6 +198,7 @@ def distance_gradient(scene, points: np.ndarray, h: float = 1e-5
         d_obs at the points.
     grad : ndarray, shape (M, 3)
         Its gradient.
+
     """
     p = np.asarray(points, float).reshape(-1, 3)
     m = len(p)
@@ -211,7 +215,8 @@ def distance_gradient(scene, points: np.ndarray, h: float = 1e-5
 
 def segments_clear(scene, origin: np.ndarray, ends: np.ndarray, clearance: float,
                    spacing: float = 0.05) -> np.ndarray:
-    """Return which segments origin -> ends[s] keep d_obs > clearance (one distance call).
+    """
+    Return which segments origin -> ends[s] keep d_obs > clearance (one distance call).
 
     Samples every segment at a spacing of at most ``spacing``; a segment passes when every
     sample has d_obs > clearance + spacing / 2, which by the 1-Lipschitz property of d_obs
@@ -233,6 +238,7 @@ def segments_clear(scene, origin: np.ndarray, ends: np.ndarray, clearance: float
     Returns
     -------
     ndarray of bool, shape (S,)
+
     """
     ends = np.asarray(ends, float).reshape(-1, 3)
     origin = np.broadcast_to(np.asarray(origin, float), ends.shape)
@@ -247,7 +253,8 @@ def segments_clear(scene, origin: np.ndarray, ends: np.ndarray, clearance: float
 
 
 class ApfField:
-    """Attractive/repulsive potential and force, optionally distance-corrected and filled.
+    """
+    Attractive/repulsive potential and force, optionally distance-corrected and filled.
 
     ``U = 1/2 k_att rho^2 + 1/2 k_rep (1/d - 1/d0)^2 c(rho) + sum_j A_j exp(-|p - m_j|^2 /
     (2 sigma^2))`` with rho = |p - g|, c = 1 (classic, Khatib) or c = (rho / rho_0)^n_f
@@ -445,7 +452,8 @@ def _fmt(point: np.ndarray) -> str:
 
 
 def _thin(points: List[np.ndarray], keep: List[int], spacing: float) -> np.ndarray:
-    """Return the points (K, 3) with consecutive vertices at least ``spacing`` apart.
+    """
+    Return the points (K, 3) with consecutive vertices at least ``spacing`` apart.
 
     The first and last points and the indices in ``keep`` are always kept.
     """
@@ -495,7 +503,8 @@ def _finish_descent(problem: PlanningProblem, variant: str, descent: _Descent,
 
 def plan_apf1(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
               params: ApfParams = DEFAULT_PARAMS) -> PlanResult:
-    """Plan with the classic APF (Khatib 1986): fixed-step descent of the classic field.
+    """
+    Plan with the classic APF (Khatib 1986): fixed-step descent of the classic field.
 
     F = -k_att (p - g) + k_rep (1/d - 1/d0) (1/d^2) grad d for d < d0 (module docstring),
     p_{k+1} = p_k + s F / |F|. No escape: a stall ends the plan with LOCAL_MINIMUM (the
@@ -515,6 +524,7 @@ def plan_apf1(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
     PlanResult
         Raw result (no metrics); ``info`` holds the gains and, on a stall, ``lock_point``,
         ``lock_goal_distance`` and ``lock_obstacle_distance``.
+
     """
     started = time.perf_counter()
     k_att, k_rep = _classic_gains(problem, params)
@@ -527,7 +537,8 @@ def plan_apf1(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
 
 
 def _hexagon_probes(axis: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """Return probe offsets (len(radii), 18, 3): regular hexagons about ``axis``.
+    """
+    Return probe offsets (len(radii), 18, 3): regular hexagons about ``axis``.
 
     Three rings of 6 directions 60 deg apart: in the plane normal to the unit ``axis``
     (Fan et al.'s hexagon [17], lifted to 3D) and tilted 45 deg toward and away from it,
@@ -549,7 +560,8 @@ def _hexagon_probes(axis: np.ndarray, radii: np.ndarray) -> np.ndarray:
 
 def plan_apf2(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
               params: ApfParams = DEFAULT_PARAMS) -> PlanResult:
-    """Plan with the improved APF of Fan et al. [17]: distance-corrected repulsion + hexagon.
+    """
+    Plan with the improved APF of Fan et al. [17]: distance-corrected repulsion + hexagon.
 
     Field: the classic one with the repulsive potential multiplied by (rho_g / rho_0)^n_f,
     rho_g = |p - g| (the distance correction factor of [17], after Ge and Cui's GNRON
@@ -578,6 +590,7 @@ def plan_apf2(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
     PlanResult
         Raw result; ``info['escapes']`` counts the hexagon escapes,
         ``info['minima']`` lists where they started.
+
     """
     started = time.perf_counter()
     k_att, k_rep = _classic_gains(problem, params)
@@ -639,7 +652,8 @@ def _hexagon_escape(problem: PlanningProblem, field: ApfField, lock: np.ndarray,
 
 def plan_apf3(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
               params: ApfParams = DEFAULT_PARAMS) -> PlanResult:
-    """Plan with the classic APF and the backtracking-filling escape of Wu et al. [15].
+    """
+    Plan with the classic APF and the backtracking-filling escape of Wu et al. [15].
 
     At a stall point p* the minimum is filled: a Gaussian bump A exp(-|p - p*|^2 /
     (2 sigma^2)) is added to U (memory of the filled minima; a minimum met again within
@@ -667,6 +681,7 @@ def plan_apf3(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
     -------
     PlanResult
         Raw result; ``info['fills']`` lists the filled minima and their amplitudes.
+
     """
     started = time.perf_counter()
     k_att, k_rep = _classic_gains(problem, params)
@@ -746,7 +761,8 @@ def _sample_box(problem: PlanningProblem, margin: float) -> Tuple[np.ndarray, np
 
 def plan_apf4(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
               params: ApfParams = DEFAULT_PARAMS) -> PlanResult:
-    """Plan with an APF-guided random tree as in Wang et al. [18] / Wu et al. [19].
+    """
+    Plan with an APF-guided random tree as in Wang et al. [18] / Wu et al. [19].
 
     Each iteration samples q_rand (the goal with probability ``goal_bias``, else uniform
     in the knee-goal box grown by ``sample_margin`` and cut by the walls), takes the
@@ -775,6 +791,7 @@ def plan_apf4(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
     PlanResult
         Raw result; ``info`` holds the tree size, iterations and the path length before and
         after shortcutting.
+
     """
     started = time.perf_counter()
     rng = np.random.default_rng(params.seed)
@@ -868,7 +885,8 @@ def _length(points: np.ndarray) -> float:
 
 def _shortcut(scene, points: np.ndarray, clearance: float,
               cancel: Optional[Callable[[], bool]]) -> Tuple[np.ndarray, bool]:
-    """Greedy shortcut: from each kept vertex jump to the farthest visible later vertex.
+    """
+    Greedy shortcut: from each kept vertex jump to the farthest visible later vertex.
 
     Returns the shortcut points (K', 3) and whether ``cancel`` stopped it (the rest of
     the tree path is then kept as it is).

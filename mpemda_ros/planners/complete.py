@@ -1,4 +1,5 @@
-"""COMPLETE: a best-first lattice search that finds feasible paths where the walks do not.
+"""
+COMPLETE: a best-first lattice search that finds feasible paths where the walks do not.
 
 The MPE-MDA walks of Section III pick one minimum-potential point per selection range and
 never go back, so a pocket, a narrow gap or a goal behind a large obstacle defeats them
@@ -92,11 +93,10 @@ import math
 import time
 from typing import Dict, List, Optional, Tuple
 
-import numpy as np
-
 from mpemda_ros import bounds, evaluation, selection
 from mpemda_ros.problem import (
     assemble_path, CancelCallback, PathMetrics, PlanningProblem, PlanResult, PlanStatus)
+import numpy as np
 
 #: The budget (s) when no deadline is given.
 DEFAULT_BUDGET_S = 1.0
@@ -137,7 +137,8 @@ ANYTIME_CLEARANCE_CAP = 0.9
 
 @dataclasses.dataclass(frozen=True)
 class Lattice:
-    """The steps of one lattice level and which of them may follow which.
+    """
+    The steps of one lattice level and which of them may follow which.
 
     Attributes
     ----------
@@ -155,6 +156,7 @@ class Lattice:
         The index of the step L along +X (the straight feed's direction).
     turn : float
         The turn limit theta, radians.
+
     """
 
     spacing: float
@@ -169,7 +171,8 @@ class Lattice:
 
 @functools.lru_cache(maxsize=16)
 def build_lattice(link_length: float, turn: float, level: int = 0) -> Lattice:
-    """Return the lattice of one level: steps of length in [L, 1.25 L], turns <= ``turn``.
+    """
+    Return the lattice of one level: steps of length in [L, 1.25 L], turns <= ``turn``.
 
     Parameters
     ----------
@@ -179,6 +182,7 @@ def build_lattice(link_length: float, turn: float, level: int = 0) -> Lattice:
         theta, radians, in (0, pi / 2).
     level : int
         0: h = L / 4, steps of norm 4..5 in units of h; 1: h = L / 8, norm 8..10; ...
+
     """
     scale = 2 ** int(level)
     low, high = 4 * scale, 5 * scale
@@ -200,7 +204,8 @@ def build_lattice(link_length: float, turn: float, level: int = 0) -> Lattice:
 
 def turn_limit(psi_max_deg: float, psi_limit_deg: float,
                margin_deg: float = PSI_MARGIN_DEG) -> float:
-    """Return theta (radians): min(psi_max, the angle whose Eq. 9 bound is psi_limit - margin).
+    """
+    Return theta (radians): min(psi_max, the angle whose Eq. 9 bound is psi_limit - margin).
 
     Eq. 9's bound 2 [theta - asin(sin(theta) / 2)] increases with theta on (0, pi / 2), so
     the angle is found by bisection.
@@ -218,7 +223,8 @@ def turn_limit(psi_max_deg: float, psi_limit_deg: float,
 
 def segments_clear(scene, a: np.ndarray, b: np.ndarray, da: np.ndarray, db: np.ndarray,
                    clearance: float, rounds: int = CLEAR_ROUNDS) -> np.ndarray:
-    """Return which segments keep d_obs > ``clearance`` along their whole length, (S,) bool.
+    """
+    Return which segments keep d_obs > ``clearance`` along their whole length, (S,) bool.
 
     d_obs is exact and 1-Lipschitz: around a point at distance d every point closer than
     d - c is farther than c from the obstacles. A segment is clear once these free balls
@@ -242,6 +248,7 @@ def segments_clear(scene, a: np.ndarray, b: np.ndarray, da: np.ndarray, db: np.n
         c.
     rounds : int
         The cap on the rounds of evaluations.
+
     """
     a = np.asarray(a, float).reshape(-1, 3)
     seg = np.asarray(b, float).reshape(-1, 3) - a
@@ -324,7 +331,8 @@ class _Search:
 
     def run(self, lattice: Lattice, level: int, clearance: float,
             weight: float = 1.0) -> _Outcome:
-        """Run A* once on ``lattice`` at clearance c'.
+        """
+        Run A* once on ``lattice`` at clearance c'.
 
         It ends at its first feasible path whose J beats ``bound.best_J`` (0 before the first
         feasible path: any), when the lattice is exhausted, at the deadline or on cancel.
@@ -464,7 +472,8 @@ def _chain(key: int, parent: Dict[int, int]) -> List[int]:
 
 
 class LatticeFrame:
-    """Integer lattice coordinates, position indices and state keys of one search.
+    """
+    Integer lattice coordinates, position indices and state keys of one search.
 
     A position ``knee + h (i, j, k)`` with |i|, |j|, |k| < ``offset`` has the index
     ``((i + offset) width + j + offset) width + k + offset``; a state (position, step v)
@@ -536,7 +545,8 @@ def _quick_reason(problem: PlanningProblem, clearance: float) -> Optional[str]:
 
 def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
                   deadline: Optional[float] = None, *, anytime: bool = True) -> PlanResult:
-    """Search the lattice of selection ranges for a feasible path, then improve J.
+    """
+    Search the lattice of selection ranges for a feasible path, then improve J.
 
     Parameters
     ----------
@@ -560,6 +570,7 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
         NO_PATH (the lattice exhausted, or the budget spent, with the counts), CANCELLED or
         INVALID_INPUT; ``variant='COMPLETE'``; ``info`` holds ``first_feasible_ms``,
         ``expanded``, ``stage='complete'``, the runs made and the lattice level.
+
     """
     started = time.perf_counter()
     if deadline is None:

@@ -1,4 +1,5 @@
-"""The planner registry: the one list of planners, by name and family.
+"""
+The planner registry: the one list of planners, by name and family.
 
 Every planner is a function ``plan(problem, cancel) -> PlanResult`` registered under a
 name (the ``variant`` of :class:`~mpemda_ros.problem.PlannerConfig`) and a family (e.g.
@@ -31,12 +32,14 @@ _REGISTRY: Dict[str, Registration] = {}
 
 
 def register(name: str, family: str) -> Callable[[PlannerFunction], PlannerFunction]:
-    """Register a planner function under ``name`` in ``family`` (decorator).
+    """
+    Register a planner function under ``name`` in ``family`` (decorator).
 
     Raises
     ------
     ValueError
         When a planner is already registered under ``name`` (unregister it first).
+
     """
     def decorator(function: PlannerFunction) -> PlannerFunction:
         if name in _REGISTRY:

@@ -1,4 +1,5 @@
-"""MPE-MDA: the minimum-potential point inside the deflection-limited selection range.
+"""
+MPE-MDA: the minimum-potential point inside the deflection-limited selection range.
 
 The six variants of Section III:
 
@@ -63,8 +64,6 @@ import math
 import time
 from typing import List, Optional, Sequence, Tuple
 
-import numpy as np
-
 from mpemda_ros import selection
 from mpemda_ros.planners.mpemda.batch import (
     EqualStepBatch, PSI_LOW_MARGIN_DEG, VariableStepBatch, vertex_deflections)
@@ -72,6 +71,7 @@ from mpemda_ros.planners.mpemda.field import PotentialField
 from mpemda_ros.planners.mpemda.walk import junction_in_range, LOOKAHEAD_HORIZON, run_walk
 from mpemda_ros.problem import (
     assemble_path, CancelCallback, PlanningProblem, PlanResult, PlanStatus)
+import numpy as np
 
 __all__ = ['LOOKAHEAD_HORIZON', 'plan_mpemda', 'plan_mpemda_batch', 'PotentialField',
            'PSI_LOW_MARGIN_DEG', 'vertex_deflections']
@@ -79,7 +79,8 @@ __all__ = ['LOOKAHEAD_HORIZON', 'plan_mpemda', 'plan_mpemda_batch', 'PotentialFi
 
 def plan_mpemda(problem: PlanningProblem, variant: str, n: Optional[float] = None,
                 cancel: Optional[CancelCallback] = None) -> PlanResult:
-    """Plan with one MPE-MDA variant (no evaluation; see :func:`mpemda_ros.pipeline.plan`).
+    """
+    Plan with one MPE-MDA variant (no evaluation; see :func:`mpemda_ros.pipeline.plan`).
 
     Parameters
     ----------
@@ -97,6 +98,7 @@ def plan_mpemda(problem: PlanningProblem, variant: str, n: Optional[float] = Non
     -------
     PlanResult
         Status of the search itself; ``path`` is the whole path (partial on failure).
+
     """
     return plan_mpemda_batch(problem, [(variant, n)], cancel)[0]
 
@@ -104,7 +106,8 @@ def plan_mpemda(problem: PlanningProblem, variant: str, n: Optional[float] = Non
 def plan_mpemda_batch(problem: PlanningProblem, specs: Sequence[Tuple[str, Optional[float]]],
                       cancel: Optional[CancelCallback] = None, bound=None,
                       on_end=None) -> List[PlanResult]:
-    """Plan several (variant, n) at once: the ES ones in lockstep, then the VS ones.
+    """
+    Plan several (variant, n) at once: the ES ones in lockstep, then the VS ones.
 
     Each result equals that of :func:`plan_mpemda` for its (variant, n) (the ES walks share
     their ``scene.distance`` calls, see :class:`EqualStepBatch`, and so do the VS walks,
@@ -133,6 +136,7 @@ def plan_mpemda_batch(problem: PlanningProblem, specs: Sequence[Tuple[str, Optio
     -------
     list of PlanResult
         In the order of ``specs``; a result's ``planning_ms`` is its share of its batch.
+
     """
     specs = [(variant, problem.config.n if n is None else float(n)) for variant, n in specs]
     results: List[Optional[PlanResult]] = [None] * len(specs)

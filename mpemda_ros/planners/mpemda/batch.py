@@ -1,4 +1,5 @@
-"""The batched execution: many walks of the rule of :mod:`.walk` at once.
+"""
+The batched execution: many walks of the rule of :mod:`.walk` at once.
 
 An optimization of the same rule, tested equal to the walks run alone
 (test/test_batched_walks.py): the walks of a batch share their ``scene.distance`` calls,
@@ -21,8 +22,6 @@ vertex events its steps fix (:func:`vertex_deflections`).
 import math
 from typing import Optional, Sequence, Tuple
 
-import numpy as np
-
 from mpemda_ros import sweep
 from mpemda_ros.planners.mpemda.field import energy_of, energy_rows
 from mpemda_ros.planners.mpemda.search import (
@@ -33,6 +32,7 @@ from mpemda_ros.planners.mpemda.walk import (
     over_budget, OVER_BUDGET, patience, progressed, STALLED, STEP_CAP, turn_angle,
     turning_radius, VariableStepWalk, walk_setup, within_reach)
 from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanStatus
+import numpy as np
 
 #: The vertex-event deflection a walk has fixed, minus this, bounds its max psi from below
 #: (degrees; covers the rounding between it and the evaluation's sweep).
@@ -59,7 +59,8 @@ class WalkOutcome:
 
 def vertex_deflections(polylines: np.ndarray, vertex: np.ndarray, direction: np.ndarray,
                        last: np.ndarray, link_length: float) -> np.ndarray:
-    """Return the deflection of the chord pair from a vertex of each polyline (degrees).
+    """
+    Return the deflection of the chord pair from a vertex of each polyline (degrees).
 
     The chords are those of the follow-the-leader motion (:mod:`mpemda_ros.sweep`): from
     the vertex p, C1 = [p, n1] with n1 where the polyline, walked in ``direction``, first
@@ -83,6 +84,7 @@ def vertex_deflections(polylines: np.ndarray, vertex: np.ndarray, direction: np.
     -------
     ndarray, shape (R,)
         The deflection in degrees; nan where the pair does not fit before ``last``.
+
     """
     rows = np.arange(len(polylines))
     l2 = link_length * link_length
@@ -118,7 +120,8 @@ def vertex_deflections(polylines: np.ndarray, vertex: np.ndarray, direction: np.
 
 def fixed_vertex_events(polylines: np.ndarray, counts: np.ndarray, forward: np.ndarray,
                         next_event: np.ndarray, link_length: float) -> np.ndarray:
-    """Return the vertex event each walk's last step fixed, as a psi lower bound (deg).
+    """
+    Return the vertex event each walk's last step fixed, as a psi lower bound (deg).
 
     Backward walks: the pair from the point just chosen toward the goal (all of it is
     planned). Forward walks: the pair from the vertex ``next_event``, once it ends before
@@ -139,6 +142,7 @@ def fixed_vertex_events(polylines: np.ndarray, counts: np.ndarray, forward: np.n
         :func:`vertex_deflections` minus :data:`PSI_LOW_MARGIN_DEG` (the evaluation's sweep
         computes the same deflection on the whole path: the margin covers the rounding);
         nan where no pair was fixed.
+
     """
     last = counts - 1
     vertex = np.where(forward, next_event, last)
@@ -154,7 +158,8 @@ def fixed_vertex_events(polylines: np.ndarray, counts: np.ndarray, forward: np.n
 
 
 class EqualStepBatch:
-    """MPE-MDA-ES walks (Eq. 10-14) run in lock-step, vectorized over the walks.
+    """
+    MPE-MDA-ES walks (Eq. 10-14) run in lock-step, vectorized over the walks.
 
     Each walk is one (variant, n) of ES1-3, the :class:`.walk.EqualStepWalk` of that spec:
     the same constants (:func:`.walk.equal_steps`), the same end tests in the same order
@@ -265,7 +270,8 @@ class EqualStepBatch:
                            self.cfg.potential_join)
 
     def run(self, on_end=None) -> None:
-        """Step every walk until it ends (:meth:`.walk.Walk.walk_steps`, in lock-step).
+        """
+        Step every walk until it ends (:meth:`.walk.Walk.walk_steps`, in lock-step).
 
         ``on_end(walks)``, when given, is called after every lock-step step with the walks
         (indices) that ended in it, before the next step (it may raise ``bound.best_J``).
@@ -409,7 +415,8 @@ class EqualStepBatch:
 
 
 class VariableStepBatch:
-    """MPE-MDA-VS walks run in lockstep: one ``scene.distance`` call per lockstep round.
+    """
+    MPE-MDA-VS walks run in lockstep: one ``scene.distance`` call per lockstep round.
 
     Each walk is a :class:`VariableStepWalk` run as a search generator
     (:meth:`.walk.Walk.walk_steps`): its code is the single walk's, so the statuses, reasons,
@@ -442,7 +449,8 @@ class VariableStepBatch:
             self._setups.append((first_axis, exact))
 
     def run(self, on_end=None) -> None:
-        """Run every walk to its end (class docstring).
+        """
+        Run every walk to its end (class docstring).
 
         ``on_end(walks)``, when given, is called after every round with the walks
         (indices) that ended in it, before the next round.
@@ -487,7 +495,8 @@ class VariableStepBatch:
                 on_end(np.array(ended))
 
     def raise_psi_low(self, numbers) -> None:
-        """Raise ``psi_low`` of the walks ``numbers`` by the vertex event their step fixed.
+        """
+        Raise ``psi_low`` of the walks ``numbers`` by the vertex event their step fixed.
 
         As :meth:`EqualStepBatch.raise_psi_low`, for the walks that chose a point since
         the last round, all in one :func:`fixed_vertex_events` call; the walk's bound test
@@ -514,7 +523,8 @@ class VariableStepBatch:
                 walk.next_event += forward
 
     def _answer(self, requests, targets) -> list:
-        """Answer the 'eval' and 'dist' requests of a round with one distance call.
+        """
+        Answer the 'eval' and 'dist' requests of a round with one distance call.
 
         ``targets`` holds the attraction point of each request's walk. Returns one reply
         per request (None for the 'search' and 'ahead' ones).
@@ -552,7 +562,8 @@ class VariableStepBatch:
                                                 cfg.aim_distance, cfg.potential_join)
 
     def _search_together(self, walks, searches) -> list:
-        """Run the :func:`.search.search_caps_steps` of several walks as one search.
+        """
+        Run the :func:`.search.search_caps_steps` of several walks as one search.
 
         ``searches`` holds each walk's arguments. The search is row by row (every cap's or
         group's choice depends on its own rows only), so each walk gets the value of its

@@ -1,4 +1,5 @@
-"""The potential field E = f(d_aim) - f(d_obs) (Eq. 5-8) over candidate points.
+"""
+The potential field E = f(d_aim) - f(d_obs) (Eq. 5-8) over candidate points.
 
 :mod:`mpemda_ros.potential` holds the distance -> potential map f of Eq. 7 and d_aim;
 here they are applied to candidate sets: one target for all points, one per point, or one
@@ -7,9 +8,8 @@ per row of a (R, M, 3) stack (a batch of walks, each with its own attraction poi
 
 from typing import Tuple
 
-import numpy as np
-
 from mpemda_ros.potential import aim_distance, distance_potential
+import numpy as np
 
 #: Distances above this count as this far in the potential (an empty scene gives inf).
 D_OBS_CAP = 1e3

@@ -1,4 +1,5 @@
-"""The search of one step over its selection ranges (the caps of Eq. 9-17).
+"""
+The search of one step over its selection ranges (the caps of Eq. 9-17).
 
 A selection range is a cap of directions: the points ``origin + length * v`` with
 angle(v, axis) <= half-angle (ES: Eq. 10-14, VS: one cap per admissible n_{w+1}, Eq.
@@ -23,9 +24,8 @@ of all its walks into one search.
 import functools
 import math
 
-import numpy as np
-
 from mpemda_ros import selection
+import numpy as np
 
 #: Candidates per refinement patch and number of refinement rounds.
 REFINE_CANDIDATES = 24
@@ -67,7 +67,8 @@ class Choice:
 
 
 def serve(steps, evaluate, distance):
-    """Run a search generator, answering its requests directly; return its value.
+    """
+    Run a search generator, answering its requests directly; return its value.
 
     A search generator yields requests ``(kind, points (..., 3), rows)`` and is sent the
     answer: for ``'eval'`` ``evaluate(points, rows)``, (E, d_obs) of shape
@@ -104,7 +105,8 @@ def advance(steps, reply):
 
 @functools.lru_cache(maxsize=1024)
 def patch_local(half_angle: float, count: int) -> np.ndarray:
-    """Return the refinement patches about +Z for a cap of ``count`` candidates, (P, 3).
+    """
+    Return the refinement patches about +Z for a cap of ``count`` candidates, (P, 3).
 
     REFINE_ROUNDS patches of REFINE_CANDIDATES directions (their centre left out): the
     first with the grid's covering radius, each next one a third of the last.
@@ -118,7 +120,8 @@ def patch_local(half_angle: float, count: int) -> np.ndarray:
 
 
 def surfaces(halves, count: int):
-    """Return the (candidates, patches, cos limit) stacks of caps of the given half-angles.
+    """
+    Return the (candidates, patches, cos limit) stacks of caps of the given half-angles.
 
     Shapes (K, count + 1, 3), (K, P, 3), (K,): the arguments ``local``, ``patch`` and
     ``cos_limit`` of :func:`search_caps_steps` for K caps, about +Z.
@@ -137,7 +140,8 @@ _SEGMENT_T = (np.arange(1, SEGMENT_SAMPLES + 1) / SEGMENT_SAMPLES)[None, None, :
 
 
 def segment_samples(origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Return the SEGMENT_SAMPLES points (J, S, K, 3) of segments origins[j] -> ends[j, s].
+    """
+    Return the SEGMENT_SAMPLES points (J, S, K, 3) of segments origins[j] -> ends[j, s].
 
     The samples are at t = 1/K, ..., 1 (the end point included, the origin not).
     """
@@ -146,7 +150,8 @@ def segment_samples(origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
 
 
 def segments_clear_steps(origins: np.ndarray, ends: np.ndarray, clearance: float):
-    """Return (J, S) masks of segments origins[j] -> ends[j, s] keeping the clearance.
+    """
+    Return (J, S) masks of segments origins[j] -> ends[j, s] keeping the clearance.
 
     A search generator (:func:`serve`).
     """
@@ -158,7 +163,8 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
                       length: np.ndarray, local: np.ndarray, patch: np.ndarray,
                       cos_limit: np.ndarray, prefer=None, speculate: bool = False,
                       union: bool = False):
-    """Return the choice of each of J caps: grid, refinement, segment checks (module doc).
+    """
+    Return the choice of each of J caps: grid, refinement, segment checks (module doc).
 
     A search generator (:func:`serve`): the candidates of all caps are evaluated in one
     request, then the refinement patches in one, then the segment checks in one (and one
@@ -198,6 +204,7 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
     tuple of ndarray
         point (S, 3), direction (S, 3), E (S,), d_obs (S,), free (S,) and the cap (S,) of
         each search's choice: one search per cap (S = J), or one (S = 1) for the union.
+
     """
     rows = np.arange(len(origin))
     # 1. The grid candidates of every cap.
@@ -286,7 +293,8 @@ def take(choice, rows, points, dirs, energy, d_obs, picks) -> None:
 
 def fallback_steps(clearance, choice, rows, origin, points, dirs, energy, d_obs, masked,
                    best):
-    """Take the best grid candidate whose segment is clear (else keep the refined one).
+    """
+    Take the best grid candidate whose segment is clear (else keep the refined one).
 
     A search generator (:func:`serve`).
 
@@ -321,7 +329,8 @@ def fallback_steps(clearance, choice, rows, origin, points, dirs, energy, d_obs,
 
 def ahead_steps(origins: np.ndarray, axes: np.ndarray, local: np.ndarray,
                 lengths: np.ndarray, groups: np.ndarray, count: int, clearance: float):
-    """Return the best step (E, length, free) of each group of caps, or None (``count``,).
+    """
+    Return the best step (E, length, free) of each group of caps, or None (``count``,).
 
     The caps are ``origins[s] + lengths[s] v``, v in ``local[s]`` turned onto ``axes[s]``
     (shapes (S, 3), (S, 3), (S, M, 3), (S,)); ``groups`` (S,) says which of the ``count``

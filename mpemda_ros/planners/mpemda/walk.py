@@ -1,4 +1,5 @@
-"""The walk: the readable reference of the MPE-MDA step rule and of the end tests.
+"""
+The walk: the readable reference of the MPE-MDA step rule and of the end tests.
 
 A walk goes point by point from its origin toward its attraction point (the goal for
 forward walks, the knee or the start for backward ones). Each step searches the selection
@@ -21,13 +22,12 @@ same rules (the functions below), vectorized over a leading walk axis.
 import math
 from typing import List, Optional, Tuple
 
-import numpy as np
-
 from mpemda_ros import selection
 from mpemda_ros.planners.mpemda.field import PotentialField
 from mpemda_ros.planners.mpemda.search import (
     Cap, Choice, norms, search_caps_steps, serve, SPECULATE_PATCHES, surfaces)
 from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanStatus
+import numpy as np
 
 #: Candidates per cap in the VS look-ahead step.
 LOOKAHEAD_CANDIDATES = 60
@@ -60,7 +60,8 @@ STALLED = {PlanStatus.ORBITING: 'circling the target: no progress for %d steps a
 # walks (a batch) alike.
 
 def length_budget(problem: PlanningProblem, offset: np.ndarray) -> float:
-    """Return the longest planned part worth searching: twice the feasible P_long.
+    """
+    Return the longest planned part worth searching: twice the feasible P_long.
 
     ``offset`` is the walk's target minus its origin.
     """
@@ -109,7 +110,8 @@ def near_target(distance, near: float):
 
 
 def turn_angle(cosine):
-    """Return the heading change (rad) of two unit steps whose dot product is ``cosine``.
+    """
+    Return the heading change (rad) of two unit steps whose dot product is ``cosine``.
 
     A plain number (a walk, once a step) with ``math``, several times faster there than
     numpy's scalar path; an array (a batch) with numpy.
@@ -131,7 +133,8 @@ def progressed(distance, best_distance):
 
 def closing_in_range(delta: np.ndarray, axis: np.ndarray, cos_half: np.ndarray,
                      cos_junction: np.ndarray) -> np.ndarray:
-    """Return whether the closing segments lie in their selection ranges, shape (J,).
+    """
+    Return whether the closing segments lie in their selection ranges, shape (J,).
 
     The segment ``delta`` (J, 3), from the last point to the target, must lie within the
     cap of ``axis`` (J, 3) and half-angle arccos ``cos_half`` (J,); for a backward walk
@@ -146,7 +149,8 @@ def closing_in_range(delta: np.ndarray, axis: np.ndarray, cos_half: np.ndarray,
 
 
 def junction_in_range(x_component, length, cos_junction):
-    """Return whether first planned steps (seen forward, from the knee) are in range.
+    """
+    Return whether first planned steps (seen forward, from the knee) are in range.
 
     A step of length ``length`` and x component ``x_component`` must lie within the first
     point's range 2 psi_max / (n + 1) about +X, the straight feed's direction (arccos
@@ -166,7 +170,8 @@ def exact_first_direction(first_axis: np.ndarray) -> np.ndarray:
 def closing_masks(point: np.ndarray, candidates: np.ndarray, target: np.ndarray,
                   reach: np.ndarray, cos_half: np.ndarray,
                   cos_junction: np.ndarray) -> np.ndarray:
-    """Return which candidates let the next step close on the target in range, (R, M).
+    """
+    Return which candidates let the next step close on the target in range, (R, M).
 
     For the end game: from candidate q (reached from ``point``), the target must be within
     ``reach``, the closing segment within arccos ``cos_half`` of the step point -> q, and
@@ -188,7 +193,8 @@ def closing_masks(point: np.ndarray, candidates: np.ndarray, target: np.ndarray,
 
 def equal_steps(n: float, psi_max: float, link_length: float,
                 first_axis: Optional[np.ndarray]):
-    """Return (l_n, gamma_n, first axis, first half-angle) of an ES walk (Eq. 10-14).
+    """
+    Return (l_n, gamma_n, first axis, first half-angle) of an ES walk (Eq. 10-14).
 
     The first selection surface is the cap of 2 psi_max / (n + 1) about ``first_axis``
     (ES1, ES2) or the whole sphere (``first_axis`` None: ES3).
@@ -202,7 +208,8 @@ def equal_steps(n: float, psi_max: float, link_length: float,
 
 
 def walk_setup(problem: PlanningProblem, variant: str, n: float):
-    """Return (origin, target, first_axis, exact_first, cos_junction, forward) of a walk.
+    """
+    Return (origin, target, first_axis, exact_first, cos_junction, forward) of a walk.
 
     ``cos_junction`` is the cosine of the first point's half-angle for backward walks that
     end on the knee (-inf otherwise); ``first_axis`` is None for a free first direction
@@ -241,7 +248,8 @@ def _norm(vector: np.ndarray) -> float:
 
 
 class Walk:
-    """Point-by-point greedy search from an origin toward an attraction point.
+    """
+    Point-by-point greedy search from an origin toward an attraction point.
 
     The subclasses give the step (:meth:`step`) and its state; :meth:`walk_steps` is the
     loop with the end tests (module docstring).
@@ -370,7 +378,8 @@ class Walk:
                 return
 
     def closing_in_range(self, point: np.ndarray, state) -> bool:
-        """Return whether the closing segment to the target lies in its ranges.
+        """
+        Return whether the closing segment to the target lies in its ranges.
 
         :func:`closing_in_range` for the cap after ``state`` (:meth:`final_cap`).
         """
@@ -381,7 +390,8 @@ class Walk:
 
 
 class EqualStepWalk(Walk):
-    """MPE-MDA-ES (Eq. 10-14) walked alone: :meth:`Walk.walk_steps` with the ES step.
+    """
+    MPE-MDA-ES (Eq. 10-14) walked alone: :meth:`Walk.walk_steps` with the ES step.
 
     Constant step l_n and turn gamma_n = psi_max / n; the first selection surface is the
     cap of 2 psi_max / (n + 1) about the first axis (ES1, ES2), the whole sphere (ES3), or
@@ -447,7 +457,8 @@ class EqualStepWalk(Walk):
 
 
 class VariableStepWalk(Walk):
-    """MPE-MDA-VS: n_{w+1} chosen per step from ``vs_n_set`` with Eq. 15-17 (look-ahead).
+    """
+    MPE-MDA-VS: n_{w+1} chosen per step from ``vs_n_set`` with Eq. 15-17 (look-ahead).
 
     ``first_n`` (the planner's ``n``) is n_1, the small-link count of the first step, from
     which the recursion of Eq. 17 starts; None lets the first step choose from the set too.
@@ -522,7 +533,8 @@ class VariableStepWalk(Walk):
         return [Cap(axis, gamma, length, n, gamma) for n, gamma, length in admissible]
 
     def reach(self, state) -> float:
-        """Return the termination distance: the longest admissible step (Section III).
+        """
+        Return the termination distance: the longest admissible step (Section III).
 
         (The shortest one would make the walk overshoot a target that lies between the two.)
         """
@@ -541,7 +553,8 @@ class VariableStepWalk(Walk):
         return (choice.direction, float(cap.n), float(cap.gamma), False)
 
     def step(self, point, state):
-        """Choose n_{w+1} by ``config.vs_rule``, then step.
+        """
+        Choose n_{w+1} by ``config.vs_rule``, then step.
 
         A search generator (:func:`.search.serve`) returning (choice or None, next state).
         """
@@ -600,7 +613,8 @@ class VariableStepWalk(Walk):
         return best
 
     def _search_each(self, point: np.ndarray, caps: List[Cap], closing: bool):
-        """Return each cap's own search (one request) and whether it sets up a closing.
+        """
+        Return each cap's own search (one request) and whether it sets up a closing.
 
         The closing flag is the end game's in-range test of the choice. A search generator
         (:func:`.search.serve`).
@@ -630,7 +644,8 @@ class VariableStepWalk(Walk):
         return choices, hits.tolist()
 
     def _search(self, point: np.ndarray, caps: List[Cap], prefer, union: bool = False):
-        """Return :func:`.search.search_caps_steps` on ``caps`` from ``point``.
+        """
+        Return :func:`.search.search_caps_steps` on ``caps`` from ``point``.
 
         One request for the search of each cap alone: a batch runs those of all its walks
         as one. A search generator (:func:`.search.serve`).
@@ -660,7 +675,8 @@ class VariableStepWalk(Walk):
                              np.full(size, self.cos_junction))
 
     def _look_ahead(self, choices: List[Optional[Choice]]):
-        """Return, per choice, (E, step length, free) of the best next step (or None).
+        """
+        Return, per choice, (E, step length, free) of the best next step (or None).
 
         That is the grid of the caps after the choice (:data:`LOOKAHEAD_CANDIDATES` per
         cap, without refinement or segment checks), all choices in one request
@@ -690,7 +706,8 @@ class VariableStepWalk(Walk):
                                 self.cfg.clearance), None)
 
     def _closing_preference(self, cap: Cap):
-        """Return (reach, half-angle) of the end-game preference for steps on ``cap``.
+        """
+        Return (reach, half-angle) of the end-game preference for steps on ``cap``.
 
         None when no cap follows it.
         """
