@@ -31,15 +31,14 @@ time from publish to the new ``planned_path`` is measured twice:
 Writes ``bench/results/cloud.json``.
 """
 
+import json
 import os
+import subprocess
 import sys
+import tempfile
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import json  # noqa: E402
-import subprocess  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-
 import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
 import numpy as np  # noqa: E402
 
@@ -129,7 +128,7 @@ def in_process(scene, points, voxel_size: float, repeats: int) -> dict:
 
 #: Fast DDS XML profile of the publishing participant for the second DDS measurement: the
 #: builtin transports with a larger shared-memory segment.
-SHM_PROFILE = '''<?xml version="1.0" encoding="UTF-8" ?>
+SHM_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>
@@ -152,7 +151,7 @@ SHM_PROFILE = '''<?xml version="1.0" encoding="UTF-8" ?>
     </rtps>
   </participant>
 </profiles>
-'''
+"""
 
 
 def over_dds_large_shm(clouds: dict, repeats: int) -> dict:

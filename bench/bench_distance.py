@@ -9,20 +9,17 @@ body frame (inverse of Eq. 2), computes its exact distance with plain numpy expr
 the results are combined with ``np.minimum``.  Both run in this process on the same points.
 """
 
+import argparse
+import json
+import math
 import os
+import platform
+import sys
+import time
 
 os.environ['OMP_NUM_THREADS'] = '1'
 os.environ['OPENBLAS_NUM_THREADS'] = '1'
 os.environ['MKL_NUM_THREADS'] = '1'
-
-import argparse  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import platform  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-
-import numpy as np  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -30,6 +27,7 @@ sys.path.insert(0, ROOT)
 from mpemda_ros.scene import (  # noqa: E402
     Cone, Cuboid, Cylinder, IncompleteCylinder, load_scene, Sphere,
 )
+import numpy as np  # noqa: E402
 
 PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')
 RESULTS = os.path.join(ROOT, 'bench', 'results', 'distance.json')

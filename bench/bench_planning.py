@@ -16,13 +16,12 @@ before the evaluation (``info['search_ms']``); ``eval ms`` is ``evaluate_path(pr
 body=False)`` on the returned path alone. Writes ``bench/results/planning.json``.
 """
 
+import dataclasses
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import dataclasses  # noqa: E402
-import time  # noqa: E402
-
 import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
 
 GOAL_SINGLE_MS = 5.0

@@ -11,12 +11,11 @@ with less overhead on Python-heavy code). The text goes to ``bench/results/profi
 the numbers to ``bench/results/profile.json``.
 """
 
+import io
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import io  # noqa: E402
-
 import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
 
 PROFILE_TXT = os.path.join(common.RESULTS_DIR, 'profile.txt')

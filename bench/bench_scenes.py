@@ -27,18 +27,17 @@ scene and method, one scene a line), ``bench/results/scenes.md`` and the plot of
 solved against the budget ``bench/results/scenes_budget.png``.
 """
 
+import dataclasses
+import functools
+import importlib.util
+import json
+import multiprocessing
 import os
 import sys
+import time
+import traceback
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import dataclasses  # noqa: E402
-import functools  # noqa: E402
-import importlib.util  # noqa: E402
-import json  # noqa: E402
-import multiprocessing  # noqa: E402
-import time  # noqa: E402
-import traceback  # noqa: E402
-
 import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
 import numpy as np  # noqa: E402
 import ompl_peers  # noqa: E402,I100

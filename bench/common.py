@@ -9,24 +9,23 @@ BLAS library grabs on a shared machine.
 ``bench/results/*.json`` files of the last run, with the machine they ran on.
 """
 
+import argparse
+import contextlib
+import cProfile
+import datetime
+import glob
+import importlib.util
+import json
 import os
+import platform
+import pstats
+import subprocess
+import sys
+import time
 
 os.environ['OMP_NUM_THREADS'] = '1'
 os.environ['OPENBLAS_NUM_THREADS'] = '1'
 os.environ['MKL_NUM_THREADS'] = '1'
-
-import argparse  # noqa: E402
-import contextlib  # noqa: E402
-import cProfile  # noqa: E402
-import datetime  # noqa: E402
-import glob  # noqa: E402
-import importlib.util  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import pstats  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 

@@ -105,8 +105,8 @@ def generate_scene_file(args: argparse.Namespace) -> int:
 
 def make_problem(scene, variant: str, n: float, args: argparse.Namespace) -> PlanningProblem:
     """Return the planning problem of a scene and the command-line options."""
-    changes = dict(variant=variant, n=n, aim_distance=args.aim_distance,
-                   potential_join=args.join, clearance=args.clearance, refine=args.refine)
+    changes = {'variant': variant, 'n': n, 'aim_distance': args.aim_distance,
+               'potential_join': args.join, 'clearance': args.clearance, 'refine': args.refine}
     if args.n_sweep is not None:
         changes['n_sweep'] = tuple(args.n_sweep)
     config = PlannerConfig(**changes)

@@ -209,8 +209,8 @@ def _apply_refinement(problem: PlanningProblem, result: PlanResult,
     if not problem.config.refine:
         return
     J100 = result.metrics.J100 if result.metrics is not None else 0.0
-    info = dict(J_before=J100, J_after=J100, refine_ms=0.0, refined=False,
-                refine_reason='not refined: status %s' % result.status.value)
+    info = {'J_before': J100, 'J_after': J100, 'refine_ms': 0.0, 'refined': False,
+            'refine_reason': 'not refined: status %s' % result.status.value}
     if result.status is PlanStatus.SUCCEEDED and result.metrics is not None:
         before = result.metrics if not np.isnan(result.metrics.min_body_clearance) else None
         refined = refine_path(problem, result.path, before=before, cancel=cancel)

@@ -4,7 +4,7 @@ import json
 import math
 
 from hypothesis import given, settings, strategies as st
-from mpemda_ros.cables import (CableModel, cable_lengths, joint_angles_from_displacements,
+from mpemda_ros.cables import (cable_lengths, CableModel, joint_angles_from_displacements,
                                joint_contributions, motion_to_dict, slider_displacements)
 from mpemda_ros.follow import compute_motion
 import numpy as np

@@ -19,7 +19,7 @@ import warnings
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import Point, PoseStamped
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import given, HealthCheck, settings, strategies as st
 from mpemda_ros import conversions as conv, resources
 from mpemda_ros import scene as scene_mod
 import numpy as np
@@ -92,7 +92,7 @@ def obstacle_dicts(draw):
 @st.composite
 def scene_dicts(draw):
     """A scene mapping: the paper scene with fields replaced, dropped or added at random."""
-    d = {k: v for k, v in PAPER.items()}
+    d = dict(PAPER)
     for key in draw(st.sets(st.sampled_from(list(PAPER) + ['unknown']))):
         choice = draw(st.integers(0, 2))
         if choice == 0:

@@ -129,8 +129,8 @@ def test_diagnostics_split_the_time_to_the_path(fresh):
     assert status is not None
     values = {kv.key: kv.value for kv in status.status[0].values}
     to_path = float(values['input_to_path_ms'])
-    stages = dict((name, float(ms)) for name, _, ms in
-                  (item.rpartition(' ') for item in values['stages_ms'].split(', ')))
+    stages = {name: float(ms) for name, _, ms in
+              (item.rpartition(' ') for item in values['stages_ms'].split(', '))}
     before_path = ['wake', 'prepare', 'plan', 'motion', 'invariants', 'path']
     assert list(stages) == before_path + ['after_path']
     assert sum(stages[k] for k in before_path) == pytest.approx(to_path, abs=0.05)

@@ -9,7 +9,7 @@ from mpemda_ros.pipeline import (
     MPE_MDA, plan, register, registry, sweep, unknown_variant, unregister, variants)
 from mpemda_ros.planners.mpemda import plan_mpemda
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
-from mpemda_ros.scene import Scene, Sphere, Pose
+from mpemda_ros.scene import Pose, Scene, Sphere
 import numpy as np
 import pytest
 
@@ -243,12 +243,12 @@ def test_cancel_midway(paper_scene, problem_for):
 
 
 @pytest.mark.parametrize('changes, words', [
-    (dict(variant='XYZ'), 'unknown variant'),
-    (dict(n=0.5), 'n must be >= 1'),
-    (dict(psi_max_deg=45.0), 'below psi_limit_deg'),
-    (dict(link_length=-1.0), 'link_length'),
-    (dict(n=float('nan')), 'finite'),
-    (dict(aim_distance='manhattan'), 'aim_distance'),
+    ({'variant': 'XYZ'}, 'unknown variant'),
+    ({'n': 0.5}, 'n must be >= 1'),
+    ({'psi_max_deg': 45.0}, 'below psi_limit_deg'),
+    ({'link_length': -1.0}, 'link_length'),
+    ({'n': float('nan')}, 'finite'),
+    ({'aim_distance': 'manhattan'}, 'aim_distance'),
 ])
 def test_invalid_configuration_is_a_status(paper_scene, changes, words, problem_for):
     result = plan(problem_for(paper_scene, **changes))

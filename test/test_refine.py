@@ -150,7 +150,7 @@ def test_time_and_iteration_caps_are_honoured(paper_scene, planned, problem_for)
     problem = problem_for(paper_scene)
     path = planned['ES3'].path
     before = evaluate_path(problem, path, body=True)
-    for kwargs in (dict(time_limit_ms=0.0), dict(max_iter=1)):
+    for kwargs in ({'time_limit_ms': 0.0}, {'max_iter': 1}):
         refined = refine_path(problem, path, before=before, **kwargs)
         assert refined.iterations <= 1
         assert refined.metrics.J >= before.J

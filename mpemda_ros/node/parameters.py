@@ -268,13 +268,13 @@ def check_change(settings: Dict[str, object], changes: Sequence[Tuple[str, objec
 
 
 #: Header of the generated config/planner.yaml.
-YAML_HEADER = '''\
+YAML_HEADER = """\
 # ROS parameters of the mpemda_planner node with their defaults (docs/interface.md).
 # Generated from mpemda_ros/node/parameters.py by scripts/generate_planner_yaml.py: edit the
 # table there, not this file (test/test_parameters.py checks that they agree).
 # Use: ros2 run mpemda_ros planner --ros-args --params-file config/planner.yaml
 # The key /** (every node name and namespace) also reaches a renamed or namespaced node.
-'''
+"""
 
 
 def parameters_yaml() -> str:

@@ -460,7 +460,7 @@ def _thin(points: List[np.ndarray], keep: List[int], spacing: float) -> np.ndarr
     pts = np.asarray(points, float)
     if len(pts) <= 2 or spacing <= 0.0:
         return pts
-    must = set(int(i) for i in keep if 0 <= i < len(pts))
+    must = {int(i) for i in keep if 0 <= i < len(pts)}
     must.update((0, len(pts) - 1))
     chosen = [0]
     for i in range(1, len(pts)):

@@ -27,9 +27,9 @@ from mpemda_ros.planners.mpemda.field import energy_of, energy_rows
 from mpemda_ros.planners.mpemda.search import (
     advance, ahead_steps, norms, search_caps_steps, serve, SPECULATE_PATCHES, surfaces)
 from mpemda_ros.planners.mpemda.walk import (
-    CANCELLED, CIRCLED, circled, closing_in_range, closing_masks, COLLIDING, collides,
+    CANCELLED, CIRCLED, circled, closing_in_range, closing_masks, collides, COLLIDING,
     equal_steps, exact_first_direction, in_endgame, length_budget, near_radius, near_target,
-    over_budget, OVER_BUDGET, patience, progressed, STALLED, STEP_CAP, turn_angle,
+    OVER_BUDGET, over_budget, patience, progressed, STALLED, STEP_CAP, turn_angle,
     turning_radius, VariableStepWalk, walk_setup, within_reach)
 from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanStatus
 import numpy as np

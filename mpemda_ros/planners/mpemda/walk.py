@@ -469,7 +469,7 @@ class VariableStepWalk(Walk):
     def __init__(self, problem, origin, target, cancel, first_n: Optional[float] = None,
                  cos_junction: float = -math.inf) -> None:
         super().__init__(problem, origin, target, cancel, cos_junction)
-        self.n_set = np.array(sorted(set(float(v) for v in self.cfg.vs_n_set)))
+        self.n_set = np.array(sorted({float(v) for v in self.cfg.vs_n_set}))
         self.first_n = first_n
         self.n = first_n
         self._lengths = {}
