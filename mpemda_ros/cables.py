@@ -102,6 +102,7 @@ def joint_contributions(alpha: np.ndarray, theta: np.ndarray, phi: np.ndarray,
     phi : ndarray, shape (M,)
         Hole angles.
     model : CableModel
+        Cable count, hole radius and disc offset of the drive.
 
     Returns
     -------
@@ -128,6 +129,7 @@ def slider_displacements(alpha: Any, theta: Any, model: CableModel = CableModel(
     alpha, theta : array_like, shape (F, N) or (N,)
         Eq. 1 yaw and pitch of every link (= the angles of universal joint j = link j).
     model : CableModel
+        Cable count, hole radius and disc offset of the drive.
 
     Returns
     -------
@@ -165,8 +167,11 @@ def _hole_products(alpha: np.ndarray, theta: np.ndarray, phi: np.ndarray,
     Parameters
     ----------
     alpha, theta : ndarray, shape (F, N)
+        Yaw and pitch of every joint, radians.
     phi : ndarray, shape (M,)
+        Angles of the holes around the disc, radians.
     model : CableModel
+        Cable count, hole radius and disc offset of the drive.
 
     Returns
     -------
@@ -193,7 +198,9 @@ def cable_lengths(alpha: Any, theta: Any, model: CableModel = CableModel(),
     Parameters
     ----------
     alpha, theta : array_like, shape (F, N) or (N,)
+        Eq. 1 yaw and pitch of every link, radians.
     model : CableModel
+        Cable count, hole radius and disc offset of the drive.
     link_length : float
         L; must exceed ``2 * disc_offset``.
 
@@ -281,7 +288,9 @@ def motion_to_dict(motion: Motion, cable_model: CableModel = CableModel(),
     Parameters
     ----------
     motion : Motion
+        The sampled follow-the-leader motion (:func:`mpemda_ros.follow.compute_motion`).
     cable_model : CableModel
+        The cable drive whose slider displacements are reported.
     feed_speed : float
         Platform speed, m/s (times = feed / feed_speed).
 

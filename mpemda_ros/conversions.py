@@ -326,6 +326,7 @@ def apply_marker_array(current: Dict[MarkerKey, object], msg: MarkerArray, frame
     current : dict
         (ns, id) -> obstacle before the message; not modified.
     msg : visualization_msgs/MarkerArray
+        The markers, applied in their order.
     frame_id : str
         The planning frame.
 
@@ -372,6 +373,7 @@ def pointcloud2_to_xyz(msg: PointCloud2, frame_id: str) -> Tuple[np.ndarray, int
     Parameters
     ----------
     msg : sensor_msgs/PointCloud2
+        The cloud; its header's frame must be ``frame_id``.
     frame_id : str
         The planning frame.
 
@@ -445,6 +447,7 @@ def _xyz_block(raw: np.ndarray, count: int, point_step: int, formats: List[str],
     raw : ndarray, shape (count * point_step,) uint8
         The records, ``point_step`` bytes each.
     count, point_step : int
+        Number of records and bytes per record.
     formats : list of 3 str
         numpy formats (byte order and type) of x, y, z.
     offsets : list of 3 int
@@ -480,8 +483,11 @@ def xyz_to_pointcloud2(points: np.ndarray, frame_id: str, stamp: Optional[Time] 
     Parameters
     ----------
     points : array_like, shape (P, 3)
+        The points, in the order of the cloud.
     frame_id : str
+        Frame of the header.
     stamp : builtin_interfaces/Time, optional
+        Stamp of the header (default: zero).
     dtype : str
         ``'f4'`` (FLOAT32) or ``'f8'`` (FLOAT64).
     point_step : int, optional
@@ -596,9 +602,11 @@ def joint_trajectory_msg(joint_names: Sequence[str], positions: np.ndarray,
     joint_names : sequence of str
         ``base_feed, link1_yaw, link1_pitch, ...`` (1 + 2N names).
     positions : ndarray, shape (F, 1 + 2N)
+        Every point's joint positions in the order of ``joint_names``: metres, radians.
     times : ndarray, shape (F,)
         Time from start of each point, seconds (non-decreasing).
     frame_id : str
+        Frame of the header.
     stamp : builtin_interfaces/Time, optional
         Zero (the default) means "start now" for trajectory controllers.
 
@@ -742,6 +750,12 @@ def diagnostics_msg(level: str, message: str, values: Dict[str, object],
         The summary (status and reason).
     values : dict
         Key -> value; floats are printed with 6 significant digits.
+    stamp : builtin_interfaces/Time, optional
+        Stamp of the header (default: zero).
+    name : str
+        Name of the status.
+    hardware_id : str
+        Hardware id of the status.
 
     """
     levels = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
@@ -861,11 +875,15 @@ def planner_markers_msg(obstacles: Iterable[object], path: np.ndarray,
     Parameters
     ----------
     obstacles : iterable of scene obstacles
+        One marker each (:func:`obstacle_to_marker`; kinds it cannot draw are left out).
     path : ndarray, shape (K, 3)
+        The planned path, drawn as a line strip.
     joints : ndarray, shape (N+1, 3), optional
         The arm's joint positions to draw (e.g. at the end of the motion).
     frame_id : str
+        Frame of the markers.
     stamp : builtin_interfaces/Time, optional
+        Stamp of the markers (default: zero).
 
     """
     header = Header(frame_id=frame_id, stamp=stamp or Time())

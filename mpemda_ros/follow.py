@@ -347,6 +347,7 @@ def joint_positions(path: Any, feeds: Any, arm: ArmModel = ArmModel()) -> np.nda
         joint 0 is at ``start + (feed - N*L) e_x``. Feeds beyond ``feed_end`` (tip past the
         goal) are accepted as long as the chain still meets the path.
     arm : ArmModel
+        Number and length of the links.
 
     Returns
     -------
@@ -466,6 +467,7 @@ def yaw_pitch(joints: Any) -> Tuple[np.ndarray, np.ndarray]:
     Parameters
     ----------
     joints : array_like, shape (F, N+1, 3)
+        Joint positions, joint 0 (platform) to joint N (tip), of F poses.
 
     Returns
     -------
@@ -484,6 +486,7 @@ def deflection_angles(joints: Any) -> np.ndarray:
     Parameters
     ----------
     joints : array_like, shape (F, N+1, 3)
+        Joint positions, joint 0 (platform) to joint N (tip), of F poses.
 
     Returns
     -------
@@ -508,7 +511,9 @@ def forward_kinematics(base_x: Any, alpha: Any, theta: Any, link_length: float =
     alpha, theta : array_like, shape (F, N)
         Yaw and pitch of every link, radians.
     link_length : float
+        L, the length of every link.
     start : array_like, shape (3,)
+        The start point: joint 0 takes its y and z (and ``base_x`` as x).
 
     Returns
     -------
@@ -807,6 +812,7 @@ def compute_motion(path: Any, arm: ArmModel = ArmModel(), straight_length: float
     path : array_like, shape (K, 3)
         From the start point (through the straight feed) to the goal.
     arm : ArmModel
+        Number and length of the links.
     straight_length : float
         Length of the platform's straight feed beyond the start (7 in the paper).
     scene : object with ``distance(points (M, 3)) -> (M,)``, optional
@@ -1098,6 +1104,8 @@ def body_clearance(scene: Any, joints: Any, spacing: float = 0.02,
         set, 0 inside, as :meth:`mpemda_ros.scene.Scene.distance` is (obstacles, walls,
         meshes and clouds are closed sets).
     joints : array_like, shape (F, N+1, 3)
+        The sampled motion: joint positions, joint 0 (platform) to joint N (tip), of F
+        consecutive poses.
     spacing : float
         Resolution along the links: the pieces are bisected down to ``spacing / 2`` where
         needed, and the pruning tolerance is ``spacing / 2``.

@@ -45,6 +45,7 @@ def plot_arm_motion(motion: Any, scene: Optional[Any] = None, path: Optional[Any
     Parameters
     ----------
     motion : mpemda_ros.follow.Motion
+        The sampled motion whose arm poses are drawn.
     scene : object with ``obstacles`` and/or ``distance(points (M, 3))``, optional
         Obstacles are drawn as scattered points of a thin shell around each one.
     path : array_like, shape (K, 3), optional
@@ -54,6 +55,7 @@ def plot_arm_motion(motion: Any, scene: Optional[Any] = None, path: Optional[Any
     count : int
         Number of arm poses, evenly spread over the feed range (first and last included).
     title : str, optional
+        Axes title (default: the motion's max psi).
     feeds : sequence of float, optional
         Explicit feeds to draw instead of ``count`` evenly spread ones.
 

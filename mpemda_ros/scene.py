@@ -1019,6 +1019,7 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     Parameters
     ----------
     points : ndarray, shape (P, 3)
+        The points to thin out.
     voxel_size : float
         Edge length (> 0).
 

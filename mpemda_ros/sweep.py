@@ -273,6 +273,7 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
     path : array_like, shape (K, 3)
         From the start point (through the straight feed) to the goal.
     arm : ArmModel
+        Number and length of the links.
     straight_length : float
         Length of the platform's straight feed beyond the start (7 in the paper).
     scene : object with ``distance(points (M, 3)) -> (M,)``, optional

@@ -131,6 +131,8 @@ def fixed_vertex_events(polylines: np.ndarray, counts: np.ndarray, forward: np.n
     ----------
     polylines : ndarray, shape (R, K, 3)
         Each walk's points in walk order (``counts`` (R,) of them).
+    counts : ndarray of int, shape (R,)
+        Number of points of each walk in ``polylines`` (the rows after them are padding).
     forward, next_event : ndarray, shape (R,)
         Planning direction and, for forward walks, the next vertex to try.
     link_length : float
