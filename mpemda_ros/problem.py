@@ -363,7 +363,7 @@ class PlanResult:
 
     @property
     def succeeded(self) -> bool:
-        """True when the status is SUCCEEDED."""
+        """Return True when the status is SUCCEEDED."""
         return self.status is PlanStatus.SUCCEEDED
 
     def as_dict(self) -> dict:

@@ -23,17 +23,17 @@ def _problem_for(scene: Scene, **config) -> PlanningProblem:
 
 @pytest.fixture(scope='session')
 def paper_scene() -> Scene:
-    """The paper's scene, loaded once (scenes are immutable)."""
+    """Return the paper's scene, loaded once (scenes are immutable)."""
     return load_scene(PAPER_SCENE_FILE)
 
 
 @pytest.fixture(scope='session')
 def paper_problem(paper_scene) -> PlanningProblem:
-    """The paper's problem with PlannerConfig's defaults (ES3, n = 1.5)."""
+    """Return the paper's problem with PlannerConfig's defaults (ES3, n = 1.5)."""
     return _problem_for(paper_scene)
 
 
 @pytest.fixture(scope='session')
 def problem_for():
-    """``problem_for(scene, **config)``: the problem of a scene with PlannerConfig changes."""
+    """Return ``f(scene, **config)``, the problem of a scene with PlannerConfig changes."""
     return _problem_for

@@ -25,12 +25,12 @@ def _free_scene(obstacles=()):
 
 
 def _plate():
-    """A thin plate across the axis between knee and goal, symmetric about the axis."""
+    """Return a thin plate across the axis between knee and goal, symmetric about the axis."""
     return Cuboid(size=(0.4, 4.0, 4.0), pose=Pose.from_xyz_rpy([13.0, 0.0, 0.0], [0, 0, 0]))
 
 
 def _cup():
-    """A concave cup of spheres on a shell about (14, 0, 0), opening toward the knee."""
+    """Return a concave cup of spheres on a shell about (14, 0, 0), opening toward the knee."""
     centres = []
     for theta in np.radians(np.arange(0, 76, 15)):
         count = max(1, int(round(2 * np.pi * np.sin(theta) / 0.5)))

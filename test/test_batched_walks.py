@@ -172,7 +172,7 @@ def test_batched_frames_equal_the_single_frame():
 
 
 def single_vs(problem, variant, n):
-    """The VS walk run alone (:mod:`mpemda_ros.planners.mpemda.walk`), as a raw PlanResult."""
+    """Run the VS walk alone (:mod:`mpemda_ros.planners.mpemda.walk`): a raw PlanResult."""
     return plan_mpemda(problem, variant, n)
 
 

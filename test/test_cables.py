@@ -77,7 +77,7 @@ def test_pure_yaw_and_pitch_half_angle_closed_forms():
 
 @pytest.mark.parametrize('eps', [1e-2, 1e-3])
 def test_small_bends_agree_with_linearized_model(eps):
-    """disp ~ -r w.(h x e_x) summed over crossed joints, relative error O(angle)."""
+    """Displacements ~ -r w.(h x e_x) summed over crossed joints, relative error O(angle)."""
     rng = np.random.default_rng(7)
     direction = rng.normal(size=(2, 8))
     alpha, theta = eps * direction

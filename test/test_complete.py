@@ -44,7 +44,7 @@ def scene_of(obstacles, goal, walls=()):
 
 
 def wall(point, normal):
-    """Return a wall (the free side is where ``normal`` points)."""
+    """Return a half-space wall whose free side is where ``normal`` points."""
     return HalfSpace(point=np.asarray(point, float), normal=np.asarray(normal, float))
 
 
@@ -54,7 +54,7 @@ PAPER_WALLS = (wall((0, -4, 0), (0, 1, 0)), wall((0, 6, 0), (0, -1, 0)),
 
 def pocket_scene():
     """
-    A square tube around the line knee-goal, closed in its middle.
+    Return a square tube around the line knee-goal, closed in its middle.
 
     Its front half is a cup open toward the knee (the forward walks run into it), its back
     half a cup open toward the goal (so do the backward walks); the way around the tube is
@@ -70,7 +70,7 @@ def pocket_scene():
 
 
 def gap_scene():
-    """A plate across the line knee-goal with one square hole (side 2) off the line."""
+    """Return a plate across the line knee-goal with one square hole (side 2) off the line."""
     x, thick, extent, hole_y, side = 13.0, 0.5, 6.0, 2.0, 2.0
     s = side / 2.0
     below, above = hole_y - s + extent, extent - hole_y - s       # the plate's two sides
@@ -82,13 +82,13 @@ def gap_scene():
 
 
 def behind_scene():
-    """The goal 3.5 behind a 3 x 6 x 6 block centred on the line knee-goal."""
+    """Return a scene with the goal 3.5 behind a 3 x 6 x 6 block centred on the line knee-goal."""
     return scene_of([box((14.0, 0, 0), (3.0, 6.0, 6.0))], (19.0, 0.0, 0.0))
 
 
 def planar_scene():
     """
-    A 2-D-like scene: walls at z = -+0.8 leave the lattice only its plane z = 0.
+    Return a 2-D-like scene: walls at z = -+0.8 leave the lattice only its plane z = 0.
 
     A barrier at x = 13 from the wall y = -4 to the wall y = 6 has one gap, y in [1.5, 3.5].
     """
@@ -99,7 +99,7 @@ def planar_scene():
 
 
 def enclosed_scene():
-    """The goal inside a closed shell of six plates: no path exists."""
+    """Return a scene with the goal inside a closed shell of six plates (no path exists)."""
     c, r, t = np.array([18.0, 0.0, 0.0]), 1.5, 0.3
     plates = []
     for axis in range(3):
@@ -143,7 +143,7 @@ def problem_of(scene, **changes):
 
 
 def assert_honest(problem, result):
-    """The result is feasible under the honest evaluation and passes the invariant."""
+    """Assert that the result is feasible under the honest evaluation and the invariant."""
     assert result.status is PlanStatus.SUCCEEDED, result.reason
     assert result.variant == 'COMPLETE'
     assert result.info['stage'] == 'complete'

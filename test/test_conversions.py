@@ -320,7 +320,7 @@ def test_trajectory_message_times_and_velocities():
 
 
 def _trajectory_by_constructors(names, positions, times):
-    """The truth: every point made by the message constructors from Python floats."""
+    """Return the truth: every point made by the message constructors from Python floats."""
     dt = np.gradient(times)
     velocities = np.gradient(positions, axis=0) / np.where(dt > 0, dt, np.inf)[:, None]
     msg = JointTrajectory(joint_names=list(names))

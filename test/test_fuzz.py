@@ -63,7 +63,7 @@ PAPER = _paper_dict()
 
 @st.composite
 def obstacle_dicts(draw):
-    """An obstacle entry: a plausible type with random, possibly wrong, fields."""
+    """Draw an obstacle entry: a plausible type with random, possibly wrong, fields."""
     d = {'type': draw(st.one_of(st.sampled_from(TYPES), json_scalars))}
     for key in draw(st.sets(st.sampled_from(['name', 'radius', 'height', 'size', 'cut',
                                              'pose', 'vertices', 'faces', 'points',
@@ -91,7 +91,7 @@ def obstacle_dicts(draw):
 
 @st.composite
 def scene_dicts(draw):
-    """A scene mapping: the paper scene with fields replaced, dropped or added at random."""
+    """Draw a scene mapping: the paper scene with fields replaced, dropped or added at random."""
     d = dict(PAPER)
     for key in draw(st.sets(st.sampled_from(list(PAPER) + ['unknown']))):
         choice = draw(st.integers(0, 2))
@@ -195,7 +195,7 @@ scale_values = st.one_of(st.sampled_from(SPECIAL + [-2.0, 0.5, 2.0]), st.floats(
 
 @st.composite
 def quaternions(draw):
-    """Unit, non-unit, zero, tiny, huge and NaN quaternions (x, y, z, w)."""
+    """Draw a unit, non-unit, zero, tiny, huge or NaN quaternion as (x, y, z, w)."""
     kind = draw(st.integers(0, 3))
     if kind == 0:
         return tuple(draw(st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4)))
@@ -207,7 +207,7 @@ def quaternions(draw):
 
 @st.composite
 def markers(draw, frame=None):
-    """A Marker of any type and action with random scale, pose, points and frame."""
+    """Draw a Marker of any type and action with random scale, pose, points and frame."""
     m = Marker()
     m.header.frame_id = frame or draw(st.sampled_from(['world', 'world', 'world', 'map', '']))
     m.ns = draw(st.sampled_from(['a', 'b', '', 'fuzz']))
@@ -233,7 +233,7 @@ def markers(draw, frame=None):
 
 
 def _check_obstacle(obstacle):
-    """An accepted marker gives an obstacle whose distance is defined (no NaN)."""
+    """Check that an accepted marker gives an obstacle whose distance is defined (no NaN)."""
     d = obstacle.distance(np.array([[0.0, 0.0, 0.0], [5.0, -3.0, 2.0]]))
     assert d.shape == (2,) and not np.any(np.isnan(d)), (obstacle, d)
 
@@ -289,7 +289,7 @@ def test_fuzz_apply_marker_array(batch, keep):
 
 @st.composite
 def obstacles(draw):
-    """A random Sphere, Cuboid or Cylinder at a random rigid pose."""
+    """Draw a random Sphere, Cuboid or Cylinder at a random rigid pose."""
     xyz = draw(st.lists(st.floats(-20, 20), min_size=3, max_size=3))
     rpy = draw(st.lists(st.floats(-math.pi, math.pi), min_size=3, max_size=3))
     pose = scene_mod.Pose.from_xyz_rpy(xyz, rpy)
@@ -332,7 +332,7 @@ def test_fuzz_quaternion_to_matrix(q):
 
 
 def goal_messages():
-    """PoseStamped goals with random frames, positions and quaternions."""
+    """Return a strategy of PoseStamped goals with random frames, positions and quaternions."""
     @st.composite
     def build(draw):
         msg = PoseStamped(header=Header(frame_id=draw(st.sampled_from(['world', 'map', '']))))

@@ -50,7 +50,7 @@ def test_setup_py_keeps_ros_wheels_out_of_install_requires():
 @pytest.mark.skipif(not os.path.isdir(SHARE), reason='package not installed into this '
                     'environment (scripts/bootstrap.sh installs it)')
 def test_installed_data_files_and_launcher():
-    """pip install . installs share/, the ament index marker and lib/mpemda_ros/planner."""
+    """A regular install puts share/, the ament index marker and lib/mpemda_ros/planner."""
     for relative in ('package.xml', 'config/paper_scene.yaml', 'config/planner.yaml',
                      'launch/planner.launch.py'):
         assert os.path.isfile(os.path.join(SHARE, relative)), relative

@@ -125,8 +125,11 @@ def test_metrics_are_recomputed_independently(paper_scene, problem_for, sweeps, 
 @pytest.mark.slow
 def test_es3_at_the_papers_n_is_near_its_row(sweeps):
     """
-    Table 4, ES3 (n = 1.5): 20.73 / 35.71 deg / 0.95 (an independent reading: 20.98 /
-    36.6 / 0.95 with the squared d_aim)."""
+    ES3 at the paper's n = 1.5 is near its row of Table 4.
+
+    The row: 20.73 / 35.71 deg / 0.95 (an independent reading: 20.98 / 36.6 / 0.95 with the
+    squared d_aim).
+    """
     row = [r for r in sweeps['ES3'].sweep if abs(r.n - 1.5) < 1e-9][0]
     m = row.metrics
     assert row.status is PlanStatus.SUCCEEDED
@@ -270,8 +273,11 @@ def test_step_cap_is_no_path(paper_scene, problem_for):
 
 def test_orbiting_is_detected():
     """
-    A goal inside the smallest turning circle (radius 2.92) of a forward plan that may
-    only close in range: the walk circles it, and that is detected within one turn."""
+    A walk that circles its goal is detected within one turn.
+
+    The goal is inside the smallest turning circle (radius 2.92) of a forward plan that may
+    only close in range: the walk circles it.
+    """
     scene = empty_scene((8.0, 2.5, 0.0))
     for variant in ('ES1', 'VS1'):
         config = PlannerConfig(variant=variant, n=1.0, final_connection='in_range')

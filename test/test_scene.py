@@ -439,7 +439,7 @@ def test_eq4_incomplete_cylinder_as_printed(r, h, a):
 # ---------------------------------------------------------------------------------------
 
 def cube_mesh(a, b, c):
-    """Closed box mesh (12 triangles, outward), centred at the origin."""
+    """Return a closed box mesh (12 triangles, outward), centred at the origin."""
     v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)],
                  dtype=float) * np.array([a, b, c]) / 2
     f = [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
@@ -758,7 +758,7 @@ def test_pose_eq2_and_quaternion():
 
 
 def uv_sphere_mesh(r, n):
-    """Closed UV-sphere mesh with about 2 n^2 triangles (independent of the library)."""
+    """Return a closed UV-sphere mesh of about 2 n^2 triangles (independent of the library)."""
     th = np.linspace(0, math.pi, n + 1)[1:-1]
     ph = np.linspace(0, 2 * math.pi, 2 * n, endpoint=False)
     t, p = np.meshgrid(th, ph, indexing='ij')

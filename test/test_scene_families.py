@@ -195,7 +195,7 @@ def test_narrow_family(generated):
 
 
 def _assert_same_scene(data, again):
-    """The mapping's structure and values come back; poses to rounding, distances too."""
+    """Assert that the structure and values come back; poses to rounding, distances too."""
     assert again.keys() == data.keys()
     for key in data:
         if key != 'obstacles':

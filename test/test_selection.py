@@ -47,7 +47,7 @@ def test_table3_columns(n):
 @settings(max_examples=100, deadline=None)
 def test_eq14_is_the_chord_of_the_small_link_polygon(n):
     """
-    n small links of length l_n turning gamma_n each span a chord L for integer n.
+    For integer n, n small links of length l_n turning gamma_n each span a chord L.
 
     For real n the same identity holds for the circular arc through them: chord of an arc of
     n small chords = 2 R sin(n gamma / 2) with R = l_n / (2 sin(gamma / 2)).

@@ -121,34 +121,34 @@ class InputStore:
     # never modified in place, so they need no lock.
     @property
     def settings(self) -> Dict[str, object]:
-        """The current parameter values (replaced as a whole on every change)."""
+        """Return the current parameter values (replaced as a whole on every change)."""
         return self._settings
 
     @property
     def markers(self) -> Dict[object, object]:
-        """The marker obstacles by (ns, id) (replaced as a whole on every change)."""
+        """Return the marker obstacles by (ns, id) (replaced as a whole on every change)."""
         return self._markers
 
     @property
     def cloud(self) -> Optional[np.ndarray]:
-        """The last accepted obstacle_cloud points, or None."""
+        """Return the last accepted obstacle_cloud points, or None."""
         return self._cloud_points
 
     @property
     def goal(self) -> Tuple[np.ndarray, Optional[np.ndarray]]:
-        """The goal and its approach direction (copies)."""
+        """Return the goal and its approach direction (copies)."""
         with self.lock:
             return self._goal.copy(), (None if self._goal_direction is None
                                        else self._goal_direction.copy())
 
     @property
     def version(self) -> int:
-        """The input sequence number of the newest accepted input."""
+        """Return the input sequence number of the newest accepted input."""
         return self._version
 
     @property
     def plan(self) -> Optional[object]:
-        """The published planning.Plan, or None (written by the worker only)."""
+        """Return the published planning.Plan, or None (written by the worker only)."""
         return self._plan
 
     @property
