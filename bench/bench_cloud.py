@@ -1,4 +1,5 @@
-"""Point clouds of 1e3 .. 1e6 points: time from the cloud message to the new plan, by stage.
+"""
+Point clouds of 1e3 .. 1e6 points: time from the cloud message to the new plan, by stage.
 
 Run: ``python bench/bench_cloud.py [--quick] [--repeats R] [--no-dds]``.
 
@@ -30,17 +31,15 @@ time from publish to the new ``planned_path`` is measured twice:
 Writes ``bench/results/cloud.json``.
 """
 
+import json
 import os
+import subprocess
 import sys
+import tempfile
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
-
-import json  # noqa: E402
-import subprocess  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-
 import numpy as np  # noqa: E402
 
 SIZES = (1000, 10000, 100000, 1000000)
@@ -50,7 +49,8 @@ VARIANT = 'ES3'
 
 
 def surface_points(scene, count: int, seed: int = 0, base: int = 50000) -> np.ndarray:
-    """Return ``count`` points within 3 cm outside the scene's obstacles, plus 1 cm noise.
+    """
+    Return ``count`` points within 3 cm outside the scene's obstacles, plus 1 cm noise.
 
     Each obstacle gets points in proportion to its bounding-sphere area; candidates are
     drawn in the bounding cube and kept when 0 < distance <= 0.03. At most ``base`` points
@@ -128,7 +128,7 @@ def in_process(scene, points, voxel_size: float, repeats: int) -> dict:
 
 #: Fast DDS XML profile of the publishing participant for the second DDS measurement: the
 #: builtin transports with a larger shared-memory segment.
-SHM_PROFILE = '''<?xml version="1.0" encoding="UTF-8" ?>
+SHM_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>
@@ -151,11 +151,12 @@ SHM_PROFILE = '''<?xml version="1.0" encoding="UTF-8" ?>
     </rtps>
   </participant>
 </profiles>
-'''
+"""
 
 
 def over_dds_large_shm(clouds: dict, repeats: int) -> dict:
-    """Run :func:`over_dds` in a child process whose publisher has a larger SHM segment.
+    """
+    Run :func:`over_dds` in a child process whose publisher has a larger SHM segment.
 
     The segment is 4x the largest message (>= 1 MB). Returns the rows of
     :func:`over_dds` with ``shm_segment_bytes``, or None when the child failed.
@@ -189,7 +190,8 @@ def over_dds_large_shm(clouds: dict, repeats: int) -> dict:
 
 def over_dds(clouds: dict, repeats: int, timeout: float = 5.0,
              publisher_profile: str = '') -> dict:
-    """Publish each cloud to the node in its own process; time publish -> new path.
+    """
+    Publish each cloud to the node in its own process; time publish -> new path.
 
     ``publisher_profile``: a Fast DDS XML file for this process's participant only (the
     node starts without it); it must be the first ROS participant of the process.

@@ -1,4 +1,5 @@
-"""Benchmark d_obs throughput on the paper scene: fused Scene.distance vs per-obstacle numpy.
+"""
+Benchmark d_obs throughput on the paper scene: fused Scene.distance vs per-obstacle numpy.
 
 Run: ``python bench/bench_distance.py [--quick]`` (single core).  Prints a markdown table and
 writes it as JSON to ``bench/results/distance.json``.
@@ -8,20 +9,17 @@ body frame (inverse of Eq. 2), computes its exact distance with plain numpy expr
 the results are combined with ``np.minimum``.  Both run in this process on the same points.
 """
 
+import argparse
+import json
+import math
 import os
+import platform
+import sys
+import time
 
 os.environ['OMP_NUM_THREADS'] = '1'
 os.environ['OPENBLAS_NUM_THREADS'] = '1'
 os.environ['MKL_NUM_THREADS'] = '1'
-
-import argparse  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import platform  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-
-import numpy as np  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -29,6 +27,7 @@ sys.path.insert(0, ROOT)
 from mpemda_ros.scene import (  # noqa: E402
     Cone, Cuboid, Cylinder, IncompleteCylinder, load_scene, Sphere,
 )
+import numpy as np  # noqa: E402
 
 PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')
 RESULTS = os.path.join(ROOT, 'bench', 'results', 'distance.json')
@@ -122,7 +121,7 @@ def table(rows):
 
 def main():
     """Run the benchmark, print the table and write the JSON."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--quick', action='store_true', help='fewer repeats')
     ap.add_argument('--sizes', type=int, nargs='*',
                     default=[500, 1000, 3000, 10000, 100000, 1000000])

@@ -1,4 +1,5 @@
-"""Scene families: the share of seeded scenes each method solves, how fast, and its J.
+"""
+Scene families: the share of seeded scenes each method solves, how fast, and its J.
 
 Run: ``python bench/bench_scenes.py [--quick] [--scenes N] [--jobs J]``.
 
@@ -27,22 +28,20 @@ scene and method, one scene a line), ``bench/results/scenes.md`` and the plot of
 solved against the budget ``bench/results/scenes_budget.png``.
 """
 
+import dataclasses
+import functools
+import importlib.util
+import json
+import multiprocessing
 import os
 import sys
+import time
+import traceback
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
-import ompl_peers  # noqa: E402,I100
-
-import dataclasses  # noqa: E402
-import functools  # noqa: E402
-import importlib.util  # noqa: E402
-import json  # noqa: E402
-import multiprocessing  # noqa: E402
-import time  # noqa: E402
-import traceback  # noqa: E402
-
 import numpy as np  # noqa: E402
+import ompl_peers  # noqa: E402,I100
 
 FAMILIES = ('paper', 'clutter', 'sensor', 'narrow')
 SCENES = 100
@@ -90,7 +89,8 @@ def plan_variant(problem, **config) -> tuple:
 
 
 def plan_pipeline(problem) -> tuple:
-    """Plan with the pipeline (:data:`PIPELINE_CONFIG`): (path or None, seconds to it).
+    """
+    Plan with the pipeline (:data:`PIPELINE_CONFIG`): (path or None, seconds to it).
 
     The time is that of the first feasible path (``info['first_feasible_ms']``) when the
     result records it, else the whole request's.

@@ -1,4 +1,5 @@
-"""Start the mpemda_planner node with the installed config/planner.yaml.
+"""
+Start the mpemda_planner node with the installed config/planner.yaml.
 
 Arguments: ``namespace`` (e.g. ``arm1``: one planner per arm, each with its own topics and
 services), ``params_file`` and ``use_sim_time``. The file's parameters are under the key

@@ -1,4 +1,5 @@
-"""The planning pipeline: the one entry point :func:`plan`, the n sweep and AUTO.
+"""
+The planning pipeline: the one entry point :func:`plan`, the n sweep and AUTO.
 
 ``plan(problem, cancel)`` validates the problem, runs the planner that
 ``problem.config.variant`` names, evaluates the path honestly
@@ -33,8 +34,6 @@ import math
 import time
 from typing import List, Optional
 
-import numpy as np
-
 from mpemda_ros.bounds import CompletionBound, J_upper_bound, max_psi_lower_bound
 from mpemda_ros.evaluation import evaluate_path, path_length, paths_min_distance
 from mpemda_ros.planners import apf
@@ -44,6 +43,7 @@ from mpemda_ros.planners.registry import (PlannerFunction, register, registry,
                                           unknown_variant, unregister, variants)
 from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanResult, PlanStatus
 from mpemda_ros.refine import refine_path, TIME_LIMIT_MS
+import numpy as np
 
 __all__ = ['APF', 'AUTO', 'COMPLETE', 'MPE_MDA', 'PRUNE_SPACING', 'cancel_requested', 'plan',
            'plan_auto', 'register', 'registry', 'sweep', 'unknown_variant', 'unregister',
@@ -74,7 +74,8 @@ REFINE_RESERVE_S = 0.03
 
 
 def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> PlanResult:
-    """Plan a path for ``problem`` with the planner that its config names.
+    """
+    Plan a path for ``problem`` with the planner that its config names.
 
     The request has ``config.search.time_budget`` seconds. AUTO is staged within it
     (:func:`plan_auto`): the MPE-MDA grid, then the COMPLETE planner while no candidate is
@@ -100,6 +101,7 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
     PlanResult
         With the honest metrics of the path and the wall time from the request to the
         evaluated result in ``planning_ms``.
+
     """
     started = time.perf_counter()
     try:
@@ -134,7 +136,8 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
 
 def sweep(problem: PlanningProblem, variant: str, n_values: Optional[List[float]] = None,
           cancel: Optional[CancelCallback] = None) -> PlanResult:
-    """Run one variant over an n grid and return the feasible result of highest J.
+    """
+    Run one variant over an n grid and return the feasible result of highest J.
 
     Parameters
     ----------
@@ -151,6 +154,7 @@ def sweep(problem: PlanningProblem, variant: str, n_values: Optional[List[float]
     -------
     PlanResult
         The best result, with every evaluated candidate in ``sweep``.
+
     """
     started = time.perf_counter()
     reason = unknown_variant(variant, MPE_MDA) or problem.validate()
@@ -165,7 +169,8 @@ def sweep(problem: PlanningProblem, variant: str, n_values: Optional[List[float]
 
 def plan_auto(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
               deadline: Optional[float] = None) -> PlanResult:
-    """Run all the MPE-MDA variants, then COMPLETE while none is feasible, within a deadline.
+    """
+    Run all the MPE-MDA variants, then COMPLETE while none is feasible, within a deadline.
 
     Stage 'mpemda': ES1-3 run over the n grid (``n_sweep``), VS1-3 with each n_1 of
     ``vs_n_set``; the candidates that cannot win are pruned (:func:`_run_grid`) and the
@@ -184,6 +189,7 @@ def plan_auto(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
         The caller's: True stops the search (CANCELLED).
     deadline : float, optional
         Absolute ``time.perf_counter()`` value; default now + ``config.search.time_budget``.
+
     """
     started = time.perf_counter()
     if deadline is None:
@@ -241,7 +247,8 @@ def _staged(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
 
 
 def _improve(problem: PlanningProblem, best: PlanResult, clock: '_Clock') -> PlanResult:
-    """Run COMPLETE with the time left and keep its path when its J is higher.
+    """
+    Run COMPLETE with the time left and keep its path when its J is higher.
 
     The request's first feasible path stays the MPE-MDA one (``first_feasible_ms``).
     """
@@ -273,7 +280,8 @@ def _run_complete(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
 
 def _plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
                    deadline: Optional[float] = None) -> PlanResult:
-    """Plan with COMPLETE (see mpemda_ros.planners.complete) until ``deadline``.
+    """
+    Plan with COMPLETE (see mpemda_ros.planners.complete) until ``deadline``.
 
     The default deadline is now + ``config.search.time_budget``.
     """
@@ -307,7 +315,8 @@ def _fall_back(problem: PlanningProblem, failed: PlanResult, clock: '_Clock') ->
 
 
 class _Clock:
-    """The request's time budget and the caller's cancel callback.
+    """
+    The request's time budget and the caller's cancel callback.
 
     Called, it is the cancel callback of the MPE-MDA walks: True when the caller asks to
     stop (then ``cancelled``) or the walks must stop for the budget (then ``expired``), so
@@ -396,7 +405,8 @@ def _stage_of(variant: str) -> str:
 def _finish(problem: PlanningProblem, result: PlanResult, started: float,
             body: bool = True, failed_motion: bool = False,
             min_d_obs: Optional[float] = None) -> PlanResult:
-    """Evaluate a raw planner result and set its final status and timing.
+    """
+    Evaluate a raw planner result and set its final status and timing.
 
     A search that failed (ORBITING, COLLISION, ...) keeps its status; its partial path gets
     the cheap metrics, and with ``failed_motion`` also the max psi of the motion along it
@@ -451,7 +461,8 @@ def _invalid(problem: PlanningProblem, reason: str, started: float) -> PlanResul
 def _apply_refinement(problem: PlanningProblem, result: PlanResult,
                       cancel: Optional[CancelCallback], clock: Optional['_Clock'] = None
                       ) -> None:
-    """With ``config.refine``, replace a result's path by its J-optimal refinement.
+    """
+    With ``config.refine``, replace a result's path by its J-optimal refinement.
 
     See :mod:`mpemda_ros.refine`. Only a SUCCEEDED result is refined (the refinement needs a
     feasible input); the refined path is kept only when the same honest evaluation
@@ -465,8 +476,8 @@ def _apply_refinement(problem: PlanningProblem, result: PlanResult,
     if not problem.config.refine:
         return
     J100 = result.metrics.J100 if result.metrics is not None else 0.0
-    info = dict(J_before=J100, J_after=J100, refine_ms=0.0, refined=False,
-                refine_reason='not refined: status %s' % result.status.value)
+    info = {'J_before': J100, 'J_after': J100, 'refine_ms': 0.0, 'refined': False,
+            'refine_reason': 'not refined: status %s' % result.status.value}
     limit_ms = TIME_LIMIT_MS if clock is None else \
         min(TIME_LIMIT_MS, (clock.left() - REFINE_RESERVE_S) * 1e3)
     if result.status is PlanStatus.SUCCEEDED and limit_ms <= 0.0:
@@ -489,7 +500,8 @@ def _apply_refinement(problem: PlanningProblem, result: PlanResult,
 def _run_grid(problem: PlanningProblem, variant_names, n_values, cancel,
               prune: bool = False, vs_values=None,
               clock: Optional['_Clock'] = None) -> List[PlanResult]:
-    """Plan every (variant, n) of the grid and evaluate the results.
+    """
+    Plan every (variant, n) of the grid and evaluate the results.
 
     ES variants run over ``n_values`` (default: the config's n grid); VS variants over
     ``vs_values`` (their first-step n_1) when given, else over the same grid.
@@ -601,7 +613,8 @@ def _search_start(raw: PlanResult) -> float:
 
 def _select(problem: PlanningProblem, results: List[PlanResult], started: float,
             evaluate_failure: bool = True) -> PlanResult:
-    """Pick the feasible candidate of highest J (else the best-scoring infeasible one).
+    """
+    Pick the feasible candidate of highest J (else the best-scoring infeasible one).
 
     The pick is evaluated with the whole-body clearance when the config asks for it; an
     infeasible pick only with ``evaluate_failure`` (AUTO evaluates it once COMPLETE, its
@@ -639,7 +652,8 @@ def _feasible(results: List[PlanResult]) -> List[PlanResult]:
 
 
 def _evaluate_selected(problem: PlanningProblem, best: PlanResult, feasible: bool) -> None:
-    """Evaluate a selected candidate with the whole-body clearance when the config asks.
+    """
+    Evaluate a selected candidate with the whole-body clearance when the config asks.
 
     The candidates were evaluated without it; a feasible one without it already carries
     exactly these metrics.

@@ -1,4 +1,5 @@
-"""The problem types: configuration, problem, path metrics, result and status.
+"""
+The problem types: configuration, problem, path metrics, result and status.
 
 They depend only on the scene. Every planner is a function
 ``plan(problem, cancel) -> PlanResult``. Failure is a value: a planner returns a result
@@ -11,9 +12,8 @@ import enum
 import math
 from typing import Any, Callable, Dict, Optional, Tuple
 
-import numpy as np
-
 from mpemda_ros.scene import Scene
+import numpy as np
 
 #: A callable that returns True when the caller wants the planner to stop.
 CancelCallback = Callable[[], bool]
@@ -36,7 +36,8 @@ class PlanStatus(enum.Enum):
 
 @dataclasses.dataclass(frozen=True)
 class RobotConfig:
-    """The arm and the constraints of the problem (Eq. 8, 9; the paper's values).
+    """
+    The arm and the constraints of the problem (Eq. 8, 9; the paper's values).
 
     Attributes
     ----------
@@ -50,6 +51,7 @@ class RobotConfig:
         N, the number of links.
     clearance : float
         The required minimum distance to the obstacles (0.6 in the paper).
+
     """
 
     psi_max_deg: float = 40.0
@@ -83,7 +85,8 @@ class RobotConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SearchConfig:
-    """How much the planners search: the n grids, step caps, candidate counts and the budget.
+    """
+    How much the planners search: the n grids, step caps, candidate counts and the budget.
 
     Attributes
     ----------
@@ -108,6 +111,7 @@ class SearchConfig:
     complete_improve : bool
         AUTO also runs COMPLETE after a feasible MPE-MDA candidate, until the deadline, and
         keeps its path when its J is higher (off by default: it spends the whole budget).
+
     """
 
     n_sweep: Tuple[float, float, float] = (1.0, 3.0, 0.1)
@@ -153,7 +157,8 @@ class SearchConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PaperReadings:
-    """How the package reads the parts of the paper that are ambiguous (docs/paper_notes.md).
+    """
+    How the package reads the parts of the paper that are ambiguous (docs/paper_notes.md).
 
     Attributes
     ----------
@@ -181,6 +186,7 @@ class PaperReadings:
         first point's range), else keep stepping (point 5); ``'endgame'``: near the
         target, prefer the candidates from which that in-range closing is possible at the
         next step, then join as ``'paper'`` does.
+
     """
 
     aim_distance: str = 'squared'
@@ -218,7 +224,8 @@ CONFIG_GROUPS = {'robot': RobotConfig, 'search': SearchConfig, 'readings': Paper
 
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
-    """Parameters of every planner (defaults: the paper's values), in three groups.
+    """
+    Parameters of every planner (defaults: the paper's values), in three groups.
 
     Build one from flat names with :meth:`from_flat` (``PlannerConfig.from_flat(
     variant='AUTO', clearance=0.8)``) and change one with :meth:`replace`; the node's
@@ -243,6 +250,7 @@ class PlannerConfig:
         How much the planners search.
     readings : PaperReadings
         The readings of the ambiguous parts of the paper.
+
     """
 
     variant: str = 'ES3'
@@ -259,7 +267,8 @@ class PlannerConfig:
         return cls().replace(**values)
 
     def replace(self, **values: Any) -> 'PlannerConfig':
-        """Return a copy with fields changed by their flat names (``clearance=0.8``).
+        """
+        Return a copy with fields changed by their flat names (``clearance=0.8``).
 
         A group may also be given whole (``robot=RobotConfig(...)``).
 
@@ -267,6 +276,7 @@ class PlannerConfig:
         ------
         TypeError
             For a name that is no field of the configuration or of its groups.
+
         """
         top: Dict[str, Any] = {}
         groups: Dict[str, Dict[str, Any]] = {}
@@ -292,7 +302,8 @@ class PlannerConfig:
         return values
 
     def validate(self) -> Optional[str]:
-        """Return None when the configuration is valid, else the reason it is not.
+        """
+        Return None when the configuration is valid, else the reason it is not.
 
         Whether a planner is registered as ``variant`` is the registry's question
         (:func:`mpemda_ros.pipeline.unknown_variant`), asked by the pipeline and the shells.
@@ -326,7 +337,8 @@ _GROUP_OF = _group_of_fields()
 
 @dataclasses.dataclass(frozen=True)
 class PlanningProblem:
-    """One planning request.
+    """
+    One planning request.
 
     Attributes
     ----------
@@ -343,6 +355,7 @@ class PlanningProblem:
     goal_direction : ndarray, shape (3,), optional
         Approach direction at the goal (the goal pose's x axis) for ES2/VS2; None uses
         ``config.readings.first_direction``.
+
     """
 
     scene: Scene
@@ -355,7 +368,8 @@ class PlanningProblem:
     @classmethod
     def from_scene(cls, scene: Scene, config: Optional[PlannerConfig] = None,
                    **changes) -> 'PlanningProblem':
-        """Return the problem of a scene: its start, goal and straight feed.
+        """
+        Return the problem of a scene: its start, goal and straight feed.
 
         Parameters
         ----------
@@ -365,6 +379,7 @@ class PlanningProblem:
             Base configuration (default ``PlannerConfig()``).
         **changes
             PlannerConfig fields to override by their flat names, e.g. ``variant='AUTO'``.
+
         """
         config = (config or PlannerConfig()).replace(**changes)
         return cls(scene=scene, start=np.asarray(scene.start, float),
@@ -378,7 +393,8 @@ class PlanningProblem:
 
     @property
     def length_bounds(self) -> Tuple[float, float]:
-        """Bounds of P_long in Eq. 8: the straight distance start-goal and the feed reach.
+        """
+        Bounds of P_long in Eq. 8: the straight distance start-goal and the feed reach.
 
         In the paper these are 20 and 23 = straight_length + N L: a longer path pushes the
         platform past its straight feed before the tip reaches the goal.
@@ -410,7 +426,8 @@ class PlanningProblem:
 
 @dataclasses.dataclass(frozen=True)
 class PathMetrics:
-    """The honest evaluation of a path (see :mod:`mpemda_ros.evaluation`).
+    """
+    The honest evaluation of a path (see :mod:`mpemda_ros.evaluation`).
 
     Attributes
     ----------
@@ -430,6 +447,7 @@ class PathMetrics:
         Smallest distance from any link to the obstacles over the motion (beyond the paper).
     platform_ok : bool
         The platform stays on its straight feed for the whole motion.
+
     """
 
     P_long: float
@@ -452,7 +470,8 @@ class PathMetrics:
 
 @dataclasses.dataclass
 class PlanResult:
-    """Result of one planning request.
+    """
+    Result of one planning request.
 
     Attributes
     ----------
@@ -477,6 +496,7 @@ class PlanResult:
         Planner steps taken.
     info : dict
         Planner-specific extras (e.g. J before refinement).
+
     """
 
     status: PlanStatus
@@ -492,7 +512,7 @@ class PlanResult:
 
     @property
     def succeeded(self) -> bool:
-        """True when the status is SUCCEEDED."""
+        """Return True when the status is SUCCEEDED."""
         return self.status is PlanStatus.SUCCEEDED
 
     def as_dict(self) -> dict:
@@ -510,7 +530,8 @@ class PlanResult:
 
 
 def assemble_path(problem: PlanningProblem, planned: np.ndarray, forward: bool) -> np.ndarray:
-    """Return the whole path start -> knee -> planned points -> goal, shape (K, 3).
+    """
+    Return the whole path start -> knee -> planned points -> goal, shape (K, 3).
 
     Parameters
     ----------
@@ -520,6 +541,7 @@ def assemble_path(problem: PlanningProblem, planned: np.ndarray, forward: bool) 
         The discrete points in planning order (forward: knee first; backward: goal first).
     forward : bool
         Planning direction; backward points are reversed.
+
     """
     pts = np.asarray(planned, float)
     if not forward:

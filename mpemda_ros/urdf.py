@@ -1,4 +1,5 @@
-"""The URDF of the follow-the-leader arm (``robot_description``), as a pure function.
+"""
+The URDF of the follow-the-leader arm (``robot_description``), as a pure function.
 
 The kinematic chain reproduces :func:`mpemda_ros.follow.forward_kinematics` (Eq. 1):
 
@@ -58,7 +59,8 @@ def link_name(index: int) -> str:
 
 
 def link_frames(num_links: int) -> List[str]:
-    """Return the link frames at joints 0..N: ``platform``, link2 ... linkN, ``tip``.
+    """
+    Return the link frames at joints 0..N: ``platform``, link2 ... linkN, ``tip``.
 
     Frame k is at joint k (the platform at joint 0; link k+1 starts at joint k).
     """
@@ -68,16 +70,26 @@ def link_frames(num_links: int) -> List[str]:
 def robot_description(num_links: int, link_length: float, psi_limit_deg: float,
                       start: Sequence[float] = (0.0, 0.0, 0.0), straight_length: float = 7.0,
                       root_link: str = 'world', link_radius: float = 0.0) -> str:
-    """Return the URDF (XML text) of the arm of ``num_links`` links of ``link_length``.
+    """
+    Return the URDF (XML text) of the arm of ``num_links`` links of ``link_length``.
 
     Parameters
     ----------
-    num_links, link_length : the arm (N, L).
-    psi_limit_deg : the joint limit psi_limit (deg): each revolute joint is limited to it.
-    start : the start point; the rail runs through it along +X.
-    straight_length : the platform's straight feed beyond the start (the rail's end).
-    root_link : the root of the tree, the planning frame (``frame_id``).
-    link_radius : radius of the visual cylinders; 0 takes ``link_length / 20``.
+    num_links : int
+        N, the number of links.
+    link_length : float
+        L, the length of one link.
+    psi_limit_deg : float
+        The joint limit psi_limit (deg): each revolute joint is limited to it.
+    start : sequence of float
+        The start point; the rail runs through it along +X.
+    straight_length : float
+        The platform's straight feed beyond the start (the rail's end).
+    root_link : str
+        The root of the tree, the planning frame (``frame_id``).
+    link_radius : float
+        Radius of the visual cylinders; 0 takes ``link_length / 20``.
+
     """
     arm = follow.ArmModel(num_links=num_links, link_length=float(link_length))
     limit = math.radians(float(psi_limit_deg))

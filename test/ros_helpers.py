@@ -1,4 +1,5 @@
-"""Shared helpers of the node tests: a client node, message helpers, an in-process node.
+"""
+Shared helpers of the node tests: a client node, message helpers, an in-process node.
 
 The test modules import these (never each other): a client that records everything the
 planner publishes and talks to it through topics, services and the parameter services; a
@@ -15,6 +16,9 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from mpemda_ros import conversions as conv
+from mpemda_ros import evaluation, node as node_mod, resources
+from mpemda_ros import scene as scene_mod
 from nav_msgs.msg import Path
 from nav_msgs.srv import GetPlan
 import numpy as np
@@ -34,10 +38,6 @@ try:   # ros2 run's lookup; ros-jazzy-ament-index-python on PyPI, a test_depend 
 except ImportError:
     get_package_prefix = PackageNotFoundError = None
 
-from mpemda_ros import conversions as conv
-from mpemda_ros import evaluation, node as node_mod, resources
-from mpemda_ros import scene as scene_mod
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 TIMEOUT = 10.0
@@ -45,7 +45,8 @@ NODE = node_mod.NODE_NAME
 
 
 def package_prefix(environ=None):
-    """Return the install prefix of mpemda_ros in the ament index, or None.
+    """
+    Return the install prefix of mpemda_ros in the ament index, or None.
 
     The first prefix of AMENT_PREFIX_PATH that holds the package's marker
     ``share/ament_index/resource_index/packages/mpemda_ros`` (``colcon test`` sets the
@@ -67,7 +68,8 @@ def package_prefix(environ=None):
 
 
 def planner_executable(environ=None):
-    """Return the ``planner`` executable that ``ros2 run mpemda_ros planner`` starts, or None.
+    """
+    Return the ``planner`` executable that ``ros2 run mpemda_ros planner`` starts, or None.
 
     Every test that runs the node as a process starts it through this: the launcher in
     ``<prefix>/lib/mpemda_ros`` of the package's prefix in the ament index (as ``ros2 run``),
@@ -91,7 +93,8 @@ NO_EXECUTABLE = ('planner executable not found: not in lib/mpemda_ros of an AMEN
 
 
 def extra_domain(k):
-    """Return the k-th (1 or 2) extra ROS domain of this test session.
+    """
+    Return the k-th (1 or 2) extra ROS domain of this test session.
 
     Concurrent sessions on one machine are kept apart by their ROS_DOMAIN_ID (conftest.py
     sets one when it is unset); a module that runs node processes beside its in-process
@@ -279,7 +282,8 @@ def check_plan(path, goal, scene, clearance=0.6):
 @contextlib.contextmanager
 def planner_in_process(domain_id=None, parameter_overrides=None, namespace='',
                        executor_class=SingleThreadedExecutor, args=None):
-    """Yield (planner node, client) spinning in one executor thread of a private context.
+    """
+    Yield (planner node, client) spinning in one executor thread of a private context.
 
     ``domain_id`` None uses the environment's ROS domain. The planner and the client are
     in ``namespace``; ``args`` are the context's command line (``['--ros-args', ...]``). The

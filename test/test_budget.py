@@ -1,4 +1,5 @@
-"""The time budget of a request and AUTO's stages: MPE-MDA grid, COMPLETE, refinement.
+"""
+The time budget of a request and AUTO's stages: MPE-MDA grid, COMPLETE, refinement.
 
 A scene without a solution ends within its budget (the one timing property under test, with
 a sanity bound generous for a loaded machine); where every walk fails AUTO finds the path
@@ -9,14 +10,13 @@ CANCELLED in every stage; every feasible path returned passes the publication in
 import math
 import time
 
-import numpy as np
-import pytest
-
 from mpemda_ros import cli, evaluation, follow, invariants, pipeline
 from mpemda_ros.pipeline import plan
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
 from mpemda_ros.scene import scene_from_dict
 from mpemda_ros.scene_families import constructed
+import numpy as np
+import pytest
 
 #: Budgets for the scenes that need COMPLETE: its first feasible path there takes 0.1-0.7 s
 #: after a grid of 0.2-0.5 s; a loaded machine may take several times that.
@@ -33,7 +33,7 @@ def problem_of(name, **changes):
 
 
 def assert_publishable(problem, result):
-    """A feasible result passes the publication invariant with its motion."""
+    """Assert that a feasible result passes the publication invariant with its motion."""
     assert result.status is PlanStatus.SUCCEEDED, result.reason
     assert result.metrics.feasible
     motion = follow.compute_motion(result.path, follow.ArmModel(), problem.straight_length,

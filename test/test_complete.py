@@ -1,4 +1,5 @@
-"""The COMPLETE planner: feasible paths where the greedy walks fail, honest, bounded, complete.
+"""
+The COMPLETE planner: feasible paths where the greedy walks fail, honest, bounded, complete.
 
 Constructed scenes where every MPE-MDA walk fails while a path exists (a pocket, a narrow
 gap, a goal behind a large obstacle); every path returned passes the publication invariant
@@ -11,18 +12,17 @@ import math
 import os
 import time
 
-import numpy as np
-import pytest
-
 from mpemda_ros import evaluation, follow, invariants, selection, sweep
 from mpemda_ros.pipeline import plan
 from mpemda_ros.planners import complete
-from mpemda_ros.problem import PlanningProblem, PlanStatus
 from mpemda_ros.planners.complete import (
     build_lattice, CLEARANCE_MARGIN, plan_complete, PSI_MARGIN_DEG, segments_clear,
     turn_limit)
+from mpemda_ros.problem import PlanningProblem, PlanStatus
 from mpemda_ros.scene import Cuboid, HalfSpace, load_scene, Pose, Scene, scene_from_dict, Sphere
 from mpemda_ros.scene_families import constructed
+import numpy as np
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')
@@ -32,7 +32,7 @@ BUDGET_S = 20.0
 FEED_STEP = 0.05
 WALKS = ('ES1', 'ES2', 'ES3', 'VS1', 'VS2', 'VS3', 'AUTO')
 #: The walks alone: no fallback of a single variant, no COMPLETE stage in AUTO.
-WALKS_ONLY = dict(fallback=False, complete_stage=False)
+WALKS_ONLY = {'fallback': False, 'complete_stage': False}
 
 
 def box(centre, size):
@@ -47,7 +47,7 @@ def scene_of(obstacles, goal, walls=()):
 
 
 def wall(point, normal):
-    """Return a wall (the free side is where ``normal`` points)."""
+    """Return a half-space wall whose free side is where ``normal`` points."""
     return HalfSpace(point=np.asarray(point, float), normal=np.asarray(normal, float))
 
 
@@ -56,22 +56,23 @@ PAPER_WALLS = (wall((0, -4, 0), (0, 1, 0)), wall((0, 6, 0), (0, -1, 0)),
 
 
 def pocket_scene():
-    """The constructed scene ``pocket`` (mpemda_ros.scene_families)."""
+    """Return the constructed scene ``pocket`` (mpemda_ros.scene_families)."""
     return scene_from_dict(constructed('pocket'))
 
 
 def gap_scene():
-    """The constructed scene ``gap``: a plate with one square hole (side 2) at y = 2."""
+    """Return the constructed scene ``gap``: a plate with one square hole (side 2) at y = 2."""
     return scene_from_dict(constructed('gap'))
 
 
 def behind_scene():
-    """The constructed scene ``behind``."""
+    """Return the constructed scene ``behind``."""
     return scene_from_dict(constructed('behind'))
 
 
 def planar_scene():
-    """A 2-D-like scene: walls at z = -+0.8 leave the lattice only its plane z = 0.
+    """
+    Return a 2-D-like scene: walls at z = -+0.8 leave the lattice only its plane z = 0.
 
     A barrier at x = 13 from the wall y = -4 to the wall y = 6 has one gap, y in [1.5, 3.5].
     """
@@ -82,12 +83,13 @@ def planar_scene():
 
 
 def enclosed_scene():
-    """The constructed scene ``enclosed``: no path exists."""
+    """Return the constructed scene ``enclosed``: no path exists."""
     return scene_from_dict(constructed('enclosed'))
 
 
 def paper_like_scene(seed):
-    """Return a random scene like the paper's: its walls, a few spheres and cuboids.
+    """
+    Return a random scene like the paper's: its walls, a few spheres and cuboids.
 
     The goal lies in x [16, 23], y [-2.5, 3.5], z [-2, 2.5]; two to five obstacles are
     centred near the line from the knee to the goal; start, knee and goal keep 0.9 from
@@ -116,7 +118,7 @@ def problem_of(scene, **changes):
 
 
 def assert_honest(problem, result):
-    """The result is feasible under the honest evaluation and passes the invariant."""
+    """Assert that the result is feasible under the honest evaluation and passes the invariant."""
     assert result.status is PlanStatus.SUCCEEDED, result.reason
     assert result.variant == 'COMPLETE'
     assert result.info['stage'] == 'complete'
@@ -285,7 +287,8 @@ def test_the_hand_path_is_a_lattice_path_of_the_planar_scene():
 
 @pytest.mark.parametrize('weight', [None, 1.0])
 def test_the_search_finds_the_one_passage_at_its_resolution(monkeypatch, weight):
-    """The lattice holds the hand path, so the search must return a path through the gap.
+    """
+    The lattice holds the hand path, so the search must return a path through the gap.
 
     A* (weight 1) returns one no longer than the hand path; weighted A* one whose planned
     part is at most ``FIRST_WEIGHT`` times as long.

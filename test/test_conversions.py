@@ -3,15 +3,14 @@
 import math
 
 from geometry_msgs.msg import Point, PoseStamped
+from mpemda_ros import conversions as conv
+from mpemda_ros import scene as scene_mod
 import numpy as np
 import pytest
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from visualization_msgs.msg import Marker, MarkerArray
-
-from mpemda_ros import conversions as conv
-from mpemda_ros import scene as scene_mod
 
 
 def _quat_z(angle):
@@ -321,7 +320,7 @@ def test_trajectory_message_times_and_velocities():
 
 
 def _trajectory_by_constructors(names, positions, times):
-    """The truth: every point made by the message constructors from Python floats."""
+    """Return the truth: every point made by the message constructors from Python floats."""
     dt = np.gradient(times)
     velocities = np.gradient(positions, axis=0) / np.where(dt > 0, dt, np.inf)[:, None]
     msg = JointTrajectory(joint_names=list(names))

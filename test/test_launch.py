@@ -1,4 +1,5 @@
-"""launch/planner.launch.py under launch_testing: the node starts, plans, and stops cleanly.
+"""
+launch/planner.launch.py under launch_testing: the node starts, plans, and stops cleanly.
 
 launch, launch_ros and launch_testing come with a ROS install (``colcon test`` runs this
 file through launch_testing's pytest plugin); they are not on PyPI, so in the venv of
@@ -21,13 +22,12 @@ from launch.actions import IncludeLaunchDescription  # noqa: E402
 from launch.launch_description_sources import PythonLaunchDescriptionSource  # noqa: E402
 import launch_testing.actions  # noqa: E402
 import launch_testing.asserts  # noqa: E402
+from mpemda_ros import node as node_mod  # noqa: E402
 from nav_msgs.msg import Path  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from std_msgs.msg import String  # noqa: E402
-
-from mpemda_ros import node as node_mod  # noqa: E402
 import ros_helpers  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
 
 if ros_helpers.package_prefix() is None:
     pytest.skip('mpemda_ros is not in the ament index (AMENT_PREFIX_PATH): the launch file '

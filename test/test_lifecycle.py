@@ -1,4 +1,5 @@
-"""The managed planner over real DDS, driven as nav2_lifecycle_manager drives its servers.
+"""
+The managed planner over real DDS, driven as nav2_lifecycle_manager drives its servers.
 
 A client calls ``~/change_state`` and ``~/get_state`` (lifecycle_msgs) through
 configure -> activate -> deactivate -> cleanup and checks what the node publishes and
@@ -14,13 +15,12 @@ import time
 
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
+from mpemda_ros.node.managed import ManagedPlannerNode
 import numpy as np
 import pytest
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
-
-from mpemda_ros.node.managed import ManagedPlannerNode
 from ros_helpers import (check_plan, Client, paper_scene, path_of, ros_context, spinning,
                          TIMEOUT, wait_idle, wait_until)
 

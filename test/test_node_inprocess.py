@@ -1,4 +1,5 @@
-"""In-process tests of the mpemda_planner node over real DDS.
+"""
+In-process tests of the mpemda_planner node over real DDS.
 
 The planner node and a client node share one executor spinning in a background thread;
 the client talks to the planner only through topics, services and the parameter services,
@@ -11,23 +12,22 @@ import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
+from mpemda_ros import conversions as conv
+from mpemda_ros import follow, node as node_mod, scene as scene_mod, sweep
+from mpemda_ros.node import core, worker as worker_mod
+from mpemda_ros.problem import PlanResult, PlanStatus
 from nav_msgs.msg import Path
 import numpy as np
 import pytest
 import rclpy
 import rclpy.executors
+from ros_helpers import (check_plan, NODE, paper_scene, path_of, planner_in_process,
+                         point_at_x, sphere_marker, TIMEOUT, wait_idle, wait_until)
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
-
-from mpemda_ros import conversions as conv
-from mpemda_ros import follow, node as node_mod, scene as scene_mod, sweep
-from mpemda_ros.node import core, worker as worker_mod
-from mpemda_ros.problem import PlanResult, PlanStatus
-from ros_helpers import (check_plan, NODE, paper_scene, path_of, planner_in_process,
-                         point_at_x, sphere_marker, TIMEOUT, wait_idle, wait_until)
 
 
 def use_auto(client):
@@ -130,8 +130,8 @@ def test_diagnostics_split_the_time_to_the_path(fresh):
     assert status is not None
     values = {kv.key: kv.value for kv in status.status[0].values}
     to_path = float(values['input_to_path_ms'])
-    stages = dict((name, float(ms)) for name, _, ms in
-                  (item.rpartition(' ') for item in values['stages_ms'].split(', ')))
+    stages = {name: float(ms) for name, _, ms in
+              (item.rpartition(' ') for item in values['stages_ms'].split(', '))}
     before_path = ['wake', 'prepare', 'plan', 'motion', 'invariants', 'path']
     assert list(stages) == before_path + ['after_path']
     assert sum(stages[k] for k in before_path) == pytest.approx(to_path, abs=0.05)

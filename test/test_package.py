@@ -11,9 +11,8 @@ import sys
 import xml.etree.ElementTree as ElementTree
 
 import pytest
-import yaml
-
 import ros_helpers
+import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: Where the package is installed: its ament index prefix (colcon's install space under
@@ -100,7 +99,7 @@ def test_setup_py_keeps_ros_wheels_out_of_install_requires():
 @pytest.mark.skipif(not os.path.isdir(SHARE), reason='package not installed into this '
                     'environment (scripts/bootstrap.sh installs it)')
 def test_installed_data_files_and_launcher():
-    """pip install . installs share/, the ament index marker and lib/mpemda_ros/planner."""
+    """A regular install puts share/, the ament index marker and lib/mpemda_ros/planner."""
     for relative in ('package.xml', 'config/paper_scene.yaml', 'config/planner.yaml',
                      'launch/planner.launch.py'):
         assert os.path.isfile(os.path.join(SHARE, relative)), relative
@@ -186,8 +185,12 @@ def _fake_prefix(root, name, marker=True, launcher=True):
 
 
 def test_planner_executable_is_found_through_the_ament_index(tmp_path, monkeypatch):
-    """As ros2 run: lib/mpemda_ros/planner of the first AMENT_PREFIX_PATH prefix with the
-    package's marker, with ament_index_python and with the search of its own."""
+    """
+    Find the planner as ros2 run does.
+
+    lib/mpemda_ros/planner of the first AMENT_PREFIX_PATH prefix with the package's
+    marker, with ament_index_python and with the search of its own.
+    """
     other = _fake_prefix(tmp_path, 'other', marker=False)
     first = _fake_prefix(tmp_path, 'first')
     second = _fake_prefix(tmp_path, 'second')

@@ -3,16 +3,15 @@
 import json
 import math
 
-import numpy as np
-import pytest
-
 from mpemda_ros import cli, follow
 from mpemda_ros.evaluation import objective_J, path_length
 from mpemda_ros.pipeline import (
     MPE_MDA, plan, register, registry, sweep, unknown_variant, unregister, variants)
 from mpemda_ros.planners.mpemda import plan_mpemda
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
-from mpemda_ros.scene import Scene, Sphere, Pose
+from mpemda_ros.scene import Pose, Scene, Sphere
+import numpy as np
+import pytest
 
 
 def empty_scene(goal=(20.0, 0.0, 0.0)):
@@ -125,8 +124,12 @@ def test_metrics_are_recomputed_independently(paper_scene, problem_for, sweeps, 
 
 @pytest.mark.slow
 def test_es3_at_the_papers_n_is_near_its_row(sweeps):
-    """Table 4, ES3 (n = 1.5): 20.73 / 35.71 deg / 0.95 (an independent reading: 20.98 /
-    36.6 / 0.95 with the squared d_aim)."""
+    """
+    ES3 at the paper's n = 1.5 is near its row of Table 4.
+
+    The row: 20.73 / 35.71 deg / 0.95 (an independent reading: 20.98 / 36.6 / 0.95 with the
+    squared d_aim).
+    """
     row = [r for r in sweeps['ES3'].sweep if abs(r.n - 1.5) < 1e-9][0]
     m = row.metrics
     assert row.status is PlanStatus.SUCCEEDED
@@ -243,12 +246,12 @@ def test_cancel_midway(paper_scene, problem_for):
 
 
 @pytest.mark.parametrize('changes, words', [
-    (dict(variant='XYZ'), 'unknown variant'),
-    (dict(n=0.5), 'n must be >= 1'),
-    (dict(psi_max_deg=45.0), 'below psi_limit_deg'),
-    (dict(link_length=-1.0), 'link_length'),
-    (dict(n=float('nan')), 'finite'),
-    (dict(aim_distance='manhattan'), 'aim_distance'),
+    ({'variant': 'XYZ'}, 'unknown variant'),
+    ({'n': 0.5}, 'n must be >= 1'),
+    ({'psi_max_deg': 45.0}, 'below psi_limit_deg'),
+    ({'link_length': -1.0}, 'link_length'),
+    ({'n': float('nan')}, 'finite'),
+    ({'aim_distance': 'manhattan'}, 'aim_distance'),
 ])
 def test_invalid_configuration_is_a_status(paper_scene, changes, words, problem_for):
     result = plan(problem_for(paper_scene, **changes))
@@ -270,8 +273,12 @@ def test_step_cap_is_no_path(paper_scene, problem_for):
 
 
 def test_orbiting_is_detected():
-    """A goal inside the smallest turning circle (radius 2.92) of a forward plan that may
-    only close in range: the walk circles it, and that is detected within one turn."""
+    """
+    A walk that circles its goal is detected within one turn.
+
+    The goal is inside the smallest turning circle (radius 2.92) of a forward plan that may
+    only close in range: the walk circles it.
+    """
     scene = empty_scene((8.0, 2.5, 0.0))
     for variant in ('ES1', 'VS1'):
         config = PlannerConfig.from_flat(variant=variant, n=1.0, final_connection='in_range')

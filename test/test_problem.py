@@ -2,13 +2,12 @@
 
 import dataclasses
 
-import numpy as np
-import pytest
-
 from mpemda_ros.pipeline import plan
 from mpemda_ros.planners.mpemda import plan_mpemda
 from mpemda_ros.problem import (CONFIG_GROUPS, PaperReadings, PlannerConfig, PlanStatus,
                                 RobotConfig, SearchConfig)
+import numpy as np
+import pytest
 
 
 def test_every_flat_name_belongs_to_exactly_one_place():

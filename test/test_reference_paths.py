@@ -1,4 +1,5 @@
-"""Every variant plans the reference scenes exactly as the reference commit did, to the bit.
+"""
+Every variant plans the reference scenes exactly as the reference commit did, to the bit.
 
 test/data/reference_paths.json was written by scripts/make_reference_paths.py with an
 earlier source tree on PYTHONPATH (its ``source``); this replays every stored (scene,
@@ -15,12 +16,11 @@ COMPLETE itself is not stored: its anytime runs depend on the time they get.
 import json
 import os
 
-import numpy as np
-import pytest
-
 from mpemda_ros.pipeline import COMPLETE, plan, variants
 from mpemda_ros.problem import PlannerConfig, PlanningProblem
 from mpemda_ros.scene import load_scene
+import numpy as np
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 with open(os.path.join(ROOT, 'test', 'data', 'reference_paths.json'), encoding='utf-8') as _fh:
@@ -29,7 +29,7 @@ CASES = DATA['cases']
 METRICS = ('P_long', 'max_psi_deg', 'min_d_obs', 'J')
 _SCENES = {}
 #: The config of the stored behaviour: no fallback, no COMPLETE stage, no budget reached.
-AS_STORED = dict(fallback=False, complete_stage=False, time_budget=3600.0)
+AS_STORED = {'fallback': False, 'complete_stage': False, 'time_budget': 3600.0}
 FEASIBLE = [c for c in CASES if c['result']['status'] == 'SUCCEEDED']
 
 pytestmark = pytest.mark.slow
@@ -88,7 +88,8 @@ def test_plan_is_bit_identical_to_the_reference(case):
 
 @pytest.mark.parametrize('case', FEASIBLE, ids=_ids(FEASIBLE))
 def test_feasible_cases_are_unchanged_with_the_defaults(case):
-    """The budget, the fallback and the COMPLETE stage leave a feasible result as it was.
+    """
+    The budget, the fallback and the COMPLETE stage leave a feasible result as it was.
 
     Unless the budget cut AUTO's walks on a loaded machine (the result says so).
     """

@@ -1,4 +1,5 @@
-"""Reliability of the planner node: invariant, faults, shutdown, short soak.
+"""
+Reliability of the planner node: invariant, faults, shutdown, short soak.
 
 * The invariant (mpemda_ros/invariants.py) recomputes clearance and deflection of what
   will be published independently of the planner; a result with falsified metrics is
@@ -18,19 +19,18 @@ import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
-import numpy as np
-import pytest
-from std_srvs.srv import Trigger
-from visualization_msgs.msg import Marker, MarkerArray
-import yaml
-
 from mpemda_ros import conversions as conv, follow, invariants, pipeline
 from mpemda_ros import resources, scene as scene_mod
 from mpemda_ros.node import core, planning
 from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanStatus
+import numpy as np
+import pytest
 from ros_helpers import (extra_domain, NO_EXECUTABLE, paper_scene, path_of, planner_executable,
                          planner_in_process, point_at_x, ROOT, sphere_marker, status_values,
                          wait_idle, wait_status, wait_until)
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+import yaml
 
 # The in-process planner (on the session's domain) lives until the end of the module: the
 # node processes of the shutdown runs and of the soak run on domains of their own.
@@ -341,7 +341,8 @@ def _require_console_script():
 
 
 def run_soak_script(tmp_path, *args):
-    """Run ``bench/soak.py`` as a user runs it, on the planner every process test starts.
+    """
+    Run ``bench/soak.py`` as a user runs it, on the planner every process test starts.
 
     The planner is found as ros2 run finds it (the ament index first), also under colcon
     test; the script's JSON result is returned.
@@ -373,7 +374,8 @@ def test_signal_ends_process_within_a_second(tmp_path):
 
 
 def test_short_soak(tmp_path):
-    """30 s of the soak: obstacles 50 Hz, goals 5 Hz, parameters 1 Hz, the same checks.
+    """
+    30 s of the soak: obstacles 50 Hz, goals 5 Hz, parameters 1 Hz, the same checks.
 
     RSS: warm-up 10 s, then the median of the last 10 s against that of the 10 s after
     warm-up; the bound is the soak's 20 MB (the 10-minute run measures about 0 MB, so the

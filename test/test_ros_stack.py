@@ -1,4 +1,5 @@
-"""The node in a robot stack, over real DDS: namespaces, QoS, parameters, ~/plan, --help.
+"""
+The node in a robot stack, over real DDS: namespaces, QoS, parameters, ~/plan, --help.
 
 Each test starts its planners in a private context of the session's ROS domain and talks to
 them only through topics and services, as other nodes of a stack would.
@@ -11,27 +12,26 @@ import threading
 import time
 
 from geometry_msgs.msg import PoseStamped
+from mpemda_ros import conversions as conv
+from mpemda_ros import node as node_mod
+from mpemda_ros.node import core, parameters, planning, shell
+from mpemda_ros.problem import PlanResult, PlanStatus
 from nav_msgs.srv import GetPlan
 import numpy as np
 import pytest
+from rcl_interfaces.srv import GetParameters, ListParameters
 import rclpy
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rcl_interfaces.srv import GetParameters, ListParameters
+from ros_helpers import (check_plan, Client, paper_scene, path_of, planner_in_process, ROOT,
+                         ros_context, sphere_marker, spinning, status_values, TIMEOUT,
+                         wait_idle, wait_status, wait_until)
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 import yaml
-
-from mpemda_ros import conversions as conv
-from mpemda_ros import node as node_mod
-from mpemda_ros.node import core, parameters, planning, shell
-from mpemda_ros.problem import PlanResult, PlanStatus
-from ros_helpers import (check_plan, Client, paper_scene, path_of, planner_in_process, ROOT,
-                         ros_context, sphere_marker, spinning, status_values, TIMEOUT,
-                         wait_idle, wait_status, wait_until)
 
 GOAL = [19.0, 0.5, 0.5]          # reachable in the paper scene (test_node_inprocess)
 INSIDE_OBS1 = [10.0, -2.0, -1.0]   # the centre of the paper scene's first obstacle (Obs1)

@@ -1,4 +1,5 @@
-"""The URDF of the arm reproduces follow.forward_kinematics (Eq. 1), and the node serves it.
+"""
+The URDF of the arm reproduces follow.forward_kinematics (Eq. 1), and the node serves it.
 
 The truth is an independent URDF library (pytransform3d's UrdfTransformManager): it parses
 the text and chains the joints' transforms itself. Its frames at the setpoints of a planned
@@ -11,17 +12,16 @@ import math
 import threading
 import xml.etree.ElementTree as ET
 
+from mpemda_ros import follow, node as node_mod, urdf
+from mpemda_ros.pipeline import plan
+from mpemda_ros.problem import PlanStatus
 import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from ros_helpers import planner_in_process, TIMEOUT, wait_idle, wait_until
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
-
-from mpemda_ros import follow, node as node_mod, urdf
-from mpemda_ros.pipeline import plan
-from mpemda_ros.problem import PlanStatus
-from ros_helpers import planner_in_process, TIMEOUT, wait_idle, wait_until
 
 transform_manager = pytest.importorskip(
     'pytransform3d.urdf', reason='pytransform3d (the test extra) is not installed')
@@ -31,7 +31,7 @@ TOL = 1e-9
 
 @pytest.fixture(scope='module')
 def paper_motion(paper_problem):
-    """The planned path of the paper scene (PlannerConfig's defaults) and its motion."""
+    """Return the planned path of the paper scene (PlannerConfig's defaults) and its motion."""
     result = plan(paper_problem)
     assert result.status == PlanStatus.SUCCEEDED
     config = paper_problem.config
@@ -81,12 +81,12 @@ def test_urdf_structure_names_and_limits():
     assert len(cylinders) == 4 and all(float(c.get('length')) == 1.5 for c in cylinders)
 
 
-@pytest.mark.parametrize('bad', [dict(num_links=0), dict(link_length=-1.0),
-                                 dict(psi_limit_deg=0.0), dict(psi_limit_deg=200.0),
-                                 dict(straight_length=math.inf)])
+@pytest.mark.parametrize('bad', [{'num_links': 0}, {'link_length': -1.0},
+                                 {'psi_limit_deg': 0.0}, {'psi_limit_deg': 200.0},
+                                 {'straight_length': math.inf}])
 def test_urdf_rejects_bad_arms(bad):
     """An arm that follow.ArmModel refuses, or a limit outside (0, 180] deg, is refused."""
-    args = dict(num_links=3, link_length=2.0, psi_limit_deg=30.0)
+    args = {'num_links': 3, 'link_length': 2.0, 'psi_limit_deg': 30.0}
     args.update(bad)
     with pytest.raises(ValueError):
         urdf.robot_description(**args)

@@ -1,4 +1,5 @@
-"""The managed (lifecycle) node: the planner's interface in the states of a ROS 2 managed node.
+"""
+The managed (lifecycle) node: the planner's interface in the states of a ROS 2 managed node.
 
 The executable ``managed_planner`` runs :class:`ManagedPlannerNode`, an
 ``rclpy.lifecycle.LifecycleNode`` with the interface of ``planner`` (the same
@@ -19,11 +20,10 @@ The executable ``managed_planner`` runs :class:`ManagedPlannerNode`, an
 from typing import Callable, List, Optional
 
 from lifecycle_msgs.srv import ChangeState
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
-from rclpy.qos import QoSProfile
-
 from mpemda_ros.node import shell
 from mpemda_ros.node.parameters import NODE_NAME
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.qos import QoSProfile
 
 
 class ManagedPlannerNode(shell.PlannerShell, LifecycleNode):

@@ -1,4 +1,5 @@
-"""The node's ROS parameters: one table of names, defaults, descriptions and ranges.
+"""
+The node's ROS parameters: one table of names, defaults, descriptions and ranges.
 
 :data:`PARAMETERS` is the single source of the node's parameters. The defaults of the
 planner's parameters are not written here: they are the field defaults of
@@ -16,13 +17,12 @@ import math
 import textwrap
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-import yaml
-
 from mpemda_ros import cables, resources
 from mpemda_ros import scene as scene_mod
 from mpemda_ros.node import core
 from mpemda_ros.problem import PlannerConfig
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+import yaml
 
 NODE_NAME = 'mpemda_planner'
 REPLAN_POLICIES = ('on_invalid', 'always')
@@ -33,7 +33,8 @@ _CABLE_DEFAULTS = cables.CableModel()
 
 @dataclasses.dataclass(frozen=True)
 class ParameterSpec:
-    """One parameter: its name, default, description and coarse descriptor ranges.
+    """
+    One parameter: its name, default, description and coarse descriptor ranges.
 
     The ranges go into the ParameterDescriptor (shown by ``ros2 param describe``, enforced
     by rclpy); the exact rules are in :func:`validate_settings`.
@@ -139,7 +140,8 @@ def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
 
 
 def declare(node: object) -> Dict[str, object]:
-    """Declare every parameter on ``node`` (an rclpy Node); return the resulting values.
+    """
+    Declare every parameter on ``node`` (an rclpy Node); return the resulting values.
 
     The values are the defaults unless overridden (``--ros-args -p``, a params file).
     """
@@ -149,7 +151,8 @@ def declare(node: object) -> Dict[str, object]:
 
 
 def coerced(name: str, value: object) -> Optional[object]:
-    """Return ``value`` as the type of parameter ``name`` when only a cast differs, else None.
+    """
+    Return ``value`` as the type of parameter ``name`` when only a cast differs, else None.
 
     A whole number for a double parameter (``-p n:=2``) becomes that double, a list of whole
     numbers for a double array (``-p goal:=[20,0,0]``) that list of doubles. Anything else
@@ -227,7 +230,8 @@ def cable_model(settings: Dict[str, object]) -> cables.CableModel:
 
 
 def validate_settings(settings: Dict[str, object]) -> Optional[str]:
-    """Return None when a full set of parameter values is valid, else the reason.
+    """
+    Return None when a full set of parameter values is valid, else the reason.
 
     The whole resulting configuration is checked (e.g. psi_max_deg against the current
     psi_limit_deg), through :meth:`PlannerConfig.validate` plus the node's own parameters.
@@ -267,7 +271,8 @@ def load_base_scene(scene_file: str) -> scene_mod.Scene:
 
 @dataclasses.dataclass(frozen=True)
 class ParameterChange:
-    """A validated parameter change, ready to apply.
+    """
+    A validated parameter change, ready to apply.
 
     Attributes
     ----------
@@ -277,6 +282,7 @@ class ParameterChange:
         The parameters the request set (a goal set to its current value still counts).
     base_scene : Scene or None
         The scene of ``scene_file`` when the request set it (loaded to validate it).
+
     """
 
     settings: Dict[str, object]
@@ -286,7 +292,8 @@ class ParameterChange:
 
 def check_change(settings: Dict[str, object], changes: Sequence[Tuple[str, object]]
                  ) -> Tuple[Optional[ParameterChange], str, bool]:
-    """Validate setting ``changes`` (name, value) on top of the full ``settings``.
+    """
+    Validate setting ``changes`` (name, value) on top of the full ``settings``.
 
     Returns ``(change, '', False)`` when valid, else ``(None, reason, True)`` (the node logs
     the refusal). Names outside the table (``use_sim_time``, ``qos_overrides.*``: rclpy owns
@@ -319,13 +326,13 @@ def check_change(settings: Dict[str, object], changes: Sequence[Tuple[str, objec
 
 
 #: Header of the generated config/planner.yaml.
-YAML_HEADER = '''\
+YAML_HEADER = """\
 # ROS parameters of the mpemda_planner node with their defaults (docs/interface.md).
 # Generated from mpemda_ros/node/parameters.py by scripts/generate_planner_yaml.py: edit the
 # table there, not this file (test/test_parameters.py checks that they agree).
 # Use: ros2 run mpemda_ros planner --ros-args --params-file config/planner.yaml
 # The key /** (every node name and namespace) also reaches a renamed or namespaced node.
-'''
+"""
 
 
 def parameters_yaml() -> str:

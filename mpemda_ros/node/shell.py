@@ -1,4 +1,5 @@
-"""The rclpy shell of the node: parameters, topics, services, timers, threads and main().
+"""
+The rclpy shell of the node: parameters, topics, services, timers, threads and main().
 
 Everything that decides is plain Python in the other modules of this package; this module
 wires it to rclpy. Subscription, service and parameter callbacks run in the executor, one
@@ -34,6 +35,11 @@ from typing import Dict, List, Optional, Sequence
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from mpemda_ros import conversions, urdf
+from mpemda_ros.node import parameters, planning
+from mpemda_ros.node.inputs import InputStore
+from mpemda_ros.node.parameters import NODE_NAME
+from mpemda_ros.node.worker import GC_NO_AUTOMATIC_FULL, Worker
 from nav_msgs.msg import Path
 from nav_msgs.srv import GetPlan
 import numpy as np
@@ -53,12 +59,6 @@ from std_msgs.msg import Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
-
-from mpemda_ros import conversions, urdf
-from mpemda_ros.node import parameters, planning
-from mpemda_ros.node.inputs import InputStore
-from mpemda_ros.node.parameters import NODE_NAME
-from mpemda_ros.node.worker import GC_NO_AUTOMATIC_FULL, Worker
 
 #: Reliable, transient local, depth 1: late joiners (RViz, controllers) get the last plan.
 LATCHED_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
@@ -90,7 +90,8 @@ OBSTACLES_SEEN = 64
 
 
 def own_qos(profile: QoSProfile) -> QoSProfile:
-    """Return a copy of a shared profile for one publisher or subscription.
+    """
+    Return a copy of a shared profile for one publisher or subscription.
 
     rclpy applies the ``qos_overrides.*`` parameters to the profile object it is given, in
     place (``qos_overriding_options._override_qos_policy_with_param``): the module's
@@ -135,7 +136,8 @@ class _NodeOutput(planning.Output):
         self._description: Optional[str] = None
 
     def publish(self, publisher: object, msg: object) -> None:
-        """Publish ``msg``; a publisher whose context is already shut down is not an error.
+        """
+        Publish ``msg``; a publisher whose context is already shut down is not an error.
 
         Publishing on a shut-down context raises rclpy's RCLError ("publisher's context is
         invalid", e.g. ros-visualization/interactive_markers issue 88). It happens here
@@ -155,7 +157,8 @@ class _NodeOutput(planning.Output):
         return self._node.get_clock().now().to_msg()
 
     def log(self, level: str, text: str) -> None:
-        """Log ``text`` with the node's logger.
+        """
+        Log ``text`` with the node's logger.
 
         One call per severity: rclpy's logger keys its state on the calling line and
         raises ValueError when one line logs at two severities.
@@ -177,7 +180,8 @@ class _NodeOutput(planning.Output):
         self.publish(self.pub_diagnostics, msg)
 
     def publish_path(self, path: np.ndarray, frame_id: str, stamp_ns: int) -> None:
-        """Publish the path, stamped with the newest input it answers.
+        """
+        Publish the path, stamped with the newest input it answers.
 
         That is the header stamp of the goal_pose, obstacles or obstacle_cloud message,
         or the node's clock at receipt for a parameter change or ``~/replan``: clients can
@@ -214,7 +218,8 @@ class _NodeOutput(planning.Output):
 
 
 class PlannerShell:
-    """The node's interface, shared by :class:`PlannerNode` and the managed node.
+    """
+    The node's interface, shared by :class:`PlannerNode` and the managed node.
 
     A mixin of an rclpy ``Node`` (or ``LifecycleNode``): :meth:`declare_planner` declares
     the parameters and installs the parameter callbacks; :meth:`create_interface` makes the
@@ -231,13 +236,15 @@ class PlannerShell:
         What the worker runs for each request.
     worker : Worker or None
         The planning thread (None while not planning).
+
     """
 
     store: Optional[InputStore] = None
     worker: Optional[Worker] = None
 
     def declare_planner(self) -> Dict[str, object]:
-        """Declare the parameters and install the parameter callbacks; return the values.
+        """
+        Declare the parameters and install the parameter callbacks; return the values.
 
         A whole number given for a double (``-p n:=2``, a params file's ``n: 2``) is that
         double: at start-up in the overrides before they are declared, later in the pre-set
@@ -261,7 +268,8 @@ class PlannerShell:
                                      qos_overriding_options=QOS_OVERRIDES)
 
     def create_interface(self, settings: Dict[str, object]) -> None:
-        """Create the store, the publishers, subscriptions, services, timers and the worker.
+        """
+        Create the store, the publishers, subscriptions, services, timers and the worker.
 
         Raises ValueError (invalid parameters) or OSError (scene file) with the reason.
         """
@@ -356,7 +364,8 @@ class PlannerShell:
 
     def _check_parameters(self, params: List[Parameter]
                           ) -> SetParametersResult:
-        """Validate a parameter change (on-set callback): no side effect on the node.
+        """
+        Validate a parameter change (on-set callback): no side effect on the node.
 
         The validated change (with the scene of a newly set scene_file, loaded to validate
         it) is kept for :meth:`_apply_parameters`, which rclpy calls right after this one
@@ -390,7 +399,8 @@ class PlannerShell:
         self._update_timers()
 
     def _update_timers(self) -> None:
-        """Run the stream timer only while streaming, the cloud watchdog only while watching.
+        """
+        Run the stream timer only while streaming, the cloud watchdog only while watching.
 
         Every executor wake-up holds the GIL for ~0.7 ms (rclpy's Python executor), time
         the worker loses while planning: an idle node wakes once a second, not 31 times.
@@ -498,7 +508,8 @@ class PlannerShell:
 
     def _on_plan(self, request: GetPlan.Request, response: GetPlan.Response
                  ) -> GetPlan.Response:
-        """Plan to the request's goal without publishing anything (``~/plan``).
+        """
+        Plan to the request's goal without publishing anything (``~/plan``).
 
         Runs in its own callback group (see :meth:`create_interface`); the published plan,
         the motion and the inputs stay as they are. An empty path answers a request that
@@ -553,7 +564,8 @@ class PlannerShell:
 
 
 class PlannerNode(PlannerShell, Node):
-    """The rclpy node ``mpemda_planner``: plans from its construction to its destruction.
+    """
+    The rclpy node ``mpemda_planner``: plans from its construction to its destruction.
 
     See :class:`PlannerShell` for its attributes.
     """
@@ -588,7 +600,8 @@ def wants_help(argv: Sequence[str]) -> bool:
 
 def main(args: Optional[List[str]] = None, exit_process: bool = True,
          node_class: type = PlannerNode, program: str = 'planner') -> int:
-    """Run the node until Ctrl-C or SIGTERM; exit with code 0 on a clean stop, 1 on bad input.
+    """
+    Run the node until Ctrl-C or SIGTERM; exit with code 0 on a clean stop, 1 on bad input.
 
     ``node_class`` is :class:`PlannerNode` (executable ``planner``) or the managed node
     (``managed_planner``, :mod:`mpemda_ros.node.managed`). ``-h``/``--help`` prints the
