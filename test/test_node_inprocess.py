@@ -13,16 +13,17 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from mpemda_ros import conversions as conv
-from mpemda_ros import follow, node as node_mod, scene as scene_mod, sweep
+from mpemda_ros import follow, node as node_mod, pipeline, scene as scene_mod, sweep
 from mpemda_ros.node import core, worker as worker_mod
-from mpemda_ros.problem import PlanResult, PlanStatus
+from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
 from nav_msgs.msg import Path
 import numpy as np
 import pytest
 import rclpy
 import rclpy.executors
 from ros_helpers import (check_plan, NODE, paper_scene, path_of, planner_in_process,
-                         point_at_x, sphere_marker, TIMEOUT, wait_idle, wait_until)
+                         point_at_x, sphere_marker, status_values, TIMEOUT, wait_idle,
+                         wait_until)
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
@@ -553,3 +554,55 @@ def test_infeasible_goal_keeps_plan(fresh):
                          DiagnosticStatus.ERROR)
     assert status is not None
     assert client.count('path') == after
+
+
+def _blob_on_the_path(client, x, seed):
+    """Publish a 400-point cloud blob on the current path at ``x``; return its points."""
+    centre = point_at_x(path_of(client.latest('path')), x)
+    points = centre + np.random.default_rng(seed).normal(scale=0.3, size=(400, 3))
+    client.cloud_pub.publish(conv.xyz_to_pointcloud2(points, 'world'))
+    return points
+
+
+def test_fallback_finds_the_detour_that_the_configured_variant_misses(fresh):
+    """
+    ES3 n = 1.2 alone violates a limit around a blob; its fallback publishes a detour.
+
+    Independent truth: the same problem planned in process without the fallback is not
+    feasible, and the published path keeps the clearance of the blob (check_plan).
+    """
+    planner, client = fresh
+    after = client.count('path')
+    assert all(r.successful for r in client.set_parameters(n=1.2))
+    assert client.wait('path', after) is not None and wait_idle(planner)
+    after, diag = client.count('path'), client.count('diagnostics')
+    points = _blob_on_the_path(client, 13.0, seed=0)
+    msg = client.wait('path', after, timeout=3 * TIMEOUT)
+    assert msg is not None, 'no detour published'
+    cloud = scene_mod.PointCloud(points=points, inflation=0.1, name='blob')
+    scene = paper_scene()
+    blobbed = scene.replace(obstacles=scene.obstacles + (cloud,))
+    check_plan(path_of(msg), [20, 0, 0], blobbed)
+    status = client.wait('diagnostics', diag, lambda m: m.status and status_values(
+        m.status[0]).get('fallback') == 'True')
+    assert status is not None, 'the diagnostics do not say the path came from the fallback'
+    values = status_values(status.status[0])
+    assert values['requested_variant'] == 'ES3' and values['status'] == 'SUCCEEDED'
+    assert values['variant'] != '' and values['stage'] in ('mpemda', 'complete', 'refine')
+    alone = pipeline.plan(PlanningProblem.from_scene(blobbed, PlannerConfig.from_flat(
+        variant='ES3', n=1.2, body_clearance=False, fallback=False)))
+    assert not alone.succeeded
+
+
+def test_without_fallback_the_variant_keeps_the_last_plan(fresh):
+    """fallback: false reports the configured variant's failure and publishes nothing new."""
+    planner, client = fresh
+    after = client.count('path')
+    assert all(r.successful for r in client.set_parameters(n=1.2, fallback=False))
+    assert client.wait('path', after) is not None and wait_idle(planner)
+    after, diag = client.count('path'), client.count('diagnostics')
+    _blob_on_the_path(client, 13.0, seed=0)
+    status = client.wait('diagnostics', diag, lambda m: m.status and status_values(
+        m.status[0]).get('status') in ('LIMIT_VIOLATED', 'COLLISION', 'ORBITING'))
+    assert status is not None
+    assert wait_idle(planner) and client.count('path') == after
