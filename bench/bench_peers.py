@@ -8,7 +8,7 @@ The problem is the paper's: the planned part starts at the end of the straight f
 (7, 0, 0) and ends at the goal (20, 0, 0), in the free box x in [7, 21], y in [-4, 6],
 z in [-3, 4] (the walls). The OMPL set-up is bench/ompl_peers.py's, which bench_scenes.py
 shares: RealVectorStateSpace(3), a state is valid when our exact
-``scene.distance(point) > c`` (c = 0.6, and 0.95 as in issue 7's reference: a margin that
+``scene.distance(point) > c`` (c = 0.6, and 0.95 as in the earlier reference runs: a margin that
 leaves room for J), a motion is valid when sphere tracing on that exact distance never
 comes within ``ompl_peers.SPHERE_EPS`` of c (no sampling gap: d_obs >= c along the whole
 segment). RRTConnect stops at its first solution, BIT* runs its full budget (1 s; and

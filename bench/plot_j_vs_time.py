@@ -1,5 +1,5 @@
 """
-Plot J x 100 against planning time for ours and the OMPL peers (issue 9, item 5).
+Plot J x 100 against planning time for ours and the OMPL peers.
 
 Reads bench/results/peers.json (written by bench_peers.py) and draws one point per planner
 (median time, median and best J x 100 of its runs) with mpemda_ros.refine.plot_J_vs_time.

@@ -1,5 +1,5 @@
 """
-Soak and shutdown runs of the planner node in its own process (issue 8).
+Soak and shutdown runs of the planner node in its own process.
 
 Soak: the console script ``planner`` runs in a child process; this process loads it from
 another DDS participant with obstacle updates at 50 Hz (a sphere moving beside the path),

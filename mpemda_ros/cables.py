@@ -1,7 +1,7 @@
 """
 Cable routing model of the cable-driven arm: cable lengths and slider displacements.
 
-Model (shared/design.md, "Cables"; paper Section II.A)
+Model (docs/interface.md, "The cable model"; paper Section II.A)
 --------------------------------------------------------
 * Link i (1..N) is pulled by ``per_link`` cables (C) anchored on its proximal disc at
   radius r = ``radius``, at the angles ``phi_ik = 2 pi k / C + (i - 1) * stagger``

@@ -1,7 +1,7 @@
 """
 Follow-the-leader motion of the hyper-redundant arm along a polyline path.
 
-Model (shared/design.md, "The manipulator model"; paper Section II.A, Eq. 1)
+Model (docs/interface.md, "The manipulator model"; paper Section II.A, Eq. 1)
 -------------------------------------------------------------------------------
 * N links of length L. Joint 0 sits on the platform, which runs on a rail along +X through
   the start point; joints 1..N are the link ends, joint N is the tip.

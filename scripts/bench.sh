@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The benchmarks of issue 7 in one command: set up, then run every bench/bench_*.py and
+# The benchmarks in one command: set up, then run every bench/bench_*.py and
 # write bench/results/*.json and the combined bench/results/README.md (tables + machine).
 #   bash scripts/bench.sh            full run (~10 min on 2 cores, and ~30 min of scene families)
 #   bash scripts/bench.sh --quick    fewer repeats and smaller cases (~3 min, and ~5 min)

@@ -1,4 +1,4 @@
-"""Tests of the four APF baselines (mpemda_ros.planners.apf), issue 4 item 4."""
+"""Tests of the four APF baselines (mpemda_ros.planners.apf)."""
 
 import time
 
