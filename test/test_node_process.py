@@ -58,7 +58,7 @@ class PlannerProcess:
         """Kill the process if it still runs (test cleanup)."""
         if self.process.poll() is None:
             self.process.kill()
-            self.process.communicate()
+            self.stdout, self.stderr = self.process.communicate()
 
 
 @pytest.fixture(scope='module')
@@ -83,8 +83,7 @@ def _startup(client, process):
     msg = client.wait('path', after, timeout=STARTUP_TIMEOUT)
     if msg is None:
         process.kill()
-        pytest.fail('no startup plan from the node process; stderr:\n' +
-                    process.process.stderr.read())
+        pytest.fail('no startup plan from the node process; stderr:\n' + process.stderr)
     assert client.wait_matched(), 'planner services and subscriptions not discovered'
     return msg
 
@@ -226,9 +225,10 @@ def test_process_bad_params_file_value_exits_cleanly(tmp_path):
 
 def test_process_sigint_while_planning_exits_within_a_second(client):
     # AUTO sweeps the whole n grid: the stop must cancel it, not wait for it.
-    # 3 x 1001 ES walks: planning lasts seconds however fast the planner gets.
+    # 3 x 1001 ES walks: planning lasts seconds however fast the planner gets (the time
+    # budget is raised so that it does not end the sweep first).
     sweep = [1.0, 3.0, 0.002]
-    process = PlannerProcess('--ros-args', '-p', 'variant:=AUTO',
+    process = PlannerProcess('--ros-args', '-p', 'variant:=AUTO', '-p', 'time_budget:=60.0',
                              '-p', 'n_sweep:=[%s]' % ', '.join(str(v) for v in sweep))
     try:
         # The startup plan (the same sweep) first: the plan the signal must cancel then
