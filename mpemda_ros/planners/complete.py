@@ -599,13 +599,23 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
     best: Optional[_Outcome] = None
     level = 0
     exhausted: List[int] = []
+
+    def run(run_level: int, run_clearance: float, run_turn: float,
+            weight: float = 1.0) -> _Outcome:
+        """Search the lattice of ``run_turn`` at ``run_level`` once and record the run."""
+        lattice = build_lattice(float(cfg.robot.link_length), run_turn, run_level)
+        outcome = search.run(lattice, run_level, run_clearance, weight)
+        info['runs'].append(_run_info(run_level, run_clearance, run_turn, outcome))
+        return outcome
+
+    def cancelled() -> PlanResult:
+        return _result(PlanStatus.CANCELLED, 'cancelled by the caller after %d expansions'
+                       % search.expanded, started, search, info)
+
     for level in range(LEVELS):
-        lattice = build_lattice(float(cfg.robot.link_length), turn, level)
-        outcome = search.run(lattice, level, clearance, FIRST_WEIGHT)
-        info['runs'].append(_run_info(level, clearance, turn, outcome))
+        outcome = run(level, clearance, turn, FIRST_WEIGHT)
         if outcome.status == 'cancelled':
-            return _result(PlanStatus.CANCELLED, 'cancelled by the caller after %d expansions'
-                           % search.expanded, started, search, info)
+            return cancelled()
         if outcome.status == 'found':
             best = outcome
             info['first_feasible_ms'] = (time.perf_counter() - started) * 1e3
@@ -638,12 +648,9 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
         if (round(run_clearance, 9), round(run_turn, 9), run_level) in done:
             continue
         done.add((round(run_clearance, 9), round(run_turn, 9), run_level))
-        lattice = build_lattice(float(cfg.robot.link_length), run_turn, run_level)
-        outcome = search.run(lattice, run_level, run_clearance)
-        info['runs'].append(_run_info(run_level, run_clearance, run_turn, outcome))
+        outcome = run(run_level, run_clearance, run_turn)
         if outcome.status == 'cancelled':
-            return _result(PlanStatus.CANCELLED, 'cancelled by the caller after %d expansions'
-                           % search.expanded, started, search, info)
+            return cancelled()
         if outcome.status == 'found':
             best = outcome
             search.bound.best_J = best.metrics.J
