@@ -124,26 +124,40 @@ def test_the_installed_managed_planner_runs_the_lifecycle():
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             with spinning(context, [client.node]):
-                assert change.wait_for_service(timeout_sec=3 * TIMEOUT)
-                # A service is "ready" once the client's requests reach it; its responses
-                # may still be dropped until the reply channel is matched too: retry calls
-                # without effect (get_state; activate, not available while unconfigured).
-                assert _first_response(client, get, GetState.Request()).current_state.id == \
-                    State.PRIMARY_STATE_UNCONFIGURED
-                assert not _first_response(client, change, ChangeState.Request(
-                    transition=Transition(id=Transition.TRANSITION_ACTIVATE))).success
-                assert _change(client, change, Transition.TRANSITION_CONFIGURE)
-                assert _change(client, change, Transition.TRANSITION_ACTIVATE)
-                msg = client.wait('path', 0, timeout=3 * TIMEOUT)
-                assert msg is not None
-                check_plan(path_of(msg), [20.0, 0.0, 0.0], paper_scene())
-                assert _change(client, change, Transition.TRANSITION_DEACTIVATE)
-                assert _state(client, get) == State.PRIMARY_STATE_INACTIVE
+                _drive_installed(client, change, get)
             process.send_signal(signal.SIGTERM)
             _, stderr = process.communicate(timeout=10.0)
             assert process.returncode == 0, stderr
             assert 'Traceback' not in stderr
+        except AssertionError as error:
+            # Say whether the process still ran, and what it printed.
+            alive = process.poll() is None
+            if alive:
+                process.kill()
+            _, stderr = process.communicate()
+            raise AssertionError('%s\n(managed_planner %s; its stderr:)\n%s' % (
+                error, 'was running' if alive else 'had exited with %s' % process.returncode,
+                stderr)) from error
         finally:
             if process.poll() is None:
                 process.kill()
                 process.communicate()
+
+
+def _drive_installed(client, change, get):
+    """Drive the installed managed planner through its lifecycle (see the test above)."""
+    assert change.wait_for_service(timeout_sec=3 * TIMEOUT)
+    # A service is "ready" once the client's requests reach it; its responses may still be
+    # dropped until the reply channel is matched too: retry calls without effect
+    # (get_state; activate, not available while unconfigured).
+    assert _first_response(client, get, GetState.Request()).current_state.id == \
+        State.PRIMARY_STATE_UNCONFIGURED
+    assert not _first_response(client, change, ChangeState.Request(
+        transition=Transition(id=Transition.TRANSITION_ACTIVATE))).success
+    assert _change(client, change, Transition.TRANSITION_CONFIGURE)
+    assert _change(client, change, Transition.TRANSITION_ACTIVATE)
+    msg = client.wait('path', 0, timeout=3 * TIMEOUT)
+    assert msg is not None
+    check_plan(path_of(msg), [20.0, 0.0, 0.0], paper_scene())
+    assert _change(client, change, Transition.TRANSITION_DEACTIVATE)
+    assert _state(client, get) == State.PRIMARY_STATE_INACTIVE
