@@ -21,7 +21,6 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from ros_helpers import (check_plan, Client, NO_EXECUTABLE, paper_scene, path_of,
                          planner_executable, point_at_x, sphere_marker)
-from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -228,15 +227,15 @@ def test_process_sigint_while_planning_exits_within_a_second(client):
     # 3 x 1001 ES walks: planning lasts seconds however fast the planner gets (the time
     # budget is raised so that it does not end the sweep first).
     sweep = [1.0, 3.0, 0.002]
-    process = PlannerProcess('--ros-args', '-p', 'variant:=AUTO', '-p', 'time_budget:=60.0',
-                             '-p', 'n_sweep:=[%s]' % ', '.join(str(v) for v in sweep))
+    process = PlannerProcess()
     try:
-        # The startup plan (the same sweep) first: the plan the signal must cancel then
-        # starts when ~/replan asks for it, however long discovery took.
+        # The startup plan (the default, fast ES3) first; then the sweep, which the signal
+        # must cancel, starts when the parameters ask for it, however long discovery took.
         _startup(client, process)
-        assert np.allclose(list(client.get_parameter('n_sweep')), sweep)
         paths = client.count('path')
-        assert client.call(client.replan_client, Trigger.Request()).success
+        assert all(r.successful for r in client.set_parameters(
+            variant='AUTO', time_budget=60.0, n_sweep=sweep))
+        assert np.allclose(list(client.get_parameter('n_sweep')), sweep)
         time.sleep(0.2)
         code, seconds = process.stop(signal.SIGINT)
     finally:
