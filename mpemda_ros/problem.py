@@ -355,6 +355,13 @@ class PlanningProblem:
     goal_direction : ndarray, shape (3,), optional
         Approach direction at the goal (the goal pose's x axis) for ES2/VS2; None uses
         ``config.readings.first_direction``.
+    committed : ndarray, shape (M, 3), optional
+        The committed prefix beyond the straight feed (online replanning on a moving arm):
+        the points of the current path after the knee, in path order, M >= 1. Its last row
+        is the junction where the newly planned part begins, entered along the direction of
+        the last prefix segment (:attr:`junction`, :attr:`junction_direction`). None is the
+        paper's problem: the junction is the knee, entered along +X. Build it with
+        :func:`cut_path` or :meth:`continuing`.
 
     """
 
@@ -364,6 +371,7 @@ class PlanningProblem:
     straight_length: float
     config: PlannerConfig = PlannerConfig()
     goal_direction: Optional[np.ndarray] = None
+    committed: Optional[np.ndarray] = None
 
     @classmethod
     def from_scene(cls, scene: Scene, config: Optional[PlannerConfig] = None,
@@ -390,6 +398,73 @@ class PlanningProblem:
     def knee(self) -> np.ndarray:
         """End of the straight feed, where the planned part begins, shape (3,)."""
         return np.asarray(self.start, float) + np.array([self.straight_length, 0.0, 0.0])
+
+    @property
+    def junction(self) -> np.ndarray:
+        """
+        Return where the planned part begins, shape (3,).
+
+        The knee, or with a committed prefix its last row.
+        """
+        if self.committed is None:
+            return self.knee
+        return np.array(np.asarray(self.committed, float)[-1], float)
+
+    @property
+    def junction_direction(self) -> np.ndarray:
+        """
+        Return the unit incoming direction at the junction, shape (3,).
+
+        +X (the straight feed) without a committed prefix, else the direction of the last
+        prefix segment: the axis of the first planned point's selection range
+        (2 psi_max / (n + 1) about it, :func:`mpemda_ros.selection.first_point_angle`).
+        """
+        if self.committed is None:
+            return np.array([1.0, 0.0, 0.0])
+        prefix = self.prefix
+        delta = prefix[-1] - prefix[-2]
+        return delta / float(np.linalg.norm(delta))
+
+    @property
+    def prefix(self) -> np.ndarray:
+        """
+        Return the fixed part of every path: start, knee and the committed rows, (K, 3).
+
+        A row equal to its predecessor (the knee of a zero straight feed) is left out, as
+        :func:`assemble_path` leaves it out, so a planned path begins with these rows.
+        """
+        return _distinct_rows(self._prefix_parts())
+
+    @property
+    def prefix_length(self) -> float:
+        """
+        Return the arc length of the prefix from the start point.
+
+        ``straight_length`` plus the length of the committed polyline from the knee; it is
+        part of P_long (Eq. 8) of every path of the problem.
+        """
+        if self.committed is None:
+            return float(self.straight_length)
+        rows = np.vstack([self.knee[None, :], np.asarray(self.committed, float)])
+        return float(self.straight_length) + _polyline_length(rows)
+
+    def continuing(self, path: np.ndarray, arc_length: float) -> 'PlanningProblem':
+        """
+        Return this problem with the prefix of ``path`` up to ``arc_length`` committed.
+
+        ``path`` is a whole path of this problem's start and straight feed (as
+        ``PlanResult.path``); the committed rows are :func:`cut_path`'s (None, the whole
+        planned part free, while the tip is on the straight feed).
+        """
+        return dataclasses.replace(
+            self, committed=cut_path(path, arc_length, self.straight_length))
+
+    def _prefix_parts(self) -> list:
+        """Return [start, knee(, committed)] as (k, 3) arrays."""
+        parts = [np.asarray(self.start, float)[None, :], self.knee[None, :]]
+        if self.committed is not None:
+            parts.append(np.asarray(self.committed, float).reshape(-1, 3))
+        return parts
 
     @property
     def length_bounds(self) -> Tuple[float, float]:
@@ -419,8 +494,28 @@ class PlanningProblem:
             if direction.shape != (3,) or not np.all(np.isfinite(direction)) or \
                     np.linalg.norm(direction) < 1e-9:
                 return 'goal_direction must be a non-zero finite 3-vector'
+        if self.committed is not None:
+            reason = self._committed_reason()
+            if reason:
+                return reason
+            if np.linalg.norm(np.asarray(self.goal, float) - self.junction) < 1e-9:
+                return 'the goal coincides with the end of the committed prefix'
         if np.linalg.norm(np.asarray(self.goal, float) - self.knee) < 1e-9:
             return 'the goal coincides with the end of the straight feed'
+        return None
+
+    def _committed_reason(self) -> Optional[str]:
+        """Return None when ``committed`` is a valid prefix, else the reason it is not."""
+        rows = np.asarray(self.committed, dtype=float)
+        if rows.ndim != 2 or rows.shape[1] != 3 or len(rows) < 1:
+            return 'committed must be an (M, 3) array with M >= 1, got shape %s' % (
+                rows.shape,)
+        if not np.all(np.isfinite(rows)):
+            return 'committed must hold finite points'
+        steps = np.linalg.norm(np.diff(np.vstack([self.knee[None, :], rows]), axis=0), axis=1)
+        if np.any(steps <= PREFIX_TOLERANCE):
+            return 'committed has a segment shorter than %g (repeated point %d)' % (
+                PREFIX_TOLERANCE, int(np.argmax(steps <= PREFIX_TOLERANCE)))
         return None
 
 
@@ -531,14 +626,17 @@ class PlanResult:
 
 def assemble_path(problem: PlanningProblem, planned: np.ndarray, forward: bool) -> np.ndarray:
     """
-    Return the whole path start -> knee -> planned points -> goal, shape (K, 3).
+    Return the whole path start -> knee -> committed rows -> planned points, shape (K, 3).
+
+    The planned points end on the goal (or, on failure, where the planner stopped).
 
     Parameters
     ----------
     problem : PlanningProblem
-        Gives start, knee and goal.
+        Gives start, knee and the committed prefix.
     planned : ndarray, shape (P, 3)
-        The discrete points in planning order (forward: knee first; backward: goal first).
+        The discrete points in planning order (forward: the junction first; backward: the
+        goal first).
     forward : bool
         Planning direction; backward points are reversed.
 
@@ -546,9 +644,70 @@ def assemble_path(problem: PlanningProblem, planned: np.ndarray, forward: bool) 
     pts = np.asarray(planned, float)
     if not forward:
         pts = pts[::-1]
-    start = np.asarray(problem.start, float)[None, :]
-    parts = [start, problem.knee[None, :], pts]
+    return _distinct_rows(problem._prefix_parts() + [pts])
+
+
+#: Committed rows closer than this to their predecessor are rejected, and a cut within it
+#: of a vertex ends on that vertex (the junction direction needs a segment of some length).
+PREFIX_TOLERANCE = 1e-9
+
+
+def cut_path(path: np.ndarray, arc_length: float,
+             straight_length: Optional[float] = None) -> Optional[np.ndarray]:
+    """
+    Return the committed rows of a whole path up to an arc length, shape (M, 3), or None.
+
+    The rows are the vertices of ``path`` after the knee that lie before ``arc_length``
+    (measured from ``path[0]`` along the path), then the point at ``arc_length``,
+    interpolated on its segment (a vertex within :data:`PREFIX_TOLERANCE` of it ends the
+    rows instead). An arc length beyond the path's end cuts at its last point.
+
+    Parameters
+    ----------
+    path : ndarray, shape (K, 3)
+        A whole path as ``PlanResult.path``: start, knee, then the rest.
+    arc_length : float
+        s, the arc length from ``path[0]`` (the tip's arc position, say).
+    straight_length : float, optional
+        The straight feed's length; None takes the length of the first segment (start to
+        knee), which is the feed when it is not zero.
+
+    Returns
+    -------
+    ndarray or None
+        None when s is within the straight feed (s <= straight_length +
+        :data:`PREFIX_TOLERANCE`): nothing beyond the knee is committed.
+
+    """
+    pts = np.asarray(path, float).reshape(-1, 3)
+    if len(pts) < 2:
+        return None
+    arcs = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    feed = float(arcs[1]) if straight_length is None else float(straight_length)
+    s = min(float(arc_length), float(arcs[-1]))
+    if not s > feed + PREFIX_TOLERANCE:
+        return None
+    # The vertices after the knee: the knee is the vertex at arc length ``feed``.
+    first = int(np.searchsorted(arcs, feed + PREFIX_TOLERANCE, side='right'))
+    last = int(np.searchsorted(arcs, s - PREFIX_TOLERANCE, side='left'))
+    rows = pts[first:last]
+    segment = min(max(int(np.searchsorted(arcs, s, side='left')), 1), len(pts) - 1)
+    span = float(arcs[segment] - arcs[segment - 1])
+    t = (s - float(arcs[segment - 1])) / span if span > 0.0 else 1.0
+    point = pts[segment - 1] + min(max(t, 0.0), 1.0) * (pts[segment] - pts[segment - 1])
+    if last < len(pts) and abs(float(arcs[last]) - s) <= PREFIX_TOLERANCE:
+        point = pts[last]
+    return np.vstack([rows, point[None, :]])
+
+
+def _distinct_rows(parts: list) -> np.ndarray:
+    """Return the stacked parts without rows within 1e-12 of their predecessor."""
     path = np.vstack(parts)
     keep = np.ones(len(path), bool)
     keep[1:] = np.linalg.norm(np.diff(path, axis=0), axis=1) > 1e-12
     return path[keep]
+
+
+def _polyline_length(rows: np.ndarray) -> float:
+    """Return the length of a polyline (K, 3)."""
+    return float(np.sum(np.linalg.norm(np.diff(rows, axis=0), axis=1)))
