@@ -56,8 +56,9 @@ class CompletionBound:
     away; the path it would end with passes through every discrete point chosen so far.
     Hence, by the triangle inequality and because min d_obs is a minimum along the path:
 
-    * P_long >= |start - knee| + travelled + remaining (the planned part runs from the knee
-      to the goal, in either planning direction);
+    * P_long >= |start - knee| + committed + travelled + remaining (the planned part runs
+      from the junction, the knee or the end of the committed prefix of length
+      ``committed``, to the goal, in either planning direction);
     * min d_obs <= the smallest d_obs at the chosen points (the lower bound of
       :func:`~mpemda_ros.evaluation.path_min_distance` cannot exceed any sampled distance);
     * max psi >= ``max_psi_low``, 0 or the largest deflection at the vertex events that the
@@ -76,7 +77,9 @@ class CompletionBound:
     def __init__(self, problem: PlanningProblem) -> None:
         cfg = problem.config
         self.best_J = 0.0
-        self._feed = float(np.linalg.norm(problem.knee - np.asarray(problem.start, float)))
+        # The prefix before the planned part: the straight feed and the committed rows.
+        self._feed = float(np.linalg.norm(problem.knee - np.asarray(problem.start, float))) + \
+            problem.committed_length
         self._low, self._high = problem.length_bounds
         self._psi_limit = float(cfg.robot.psi_limit_deg)
         self._clearance = float(cfg.robot.clearance)

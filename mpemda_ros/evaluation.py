@@ -22,9 +22,10 @@ Honest evaluation of a path, shared by every planner (Eq. 8, Table 4).
   past its straight feed before the tip reaches the goal).
 """
 
-from typing import Optional, Sequence, Tuple
+import math
+from typing import Any, Optional, Sequence, Tuple
 
-from mpemda_ros import follow, sweep
+from mpemda_ros import follow, selection, sweep
 from mpemda_ros.problem import PathMetrics, PlanningProblem
 import numpy as np
 
@@ -60,6 +61,40 @@ def path_min_distance(scene, path: np.ndarray, spacing: float = PATH_SPACING) ->
     if len(path) == 1:
         return float(scene.distance(path)[0])
     return float(np.min(scene.segment_distance(path[:-1], path[1:], spacing)))
+
+
+def junction_in_range(along: Any, length: Any, cos_junction: Any) -> Any:
+    """
+    Return whether first planned steps (seen forward, from the junction) are in range.
+
+    A step of length ``length`` whose component along the junction direction (+X, the
+    straight feed's, or the last committed segment's) is ``along`` must lie within the
+    first point's range 2 psi_max / (n + 1) about it (arccos ``cos_junction``; -inf: no
+    junction); a zero step counts as in range. Plain numbers or arrays.
+    """
+    close = length < 1e-12
+    return close | (along / np.where(close, 1.0, length) >= cos_junction - 1e-9)
+
+
+def first_step_in_range(problem: PlanningProblem, path: np.ndarray, n: float = 1.0) -> bool:
+    """
+    Return whether a path's first planned segment lies in the junction's selection range.
+
+    The path begins with ``problem.prefix``; its next segment, from ``problem.junction``,
+    must make at most the first point's angle 2 psi_max / (n + 1) (Eq. 9-14's range of the
+    first discrete point, :func:`mpemda_ros.selection.first_point_angle`) with
+    ``problem.junction_direction``. n = 1 is the widest range (psi_max). A path that ends
+    at the junction counts as in range.
+    """
+    path = np.asarray(path, float).reshape(-1, 3)
+    index = len(problem.prefix) - 1
+    if index + 1 >= len(path):
+        return True
+    delta = path[index + 1] - problem.junction
+    limit = float(selection.first_point_angle(
+        float(n), math.radians(problem.config.robot.psi_max_deg)))
+    return bool(junction_in_range(float(delta @ problem.junction_direction),
+                                  float(np.linalg.norm(delta)), math.cos(limit)))
 
 
 def objective_J(P_long: float, max_psi_deg: float, min_d_obs: float,

@@ -443,10 +443,15 @@ class PlanningProblem:
         ``straight_length`` plus the length of the committed polyline from the knee; it is
         part of P_long (Eq. 8) of every path of the problem.
         """
+        return float(self.straight_length) + self.committed_length
+
+    @property
+    def committed_length(self) -> float:
+        """Return the arc length of the committed polyline from the knee (0 without one)."""
         if self.committed is None:
-            return float(self.straight_length)
+            return 0.0
         rows = np.vstack([self.knee[None, :], np.asarray(self.committed, float)])
-        return float(self.straight_length) + _polyline_length(rows)
+        return _polyline_length(rows)
 
     def continuing(self, path: np.ndarray, arc_length: float) -> 'PlanningProblem':
         """

@@ -37,6 +37,12 @@ Method
      segment; its gradient by vectorised central differences (d is 1-Lipschitz and smooth
      away from the medial axes, where the minimum never sits).
    * The straight feed before the anchor is fixed: its clearance caps ``t_d``.
+   * With a committed prefix (``problem.committed``) the anchor is the junction, the end
+     of the prefix, and the whole prefix stays fixed (the arm is moving along it); the
+     virtual points behind the anchor run along ``-problem.junction_direction``, and a
+     result whose first planned segment leaves the junction's widest selection range
+     (psi_max about that direction, :func:`mpemda_ros.evaluation.first_step_in_range`) is
+     not accepted.
 3. **Verify.** The optimum is evaluated with ``evaluate_path(problem, path, body=True)``:
    true max psi over the whole motion, min d_obs along every segment, whole-body clearance.
    It is accepted only when every constraint that the input met still holds, J does not
@@ -63,7 +69,7 @@ import threading
 import time
 from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple
 
-from mpemda_ros.evaluation import evaluate_path, path_length
+from mpemda_ros.evaluation import evaluate_path, first_step_in_range, path_length
 from mpemda_ros.problem import PathMetrics, PlanningProblem
 import numpy as np
 from threadpoolctl import ThreadpoolController
@@ -226,6 +232,9 @@ class _Surrogate:
         self.psi_limit = math.radians(cfg.robot.psi_limit_deg)
         self.clearance = cfg.robot.clearance
         self.prefix_min_d = prefix_min_d
+        # The virtual points behind the anchor: along -X, or back along the last committed
+        # segment with a committed prefix (None: the x components, as for +X).
+        self.back_axis = None if problem.committed is None else problem.junction_direction
         # Windows of three points at fractional vertex indices s, s + m, s + 2m (vertices
         # and segment midpoints); each point is a constant blend of two vertices (rows of
         # the blend matrices, shape (windows, n_full)).
@@ -251,8 +260,8 @@ class _Surrogate:
 
     def vertices(self, z: np.ndarray) -> np.ndarray:
         h = z[self.n_x] / self.K
-        back = self.anchor - h * np.arange(self.n_virtual, 0, -1)[:, None] * np.array(
-            [1.0, 0.0, 0.0])
+        back = self.anchor - h * np.arange(self.n_virtual, 0, -1)[:, None] * (
+            np.array([1.0, 0.0, 0.0]) if self.back_axis is None else self.back_axis)
         return np.vstack([back, self.anchor, z[:self.n_x].reshape(-1, 3), self.goal])
 
     def path(self, z: np.ndarray) -> np.ndarray:
@@ -265,7 +274,9 @@ class _Surrogate:
         out = np.zeros((rows, self.n_x + 3))
         out[:, :self.n_x] = g_v[:, self.n_virtual + 1:self.n_full - 1].reshape(rows, -1)
         k = np.arange(self.n_virtual, 0, -1)
-        out[:, self.n_x] = -(g_v[:, :self.n_virtual, 0] @ k) / self.K
+        behind = g_v[:, :self.n_virtual, 0] if self.back_axis is None else \
+            g_v[:, :self.n_virtual] @ self.back_axis
+        out[:, self.n_x] = -(behind @ k) / self.K
         return out
 
     # -- objective (minimised: -s log J, up to a constant) ----------------------------------
@@ -449,7 +460,16 @@ def _refine_feasible(problem, path_in, before, cancel, max_iter, time_limit_ms, 
                      started, keep) -> RefineResult:
     """Run the optimisation and the verification of :func:`refine_path` (feasible input)."""
     cfg = problem.config
-    anchor_index = _anchor_index(path_in, problem.straight_length)
+    if problem.committed is None:
+        anchor_index = _anchor_index(path_in, problem.straight_length)
+    else:
+        # The whole committed prefix is fixed: the planned part begins at the junction.
+        fixed = problem.prefix
+        anchor_index = len(fixed) - 1
+        if len(path_in) <= len(fixed) or \
+                not np.array_equal(path_in[:len(fixed)], fixed):
+            return keep('not refined: the path does not begin with the committed prefix',
+                        before)
     prefix = path_in[:anchor_index + 1]
     planned = path_in[anchor_index:]
     planned_length = path_length(planned)
@@ -518,6 +538,9 @@ def _refine_feasible(problem, path_in, before, cancel, max_iter, time_limit_ms, 
             continue
         after = evaluate_path(problem, candidate, body=True)
         reason = _acceptable(before, after, cfg.robot.clearance)
+        if reason is None and problem.committed is not None and \
+                not first_step_in_range(problem, candidate):
+            reason = 'the refined junction leaves the selection range'
         if reason is None:
             backed = '' if factor == 1.0 else '; backed off to %g' % factor
             how = '%s; %d segments of %.3f%s' % (note, count, z[sur.n_x] / count, backed)

@@ -7,6 +7,14 @@ returned path is ``assemble_path(problem, points, True)`` (start -> knee -> poin
 the MPE-MDA planners, and its honest evaluation is left to
 :func:`mpemda_ros.pipeline.plan`.
 
+With a committed prefix (``problem.committed``) the tip starts at the junction
+(``problem.junction``, the prefix's end) instead of the knee, and the junction obeys the
+widest selection range, psi_max (n = 1) about ``problem.junction_direction``: the descents
+turn their steps into that cone until they are ``output_spacing`` from the junction (so
+the first vertex of the thinned path lies in it), APF4's edges from the root and its
+shortcuts from the root stay in it, and a path whose first planned segment still leaves
+it ends LIMIT_VIOLATED. Without a prefix nothing changes (the paper's baselines).
+
 =======  ===========================================================================
 APF1     Classic attractive/repulsive APF (Khatib 1986), fixed-step gradient descent.
 APF2     Distance-corrected repulsion of Fan et al. [17] (the repulsive potential times
@@ -75,6 +83,8 @@ import math
 import time
 from typing import Callable, List, Optional, Tuple
 
+from mpemda_ros import selection
+from mpemda_ros.evaluation import first_step_in_range
 from mpemda_ros.problem import (
     assemble_path, CancelCallback, PlanningProblem, PlanResult, PlanStatus)
 import numpy as np
@@ -339,8 +349,48 @@ def _classic_gains(problem: PlanningProblem, params: ApfParams) -> Tuple[float, 
         return params.k_att, float(params.k_rep)
     c = max(problem.config.robot.clearance, 1e-3)
     c = min(c, 0.9 * params.influence)
-    rho0 = float(np.linalg.norm(np.asarray(problem.goal, float) - problem.knee))
+    rho0 = float(np.linalg.norm(np.asarray(problem.goal, float) - problem.junction))
     return params.k_att, params.k_att * rho0 * c * c / (1.0 / c - 1.0 / params.influence)
+
+
+class _JunctionCone:
+    """
+    The selection range of the junction of a committed prefix: psi_max about its direction.
+
+    The widest first-point range (n = 1, :func:`mpemda_ros.selection.first_point_angle`).
+    """
+
+    def __init__(self, problem: PlanningProblem) -> None:
+        self.origin = problem.junction
+        self.axis = problem.junction_direction
+        self.half = float(selection.first_point_angle(
+            1.0, math.radians(problem.config.robot.psi_max_deg)))
+        self.cos_half = math.cos(self.half)
+
+    def clip(self, direction: np.ndarray) -> np.ndarray:
+        """Return the unit ``direction`` turned onto the cone's rim if it lies outside."""
+        cosine = float(direction @ self.axis)
+        if cosine >= self.cos_half:
+            return direction
+        normal = direction - cosine * self.axis
+        size = float(np.linalg.norm(normal))
+        if size < 1e-12:
+            normal = selection.frame_from_axis(self.axis)[:, 0]
+        else:
+            normal = normal / size
+        return math.cos(self.half) * self.axis + math.sin(self.half) * normal
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Return which points (M, 3) lie in the cone from the junction, (M,) bool."""
+        delta = np.asarray(points, float).reshape(-1, 3) - self.origin
+        length = np.linalg.norm(delta, axis=1)
+        return (length < 1e-12) | (delta @ self.axis >= (self.cos_half - 1e-9) *
+                                   np.maximum(length, 1e-12))
+
+
+def _junction_cone(problem: PlanningProblem) -> Optional[_JunctionCone]:
+    """Return the junction's cone of a problem with a committed prefix, else None."""
+    return None if problem.committed is None else _JunctionCone(problem)
 
 
 class _Outcome:
@@ -366,9 +416,12 @@ class _Descent:
         self.params = params
         self.cancel = cancel
         self.goal = np.asarray(problem.goal, float)
-        self.points: List[np.ndarray] = [problem.knee.copy()]
+        self.points: List[np.ndarray] = [problem.junction.copy()]
         self.steps = 0
         self.keep: List[int] = [0]   # indices that thinning must keep
+        # With a committed prefix: the steps within output_spacing of the junction stay in
+        # its cone, so the thinned path's first vertex lies in it (a cone is convex).
+        self.cone = _junction_cone(problem)
 
     def run(self, start_index: int) -> _Outcome:
         """Descend from ``points[-1]``; stall detection only looks at points >= start_index."""
@@ -396,7 +449,11 @@ class _Descent:
             norm = float(np.linalg.norm(force))
             if not math.isfinite(norm) or norm < 1e-12:
                 return self._stall(start_index, 'zero force (an exact equilibrium)')
-            nxt = point + step * force / norm
+            if self.cone is not None and \
+                    np.linalg.norm(point - self.cone.origin) < prm.output_spacing:
+                nxt = point + step * self.cone.clip(force / norm)
+            else:
+                nxt = point + step * force / norm
             self.points.append(nxt)
             self.steps += 1
             history[count] = nxt
@@ -475,6 +532,10 @@ def _thin(points: List[np.ndarray], keep: List[int], spacing: float) -> np.ndarr
 def _result(problem: PlanningProblem, variant: str, status: PlanStatus, reason: str,
             points: np.ndarray, steps: int, started: float, info: dict) -> PlanResult:
     path = assemble_path(problem, np.asarray(points, float), True)
+    if problem.committed is not None and status is PlanStatus.SUCCEEDED and \
+            not first_step_in_range(problem, path):
+        status = PlanStatus.LIMIT_VIOLATED
+        reason = 'the junction with the committed prefix leaves the selection range'
     info = dict(info, discrete_points=len(points),
                 planner_ms=(time.perf_counter() - started) * 1e3)
     return PlanResult(status=status, reason=reason, variant=variant, n=None, path=path,
@@ -594,7 +655,7 @@ def plan_apf2(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
     """
     started = time.perf_counter()
     k_att, k_rep = _classic_gains(problem, params)
-    rho0 = float(np.linalg.norm(np.asarray(problem.goal, float) - problem.knee))
+    rho0 = float(np.linalg.norm(np.asarray(problem.goal, float) - problem.junction))
     field = ApfField(problem.scene, problem.goal, k_att, k_rep, params.influence,
                      n_f=params.n_f, rho0=rho0, fd_step=params.fd_step)
     descent = _Descent(problem, field, params, cancel)
@@ -737,8 +798,12 @@ def _rotate(vector: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
 
 
 def _sample_box(problem: PlanningProblem, margin: float) -> Tuple[np.ndarray, np.ndarray]:
-    """Return (low (3,), high (3,)): the knee-goal box grown by ``margin``, cut by the walls."""
-    pts = np.vstack([problem.knee, np.asarray(problem.goal, float)])
+    """
+    Return (low (3,), high (3,)): the junction-goal box grown by ``margin``, cut by the walls.
+
+    The junction is the knee without a committed prefix.
+    """
+    pts = np.vstack([problem.junction, np.asarray(problem.goal, float)])
     low = pts.min(axis=0) - margin
     high = pts.max(axis=0) + margin
     for wall in getattr(problem.scene, 'walls', ()):
@@ -801,7 +866,8 @@ def plan_apf4(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
     scene = problem.scene
     clearance = problem.config.robot.clearance
     goal = np.asarray(problem.goal, float)
-    knee = problem.knee
+    knee = problem.junction
+    cone = _junction_cone(problem)
     low, high = _sample_box(problem, params.sample_margin)
     capacity = params.rrt_iterations + 2
     nodes = np.empty((capacity, 3))
@@ -812,7 +878,8 @@ def plan_apf4(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
     status, reason = PlanStatus.NO_PATH, ''
     goal_index = -1
     iterations = 0
-    if segments_clear(scene, knee, goal[None, :], clearance)[0]:
+    if segments_clear(scene, knee, goal[None, :], clearance)[0] and \
+            (cone is None or cone.contains(goal[None, :])[0]):
         nodes[1], parent[1], count, goal_index = goal, 0, 2, 1
     for iterations in range(1, params.rrt_iterations + 1):
         if cancel is not None and cancel():
@@ -839,6 +906,9 @@ def plan_apf4(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
         length = float(np.linalg.norm(direction))
         if length < 1e-9:
             continue
+        if cone is not None and near == 0:
+            # The root's edges start the planned part: in the junction's cone.
+            direction, length = cone.clip(direction / length), 1.0
         q_new = q_near + min(params.rrt_step, gaps[near]) * direction / length
         if not segments_clear(scene, q_near, q_new[None, :], clearance)[0]:
             continue
@@ -858,7 +928,7 @@ def plan_apf4(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
         info['tree_path_length'] = _length(points)
         status, reason = PlanStatus.SUCCEEDED, ''
         if params.shortcut:
-            points, cancelled = _shortcut(scene, points, clearance, cancel)
+            points, cancelled = _shortcut(scene, points, clearance, cancel, cone)
             if cancelled:
                 status, reason = PlanStatus.CANCELLED, 'cancelled by the caller (shortcut)'
         info['path_length'] = _length(points)
@@ -884,12 +954,14 @@ def _length(points: np.ndarray) -> float:
 
 
 def _shortcut(scene, points: np.ndarray, clearance: float,
-              cancel: Optional[Callable[[], bool]]) -> Tuple[np.ndarray, bool]:
+              cancel: Optional[Callable[[], bool]],
+              cone: Optional[_JunctionCone] = None) -> Tuple[np.ndarray, bool]:
     """
     Greedy shortcut: from each kept vertex jump to the farthest visible later vertex.
 
     Returns the shortcut points (K', 3) and whether ``cancel`` stopped it (the rest of
-    the tree path is then kept as it is).
+    the tree path is then kept as it is). With a junction ``cone`` the jump from the first
+    vertex (the junction) stays in it.
     """
     kept = [0]
     i = 0
@@ -901,6 +973,8 @@ def _shortcut(scene, points: np.ndarray, clearance: float,
             break
         later = np.arange(i + 1, last + 1)
         ok = segments_clear(scene, points[i], points[later], clearance)
+        if cone is not None and i == 0:
+            ok &= cone.contains(points[later])
         ok[0] = True      # the tree edge itself was checked
         j = int(later[np.nonzero(ok)[0][-1]])
         kept.append(j)

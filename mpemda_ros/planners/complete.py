@@ -74,6 +74,11 @@ the state's own branch) and ends at its first feasible path of a higher J. The b
 returned: which runs finish depends on the time left, so on the machine's load. (The
 J-optimal refinement of :mod:`mpemda_ros.refine` can follow, as for any planner.)
 
+With a committed prefix (``problem.committed``) the lattice is anchored at the junction
+(``problem.junction``, the prefix's end) instead of the knee and turned so that its +X is
+``problem.junction_direction``: the first step turns by at most theta against the last
+committed segment, and ``|start - knee|`` above includes the committed length.
+
 Known limits: a path whose first step must turn by more than theta (up to psi_max) at the
 knee is not on the lattice; the first feasible path of a hard scene may take most of a
 second (the heuristic ignores the turn limit).
@@ -298,10 +303,15 @@ class _Search:
         self.scene = problem.scene
         self.cancel = cancel
         self.stop = stop
-        self.knee = np.asarray(problem.knee, float)
+        # The lattice's origin: the junction (the knee without a committed prefix), and the
+        # rotation that turns the lattice's +X onto the junction direction (None: +X).
+        self.knee = np.asarray(problem.junction, float)
+        self.rotation = None if problem.committed is None else \
+            _rotation_onto(problem.junction_direction)
         self.goal = np.asarray(problem.goal, float)
         self.link_length = float(cfg.robot.link_length)
-        self.feed = float(np.linalg.norm(self.knee - np.asarray(problem.start, float)))
+        self.feed = float(np.linalg.norm(problem.knee - np.asarray(problem.start, float))) + \
+            problem.committed_length
         # The planned part must stay below P_max - |start - knee| (strict in Eq. 8).
         self.reach = problem.length_bounds[1] - self.feed
         self.bound = bounds.CompletionBound(problem)
@@ -348,12 +358,14 @@ class _Search:
         offset = int(math.ceil(reach / h)) + 2
         width = 2 * offset + 1
         steps, lengths, units = lattice.steps, lattice.lengths, lattice.units
+        if self.rotation is not None:
+            units = units @ self.rotation.T
         successors = lattice.successors
         cos_turn = math.cos(lattice.turn)
         min_final = self.link_length * (1.0 - 1e-12)
         bound = self.bound
         goal_d = float(self.scene.distance(goal[None])[0])
-        frame = LatticeFrame(knee, h, offset, width, count)
+        frame = LatticeFrame(knee, h, offset, width, count, self.rotation)
         root = frame.key(np.zeros(3, int), lattice.feed)
         best_g = {root: 0.0}
         parent = {root: -1}
@@ -477,13 +489,15 @@ class LatticeFrame:
 
     A position ``knee + h (i, j, k)`` with |i|, |j|, |k| < ``offset`` has the index
     ``((i + offset) width + j + offset) width + k + offset``; a state (position, step v)
-    has the key ``index * count + v``.
+    has the key ``index * count + v``. With a ``rotation`` R (3, 3) the position is
+    ``knee + R h (i, j, k)`` (a lattice turned onto a committed prefix's direction).
     """
 
     def __init__(self, knee: np.ndarray, spacing: float, offset: int, width: int,
-                 count: int) -> None:
+                 count: int, rotation: Optional[np.ndarray] = None) -> None:
         self.knee, self.spacing, self.offset = knee, spacing, offset
         self.width, self.count = width, count
+        self.rotation = rotation
 
     def key(self, ijk: np.ndarray, step: int) -> int:
         """Return the key of the state at lattice coordinates ``ijk`` (3,) after ``step``."""
@@ -500,6 +514,8 @@ class LatticeFrame:
 
     def at(self, shifted: np.ndarray) -> np.ndarray:
         """Return the points (M, 3) of shifted coordinates (M, 3)."""
+        if self.rotation is not None:
+            return self.knee + (self.spacing * (shifted - self.offset)) @ self.rotation.T
         return self.knee + self.spacing * (shifted - self.offset)
 
     def position(self, index) -> np.ndarray:
@@ -520,8 +536,16 @@ def _result(status: PlanStatus, reason: str, started: float, search: Optional[_S
                       info=info)
 
 
+def _rotation_onto(direction: np.ndarray) -> np.ndarray:
+    """Return a rotation (3, 3) that turns +X onto the unit ``direction``."""
+    frame = selection.frame_from_axis(direction)          # third column: direction
+    return frame[:, [2, 0, 1]]                            # a cyclic permutation: det +1
+
+
 def _quick_reason(problem: PlanningProblem, clearance: float) -> Optional[str]:
     """Return why no path can exist (checked before the search), or None."""
+    if problem.committed is not None:
+        return _quick_prefix_reason(problem, clearance)
     scene = problem.scene
     start = np.asarray(problem.start, float)
     knee = problem.knee
@@ -540,6 +564,30 @@ def _quick_reason(problem: PlanningProblem, clearance: float) -> Optional[str]:
     if ends[1] <= clearance:
         return 'the knee lies within the search clearance (d_obs %.3f <= %.3f)' % (
             ends[1], clearance)
+    return None
+
+
+def _quick_prefix_reason(problem: PlanningProblem, clearance: float) -> Optional[str]:
+    """Return :func:`_quick_reason` of a problem with a committed prefix."""
+    scene = problem.scene
+    prefix = problem.prefix
+    junction = problem.junction
+    goal = np.asarray(problem.goal, float)
+    low, high = problem.length_bounds
+    if low >= high or problem.prefix_length + float(np.linalg.norm(goal - junction)) >= high:
+        return 'the goal lies beyond the feed reach P_max = %.3f' % high
+    ends = scene.distance(np.vstack([prefix, goal[None, :]]))
+    if ends[-1] <= clearance:
+        return 'the goal lies within the search clearance (d_obs %.3f <= %.3f)' % (
+            ends[-1], clearance)
+    # The prefix is fixed: it needs the required clearance, not the search's margin.
+    required = float(problem.config.robot.clearance)
+    if len(prefix) >= 2 and not np.all(segments_clear(scene, prefix[:-1], prefix[1:],
+                                                      ends[:-2], ends[1:-1], required)):
+        return 'the committed prefix does not keep the clearance %.3f' % required
+    if ends[-2] <= clearance:
+        return 'the end of the committed prefix lies within the search clearance ' \
+            '(d_obs %.3f <= %.3f)' % (ends[-2], clearance)
     return None
 
 
@@ -635,15 +683,19 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
         return _result(PlanStatus.NO_PATH, reason, started, search, info)
     info['first_feasible_P_long'] = best.metrics.P_long
     search.bound.best_J = best.metrics.J
-    # Every path passes the knee and the goal and holds the straight feed.
-    ends = np.vstack([problem.start, problem.knee, problem.goal])
+    # Every path passes the knee and the goal and holds the straight feed (and the
+    # committed prefix).
+    fixed = np.vstack([problem.start, problem.knee]) if problem.committed is None else \
+        problem.prefix
+    ends = np.vstack([fixed, np.asarray(problem.goal, float)[None, :]])
     cap = min(float(np.min(problem.scene.distance(ends))),
-              evaluation.path_min_distance(problem.scene, ends[:2]))
+              evaluation.path_min_distance(problem.scene, fixed))
     done = {(round(clearance, 9), round(turn, 9), level)}
     for extra, scale, run_level in ANYTIME_RUNS if anytime else ():
         if time.perf_counter() > search.stop:
             break
-        run_clearance = clearance + min(extra, ANYTIME_CLEARANCE_CAP * (cap - clearance))
+        run_clearance = clearance + max(0.0, min(extra, ANYTIME_CLEARANCE_CAP *
+                                                 (cap - clearance)))
         run_turn = turn * scale
         if (round(run_clearance, 9), round(run_turn, 9), run_level) in done:
             continue

@@ -34,6 +34,11 @@ path) is not angle limited in the paper; the result's ``info`` says whether it l
 inside the selection range (``junction_ok``, ``final_ok``), and the honest evaluation of
 the whole follow-the-leader motion decides feasibility.
 
+With a committed prefix (``problem.committed``, online replanning) every variant plans
+beyond it: "knee" above reads "junction" (``problem.junction``, the prefix's end) and +X
+reads ``problem.junction_direction``; backward walks close on the junction only inside the
+first point's range about it (:mod:`.walk`).
+
 VS selection rule (docs/paper_notes.md, point 6): the greedy minimum over the union of caps
 picks n = 1 at every step, so VS would collapse to ES with n = 1 (``vs_rule='greedy'``
 keeps that literal rule, for comparison). The default ``'lookahead'`` looks one step ahead:
@@ -60,15 +65,14 @@ The package:
 :func:`plan_mpemda_batch` runs a lone walk with :mod:`.walk` and several with :mod:`.batch`.
 """
 
-import math
 import time
 from typing import List, Optional, Sequence, Tuple
 
-from mpemda_ros import selection
+from mpemda_ros.evaluation import first_step_in_range
 from mpemda_ros.planners.mpemda.batch import (
     EqualStepBatch, PSI_LOW_MARGIN_DEG, VariableStepBatch, vertex_deflections)
 from mpemda_ros.planners.mpemda.field import PotentialField
-from mpemda_ros.planners.mpemda.walk import junction_in_range, LOOKAHEAD_HORIZON, run_walk
+from mpemda_ros.planners.mpemda.walk import LOOKAHEAD_HORIZON, run_walk
 from mpemda_ros.problem import (
     assemble_path, CancelCallback, PlanningProblem, PlanResult, PlanStatus)
 import numpy as np
@@ -207,23 +211,12 @@ def _result(problem: PlanningProblem, variant: str, n: float, walk, forward: boo
                 reasons.append('the closing segment to the goal leaves the selection range')
         else:
             # Backward: the closing segment is the junction with the straight feed.
-            info['junction_ok'] = _junction_ok(problem, path, n, walk)
+            info['junction_ok'] = first_step_in_range(problem, path, n)
             info['final_ok'] = True
             if not info['junction_ok']:
                 reasons.append('the junction with the straight feed at the knee leaves the '
-                               'selection range')
+                               'selection range' if problem.committed is None else
+                               'the junction with the committed prefix leaves the selection '
+                               'range')
     return PlanResult(status=walk.status, reason=walk.reason or '; '.join(reasons),
                       variant=variant, n=n, path=path, steps=walk.steps, info=info)
-
-
-def _junction_ok(problem: PlanningProblem, path: np.ndarray, n: Optional[float],
-                 walk) -> bool:
-    """Return whether the first planned segment after the knee is within the first range."""
-    knee = problem.knee
-    index = int(np.argmin(np.linalg.norm(path - knee, axis=1)))
-    if index + 1 >= len(path):
-        return True
-    delta = path[index + 1] - knee
-    n_first = n if n is not None else 1.0
-    limit = float(selection.first_point_angle(n_first, walk.psi_max))
-    return bool(junction_in_range(delta[0], np.linalg.norm(delta), math.cos(limit)))

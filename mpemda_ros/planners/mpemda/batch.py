@@ -23,11 +23,12 @@ import math
 from typing import Optional, Sequence, Tuple
 
 from mpemda_ros import sweep
+from mpemda_ros.evaluation import junction_in_range
 from mpemda_ros.planners.mpemda.field import energy_of, energy_rows
 from mpemda_ros.planners.mpemda.search import (
     advance, ahead_steps, norms, search_caps_steps, serve, SPECULATE_PATCHES, surfaces)
 from mpemda_ros.planners.mpemda.walk import (
-    CANCELLED, CIRCLED, circled, closing_in_range, closing_masks, collides, COLLIDING,
+    along, CANCELLED, CIRCLED, circled, closing_in_range, closing_masks, collides, COLLIDING,
     equal_steps, exact_first_direction, in_endgame, length_budget, near_radius, near_target,
     OVER_BUDGET, over_budget, patience, progressed, STALLED, STEP_CAP, turn_angle,
     turning_radius, VariableStepWalk, walk_setup, within_reach)
@@ -216,6 +217,8 @@ class EqualStepBatch:
         for name in names:
             setattr(self, name, values[name])
         self.origin, self.target = origin, target
+        self.junction_axis = problem.junction_direction
+        self.strict_junction = problem.committed is not None
         # Row w: walk w's first surface, row size + w: its later ones (gathered per step).
         self.local, self.patches, self.cos_limit = surfaces(halves[0] + halves[1], count)
         # Walk state.
@@ -301,8 +304,14 @@ class EqualStepBatch:
             cos_half = np.where(self.started[walks], self.cos_gamma[walks],
                                 self.cos_first[walks])
             closing_ok = closing_in_range(delta, self.axis[walks], cos_half,
+                                          self.cos_junction[walks], self.junction_axis)
+            paper = cfg.readings.final_connection == 'paper'
+            if paper and self.strict_junction:
+                # With a committed prefix a backward walk closes on the junction in range
+                # only (Walk.junction_met); the forward walks' cos_junction is -inf.
+                paper = junction_in_range(-along(delta, self.junction_axis), remaining,
                                           self.cos_junction[walks])
-            done = in_reach & ((cfg.readings.final_connection == 'paper') | closing_ok)
+            done = in_reach & (paper | closing_ok)
             if np.count_nonzero(done):
                 ended = walks[done]
                 self.final_ok[ended] = closing_ok[done]
@@ -343,7 +352,8 @@ class EqualStepBatch:
             if len(end):
                 prefer = (end, lambda rows, candidates: closing_masks(
                     point[rows], candidates, self.target[walks[rows]], length[rows],
-                    self.cos_gamma[walks[rows]], self.cos_junction[walks[rows]]))
+                    self.cos_gamma[walks[rows]], self.cos_junction[walks[rows]],
+                    self.junction_axis))
         surface = walks + self.size * started
         choice = serve(search_caps_steps(
             self.cfg.robot.clearance, point, self.axis[walks], length, self.local[surface],

@@ -15,14 +15,20 @@ and after it, the end tests of the walk apply, in this order:
   ORBITING near the target, LOCAL_MINIMUM far from it).
 
 The junction of a backward path with the straight feed is tested with the final connection
-(the first point's range at the knee). :mod:`.batch` runs many walks at once with these
-same rules (the functions below), vectorized over a leading walk axis.
+(the first point's range at the knee). With a committed prefix (``problem.committed``) the
+walks plan from its end, the junction, instead of the knee: forward walks start there with
+their first cap about ``problem.junction_direction``, backward walks are attracted to it
+and close on it only within the first point's range about that direction, whatever
+``final_connection`` says (the arm already moves along the prefix: the junction's deflection
+is not free). :mod:`.batch` runs many walks at once with these same rules (the functions
+below), vectorized over a leading walk axis.
 """
 
 import math
 from typing import List, Optional, Tuple
 
 from mpemda_ros import selection
+from mpemda_ros.evaluation import junction_in_range
 from mpemda_ros.planners.mpemda.field import PotentialField
 from mpemda_ros.planners.mpemda.search import (
     Cap, Choice, norms, search_caps_steps, serve, SPECULATE_PATCHES, surfaces)
@@ -63,10 +69,11 @@ def length_budget(problem: PlanningProblem, offset: np.ndarray) -> float:
     """
     Return the longest planned part worth searching: twice the feasible P_long.
 
-    ``offset`` is the walk's target minus its origin.
+    ``offset`` is the walk's target minus its origin; the prefix (straight feed and
+    committed rows) is part of P_long.
     """
     low, high = problem.length_bounds
-    return 2.0 * max(high - problem.straight_length, 1e-9) + float(np.linalg.norm(offset))
+    return 2.0 * max(high - problem.prefix_length, 1e-9) + float(np.linalg.norm(offset))
 
 
 def turning_radius(link_length: float, psi_max: float) -> float:
@@ -131,34 +138,38 @@ def progressed(distance, best_distance):
     return distance < best_distance - 1e-9
 
 
+#: The junction direction of the paper's problem: +X, the straight feed's.
+FEED_AXIS = np.array([1.0, 0.0, 0.0])
+FEED_AXIS.setflags(write=False)
+
+
+def along(vectors: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """
+    Return the components of ``vectors`` (..., 3) along the unit ``axis`` (3,).
+
+    On +X this is the x component to the bit (the products with 1 and 0 are exact).
+    """
+    return vectors[..., 0] * axis[0] + vectors[..., 1] * axis[1] + vectors[..., 2] * axis[2]
+
+
 def closing_in_range(delta: np.ndarray, axis: np.ndarray, cos_half: np.ndarray,
-                     cos_junction: np.ndarray) -> np.ndarray:
+                     cos_junction: np.ndarray,
+                     junction_axis: np.ndarray = FEED_AXIS) -> np.ndarray:
     """
     Return whether the closing segments lie in their selection ranges, shape (J,).
 
     The segment ``delta`` (J, 3), from the last point to the target, must lie within the
     cap of ``axis`` (J, 3) and half-angle arccos ``cos_half`` (J,); for a backward walk
-    ending on the knee it is, seen forward, the first planned step, so it must also lie
-    within the first point's range about +X (``cos_junction`` (J,), -inf without one).
+    ending on the junction (the knee, or the end of a committed prefix) it is, seen
+    forward, the first planned step, so it must also lie within the first point's range
+    about ``junction_axis`` (+X, the straight feed; ``cos_junction`` (J,), -inf without
+    one).
     """
     remaining = norms(delta)
     close = remaining < 1e-12
     safe = np.where(close, 1.0, remaining)
     final_in = close | (np.einsum('jk,jk->j', delta / safe[:, None], axis) >= cos_half - 1e-9)
-    return final_in & junction_in_range(-delta[:, 0], remaining, cos_junction)
-
-
-def junction_in_range(x_component, length, cos_junction):
-    """
-    Return whether first planned steps (seen forward, from the knee) are in range.
-
-    A step of length ``length`` and x component ``x_component`` must lie within the first
-    point's range 2 psi_max / (n + 1) about +X, the straight feed's direction (arccos
-    ``cos_junction``; -inf: no junction); a zero step counts as in range. Plain numbers or
-    arrays.
-    """
-    close = length < 1e-12
-    return close | (x_component / np.where(close, 1.0, length) >= cos_junction - 1e-9)
+    return final_in & junction_in_range(-along(delta, junction_axis), remaining, cos_junction)
 
 
 def exact_first_direction(first_axis: np.ndarray) -> np.ndarray:
@@ -169,13 +180,14 @@ def exact_first_direction(first_axis: np.ndarray) -> np.ndarray:
 
 def closing_masks(point: np.ndarray, candidates: np.ndarray, target: np.ndarray,
                   reach: np.ndarray, cos_half: np.ndarray,
-                  cos_junction: np.ndarray) -> np.ndarray:
+                  cos_junction: np.ndarray,
+                  junction_axis: np.ndarray = FEED_AXIS) -> np.ndarray:
     """
     Return which candidates let the next step close on the target in range, (R, M).
 
     For the end game: from candidate q (reached from ``point``), the target must be within
     ``reach``, the closing segment within arccos ``cos_half`` of the step point -> q, and
-    for backward walks the junction with the straight feed within the first point's range
+    for backward walks the junction within the first point's range about ``junction_axis``
     (``cos_junction``, -inf without one). ``point``, ``target`` (R, 3); ``candidates``
     (R, M, 3); the others (R,).
     """
@@ -187,7 +199,7 @@ def closing_masks(point: np.ndarray, candidates: np.ndarray, target: np.ndarray,
     close = dist < 1e-9
     ok = dist <= reach[:, None]
     ok &= (np.einsum('jmk,jmk->jm', delta, heading) / safe >= cos_half[:, None] - 1e-9) | close
-    junction = close | (-delta[:, :, 0] / safe >= cos_junction[:, None] - 1e-9)
+    junction = close | (-along(delta, junction_axis) / safe >= cos_junction[:, None] - 1e-9)
     return ok & junction
 
 
@@ -212,23 +224,25 @@ def walk_setup(problem: PlanningProblem, variant: str, n: float):
     Return (origin, target, first_axis, exact_first, cos_junction, forward) of a walk.
 
     ``cos_junction`` is the cosine of the first point's half-angle for backward walks that
-    end on the knee (-inf otherwise); ``first_axis`` is None for a free first direction
-    (ES3, VS3).
+    end on the junction (-inf otherwise); ``first_axis`` is None for a free first direction
+    (ES3, VS3). Forward walks start on the junction (the knee, or the end of a committed
+    prefix) with their first cap about its direction; backward walks end on it, always
+    with a committed prefix (``backward_target`` is the paper problem's choice).
     """
     cfg = problem.config
     forward = variant.endswith('1')
-    origin = problem.knee if forward else np.asarray(problem.goal, float)
+    origin = problem.junction if forward else np.asarray(problem.goal, float)
+    to_junction = problem.committed is not None or cfg.readings.backward_target == 'knee'
     if forward:
         target = np.asarray(problem.goal, float)
     else:
-        target = problem.knee if cfg.readings.backward_target == 'knee' else \
-            np.asarray(problem.start, float)
+        target = problem.junction if to_junction else np.asarray(problem.start, float)
     cos_junction = -math.inf
-    if not forward and cfg.readings.backward_target == 'knee':
+    if not forward and to_junction:
         cos_junction = math.cos(float(selection.first_point_angle(
             n, math.radians(cfg.robot.psi_max_deg))))
     if variant.endswith('1'):
-        first_axis, exact = np.array([1.0, 0.0, 0.0]), False
+        first_axis, exact = problem.junction_direction, False
     elif variant.endswith('2'):
         if problem.goal_direction is not None:
             # The goal pose's x axis is the approach direction; planning runs backward.
@@ -266,8 +280,12 @@ class Walk:
         self.cancel = cancel
         self.psi_max = math.radians(cfg.robot.psi_max_deg)
         self.turning = turning_radius(cfg.robot.link_length, self.psi_max)
-        # -inf, or for backward walks ending on the knee the first point's range there.
+        # -inf, or for backward walks ending on the junction the first point's range there,
+        # about the junction's direction.
         self.cos_junction = cos_junction
+        self.junction_axis = problem.junction_direction
+        # With a committed prefix the closing onto the junction must be in range.
+        self.strict_junction = problem.committed is not None and cos_junction > -math.inf
         self.field = PotentialField(problem.scene, self.target, cfg.readings.aim_distance,
                                     cfg.readings.potential_join)
         self.points: List[np.ndarray] = [self.origin.copy()]
@@ -322,7 +340,8 @@ class Walk:
             remaining = _norm(self.target - point)
             if within_reach(remaining, self.reach(state)):
                 closing_ok = self.closing_in_range(point, state)
-                if cfg.readings.final_connection == 'paper' or closing_ok:
+                if (cfg.readings.final_connection == 'paper' and self.junction_met(point)) or \
+                        closing_ok:
                     self.final_ok = closing_ok
                     self.points.append(self.target.copy())
                     return
@@ -386,7 +405,21 @@ class Walk:
         axis, half_angle = self.final_cap(state)
         return bool(closing_in_range((self.target - point)[None], axis[None],
                                      np.array([math.cos(half_angle)]),
-                                     np.array([self.cos_junction]))[0])
+                                     np.array([self.cos_junction]), self.junction_axis)[0])
+
+    def junction_met(self, point: np.ndarray) -> bool:
+        """
+        Return whether a closing from ``point`` meets the junction in range.
+
+        True unless the walk is a backward one with a committed prefix; then the closing
+        segment, seen forward the first planned step, must lie in the first point's range
+        about the junction direction (for every ``final_connection``).
+        """
+        if not self.strict_junction:
+            return True
+        delta = self.target - point
+        return bool(junction_in_range(-float(along(delta, self.junction_axis)), _norm(delta),
+                                      self.cos_junction))
 
 
 class EqualStepWalk(Walk):
@@ -446,7 +479,8 @@ class EqualStepWalk(Walk):
                 in_endgame(_norm(self.target - point), self.length):
             prefer = (np.zeros(1, int), lambda rows, candidates: closing_masks(
                 point[None], candidates, self.target[None], self._length,
-                np.array([math.cos(self.gamma)]), np.array([self.cos_junction])))
+                np.array([math.cos(self.gamma)]), np.array([self.cos_junction]),
+                self.junction_axis))
         found = yield from search_caps_steps(self.cfg.robot.clearance, point[None], axis[None],
                                              self._length, local, patch, cos_limit, prefer,
                                              self.speculate)
@@ -673,7 +707,7 @@ class VariableStepWalk(Walk):
         size = len(candidates)
         return closing_masks(np.tile(point, (size, 1)), candidates,
                              np.tile(self.target, (size, 1)), reach, cos_half,
-                             np.full(size, self.cos_junction))
+                             np.full(size, self.cos_junction), self.junction_axis)
 
     def _look_ahead(self, choices: List[Optional[Choice]]):
         """
