@@ -32,7 +32,7 @@ names through the re-exported :func:`variants`, :func:`registry` and
 import dataclasses
 import math
 import time
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 from mpemda_ros.bounds import CompletionBound, J_upper_bound, max_psi_lower_bound
 from mpemda_ros.evaluation import evaluate_path, path_length, paths_min_distance
@@ -41,13 +41,14 @@ from mpemda_ros.planners.complete import plan_complete
 from mpemda_ros.planners.mpemda import plan_mpemda, plan_mpemda_batch
 from mpemda_ros.planners.registry import (PlannerFunction, register, registry,
                                           unknown_variant, unregister, variants)
-from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanResult, PlanStatus
+from mpemda_ros.problem import (
+    CancelCallback, cut_path, PlanningProblem, PlanResult, PlanStatus, PREFIX_TOLERANCE)
 from mpemda_ros.refine import refine_path, TIME_LIMIT_MS
 import numpy as np
 
 __all__ = ['APF', 'AUTO', 'COMPLETE', 'MPE_MDA', 'PRUNE_SPACING', 'cancel_requested', 'plan',
-           'plan_auto', 'register', 'registry', 'sweep', 'unknown_variant', 'unregister',
-           'variants']
+           'plan_auto', 'plan_continuation', 'register', 'registry', 'sweep',
+           'unknown_variant', 'unregister', 'variants']
 
 #: Families of the table: the MPE-MDA variants (the names that the batched walks of
 #: :func:`mpemda_ros.planners.mpemda.plan_mpemda_batch` take, hence the names that
@@ -678,6 +679,129 @@ def _violation(problem: PlanningProblem, result: PlanResult) -> float:
     excess += max(0.0, m.P_long - high) / max(high - low, 1e-9)
     excess += max(0.0, low - m.P_long) / max(high - low, 1e-9)
     return excess
+
+
+#: The most cuts of the current path that :func:`plan_continuation` tries: the earliest
+#: arc, up to two vertices behind it, and the knee.
+CONTINUATION_CUTS = 4
+
+
+def plan_continuation(problem: PlanningProblem, path: np.ndarray, earliest_arc: float,
+                      cancel: Optional[CancelCallback] = None) -> Tuple[PlanResult, float]:
+    """
+    Plan a continuation of a path the arm is moving along: keep the longest prefix possible.
+
+    The prefix of ``path`` up to ``earliest_arc`` (where the tip will be when the new plan
+    can take effect) is committed (:func:`mpemda_ros.problem.cut_path`) and the rest is
+    planned anew with :func:`plan`. When no feasible continuation exists from there,
+    shorter cuts are tried, back to the knee (nothing committed: the whole planned part
+    free): up to two vertices of ``path`` behind ``earliest_arc``, then the knee
+    (:data:`CONTINUATION_CUTS` cuts at most). Every cut gets an equal share of the time
+    left of ``config.search.time_budget`` (a cut that ends early leaves its time to the
+    next), so the whole call stays within the budget plus 10 %.
+
+    Parameters
+    ----------
+    problem : PlanningProblem
+        The request (scene, start, straight feed, the new goal, config); its own
+        ``committed`` is replaced by each cut.
+    path : ndarray, shape (K, 3)
+        The current whole path (start, knee, ...), as ``PlanResult.path``.
+    earliest_arc : float
+        The arc length from ``path[0]`` up to which the path is kept if possible.
+    cancel : callable, optional
+        The caller's: True stops (CANCELLED).
+
+    Returns
+    -------
+    (PlanResult, float)
+        The result and the arc length kept: ``earliest_arc`` (clipped to the path's length)
+        when the continuation starts ahead of the tip, smaller when the arm must first
+        retract to it, ``straight_length`` for a new plan from the knee. A failure (no
+        cut has a feasible continuation, the budget spent, cancelled, invalid input) is a
+        result with a failure status and reason, with the arc ``earliest_arc``; ``info``
+        lists the cuts tried (``continuation``: arc, status) and ``kept_arc``.
+
+    """
+    started = time.perf_counter()
+    try:
+        pts = np.asarray(path, float).reshape(-1, 3)
+        earliest = float(earliest_arc)
+        reason = problem.validate() or _path_reason(problem, pts, earliest)
+    except (AttributeError, TypeError, ValueError) as error:
+        reason, earliest = 'invalid continuation request: %s' % error, float('nan')
+    if reason:
+        return _invalid(problem, reason, started), earliest
+    total = path_length(pts)
+    earliest = min(max(earliest, float(problem.straight_length)), total)
+    cuts = _continuation_cuts(pts, earliest, float(problem.straight_length))
+    deadline = started + problem.config.search.time_budget
+    tried = []
+    first: Optional[PlanResult] = None
+    for index, arc in enumerate(cuts):
+        left = deadline - time.perf_counter()
+        if left <= 0.0:
+            break
+        attempt = dataclasses.replace(
+            problem, committed=cut_path(pts, arc, problem.straight_length),
+            config=problem.config.replace(time_budget=left / (len(cuts) - index)))
+        if attempt.committed is not None and \
+                np.linalg.norm(attempt.junction - np.asarray(problem.goal, float)) < 1e-9:
+            # The tip will be on the goal already: the kept path is the whole plan.
+            result = _finish(problem, PlanResult(status=PlanStatus.SUCCEEDED,
+                                                 variant=problem.config.variant, path=pts),
+                             time.perf_counter(), body=problem.config.body_clearance)
+        else:
+            result = plan(attempt, cancel)
+        tried.append({'arc': arc, 'status': result.status.value})
+        if first is None:
+            first = result
+        if result.status is PlanStatus.CANCELLED or \
+                result.succeeded and result.metrics is not None and result.metrics.feasible:
+            result.info = dict(result.info, continuation=tried, kept_arc=arc)
+            result.planning_ms = (time.perf_counter() - started) * 1e3
+            return result, (arc if result.succeeded else earliest)
+    if first is None:
+        first = PlanResult(status=PlanStatus.NO_PATH, variant=problem.config.variant)
+        first.reason = 'the time budget of %g s was spent' % problem.config.search.time_budget
+    if first.succeeded:
+        first.status = PlanStatus.NO_PATH
+    first.reason = 'no feasible continuation from any cut of the path (arcs %s): %s' % (
+        ', '.join('%.3f' % item['arc'] for item in tried) or 'none tried',
+        first.reason or first.status.value)
+    first.info = dict(first.info, continuation=tried, kept_arc=None)
+    first.planning_ms = (time.perf_counter() - started) * 1e3
+    return first, earliest
+
+
+def _path_reason(problem: PlanningProblem, path: np.ndarray, earliest: float) -> Optional[str]:
+    """Return why ``path`` cannot be continued for ``problem`` (None: it can)."""
+    if len(path) < 2 or not np.all(np.isfinite(path)):
+        return 'the path to continue must be a finite (K, 3) array, K >= 2'
+    if not math.isfinite(earliest):
+        return 'earliest_arc must be a finite number, got %r' % (earliest,)
+    if np.linalg.norm(path[0] - np.asarray(problem.start, float)) > 1e-9 or \
+            (problem.straight_length > 0.0 and np.linalg.norm(path[1] - problem.knee) > 1e-9):
+        return 'the path to continue does not begin with the start point and the knee'
+    return None
+
+
+def _continuation_cuts(path: np.ndarray, earliest: float, straight: float) -> List[float]:
+    """
+    Return the arcs that :func:`plan_continuation` cuts at, longest first.
+
+    ``earliest``, then up to ``CONTINUATION_CUTS - 2`` vertices of the planned part behind
+    it (spread evenly over them), then the knee (``straight``).
+    """
+    arcs = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    behind = arcs[(arcs > straight + PREFIX_TOLERANCE) & (arcs < earliest - PREFIX_TOLERANCE)]
+    spare = CONTINUATION_CUTS - 2
+    if len(behind) > spare:
+        behind = behind[np.unique(np.round(np.linspace(0, len(behind) - 1, spare)).astype(int))]
+    cuts = [earliest] + [float(a) for a in behind[::-1]]
+    if earliest > straight + PREFIX_TOLERANCE:
+        cuts.append(straight)
+    return cuts
 
 
 def _mpemda_planner(variant: str) -> PlannerFunction:
