@@ -10,6 +10,8 @@ Examples
 ``mpemda-plan --plot paths.png``      the paths in 3D and d_obs against x_end (Fig. 10-12)
 ``mpemda-plan --json --motion``       adds the follow-the-leader motion and cable commands
 ``mpemda-plan --generate clutter --seed 3 --out scene.yaml``  writes a random scene file
+``mpemda-plan --json > old.json; mpemda-plan --prefix old.json --prefix-arc 12``  plans a
+continuation of the old path beyond its first 12 m (docs/scene_format.md, prefix files)
 
 """
 
@@ -20,7 +22,8 @@ import time
 from typing import List, Optional, Sequence
 
 from mpemda_ros import cables, follow, pipeline, plotting, scene_families
-from mpemda_ros.problem import PlannerConfig, PlanningProblem, PlanResult, PlanStatus
+from mpemda_ros.problem import (
+    cut_path, PlannerConfig, PlanningProblem, PlanResult, PlanStatus)
 from mpemda_ros.resources import default_scene_path
 from mpemda_ros.scene import load_scene, SceneError
 import numpy as np
@@ -84,7 +87,68 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--seed', default=None, help='with --generate: the seed (>= 0)')
     parser.add_argument('--out', metavar='FILE', default=None,
                         help='with --generate: the scene file (default: standard output)')
+    parser.add_argument('--prefix', metavar='FILE', default=None,
+                        help='plan a continuation beyond a committed prefix: a YAML or JSON '
+                        'file with the committed points after the knee (committed: [...]) '
+                        'or a whole path (path: [...], as --json prints) with --prefix-arc')
+    parser.add_argument('--prefix-arc', metavar='S', type=float, default=None,
+                        help='with --prefix: commit the whole path of the file up to arc '
+                        'length S from its start point (the output of a previous plan)')
     return parser
+
+
+#: The keys of a prefix file with committed points (a whole path may come with the other
+#: keys of the --json output, which are ignored).
+PREFIX_KEYS = ('frame_id', 'committed')
+
+
+def load_prefix(filename: str, arc_length: Optional[float],
+                straight_length: float) -> Optional[np.ndarray]:
+    """
+    Return the committed rows (M, 3) of a prefix file (docs/scene_format.md), or None.
+
+    ``committed: [[x, y, z], ...]``: the points after the knee, the junction last (no
+    ``arc_length``). ``path: [[x, y, z], ...]``: a whole path from the start point (as the
+    ``--json`` output holds it), cut at ``arc_length`` (required) by
+    :func:`mpemda_ros.problem.cut_path`; None when that arc lies on the straight feed.
+
+    Raises
+    ------
+    ValueError
+        For a file that holds neither, a malformed array or a missing ``--prefix-arc``.
+    OSError
+        When the file cannot be read.
+
+    """
+    with open(filename, encoding='utf-8') as fh:
+        try:
+            data = yaml.safe_load(fh)
+        except yaml.YAMLError as error:
+            raise ValueError('%s: not YAML or JSON: %s' % (filename, error))
+    if not isinstance(data, dict) or ('path' in data) == ('committed' in data):
+        raise ValueError('%s: a prefix file holds either committed: [[x, y, z], ...] or '
+                         'path: [[x, y, z], ...]' % filename)
+    key = 'path' if 'path' in data else 'committed'
+    if key == 'committed':
+        unknown = sorted(set(data) - set(PREFIX_KEYS))
+        if unknown:
+            raise ValueError('%s: unknown keys %s' % (filename, ', '.join(unknown)))
+    try:
+        rows = np.asarray(data[key], dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError('%s: %s must be a list of [x, y, z] points' % (filename, key))
+    if rows.ndim != 2 or rows.shape[1] != 3 or len(rows) < 1 or \
+            not np.all(np.isfinite(rows)):
+        raise ValueError('%s: %s must be a non-empty list of finite [x, y, z] points' % (
+            filename, key))
+    if key == 'committed':
+        if arc_length is not None:
+            raise ValueError('--prefix-arc cuts a whole path (path: ...), not committed points')
+        return rows
+    if arc_length is None:
+        raise ValueError('%s holds a whole path: give --prefix-arc S, the arc length to keep'
+                         % filename)
+    return cut_path(rows, arc_length, straight_length)
 
 
 def generate_scene_file(args: argparse.Namespace) -> int:
@@ -110,8 +174,9 @@ def generate_scene_file(args: argparse.Namespace) -> int:
     return 0
 
 
-def make_problem(scene, variant: str, n: float, args: argparse.Namespace) -> PlanningProblem:
-    """Return the planning problem of a scene and the command-line options."""
+def make_problem(scene, variant: str, n: float, args: argparse.Namespace,
+                 committed: Optional[np.ndarray] = None) -> PlanningProblem:
+    """Return the planning problem of a scene, the options and a committed prefix."""
     changes = {'variant': variant, 'n': n, 'aim_distance': args.aim_distance,
                'potential_join': args.join, 'clearance': args.clearance,
                'refine': args.refine, 'time_budget': args.budget, 'fallback': args.fallback}
@@ -120,7 +185,8 @@ def make_problem(scene, variant: str, n: float, args: argparse.Namespace) -> Pla
     config = PlannerConfig.from_flat(**changes)
     return PlanningProblem(scene=scene, start=np.asarray(scene.start, float),
                            goal=np.asarray(scene.goal, float),
-                           straight_length=float(scene.straight_length), config=config)
+                           straight_length=float(scene.straight_length), config=config,
+                           committed=committed)
 
 
 def run_variant(problem: PlanningProblem, sweep: bool) -> PlanResult:
@@ -191,6 +257,9 @@ def result_json(result: PlanResult, problem: PlanningProblem, motion: bool,
                 feed_speed: float) -> dict:
     """Return the ``--json`` object (with ``motion`` when asked)."""
     data = result.as_dict()
+    if problem.committed is not None:
+        # The path begins with this much fixed prefix (start, knee, committed points).
+        data['prefix_length'] = problem.prefix_length
     if 'J_before' in result.info:
         # The refinement's effect: J x 100 before and after, and its own time.
         data['refine'] = {key: result.info.get(key) for key in (
@@ -223,7 +292,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.plot:
             plotting.plot_paths(scene, [r['result'] for r in rows], args.plot)
         return 0
-    problem = make_problem(scene, args.variant, args.n, args)
+    committed = None
+    if args.prefix is not None or args.prefix_arc is not None:
+        try:
+            if args.prefix is None:
+                raise ValueError('--prefix-arc needs --prefix FILE')
+            committed = load_prefix(args.prefix, args.prefix_arc, scene.straight_length)
+        except (OSError, ValueError) as error:
+            print('mpemda-plan: %s' % error, file=sys.stderr)
+            return 2
+    problem = make_problem(scene, args.variant, args.n, args, committed)
     result = run_variant(problem, args.sweep)
     if args.json:
         print(json.dumps(result_json(result, problem, args.motion, args.feed_speed)))

@@ -5,6 +5,8 @@ The last check before a plan is published: it keeps the limits its result claims
 attached to the result, what the published messages will carry:
 
 * the path: finite, from the start point to the goal, its length within the feed reach;
+  with a committed prefix (``problem.committed``) it begins with exactly the prefix
+  (start, knee, committed points: the arm is moving along it);
 * its clearance two ways: the guaranteed lower bound of
   :func:`mpemda_ros.evaluation.path_min_distance` must reach the required ``clearance``,
   and a dense sampling of ``scene.distance`` (spacing :data:`DENSE_SPACING`, no
@@ -132,6 +134,13 @@ def check_plan(problem, result, motion: Optional[object]) -> List[str]:
         problems.append('the path ends at %s, not at the goal %s'
                         % (np.round(path[-1], 4).tolist(),
                            np.round(np.asarray(problem.goal, float), 4).tolist()))
+    prefix = getattr(problem, 'committed', None)
+    if prefix is not None:
+        fixed = problem.prefix
+        if len(path) <= len(fixed) or \
+                np.max(np.abs(path[:len(fixed)] - fixed)) > GEOMETRY_TOLERANCE:
+            problems.append('the path does not begin with the committed prefix (%d points)'
+                            % len(fixed))
     length = evaluation.path_length(path)
     upper = problem.length_bounds[1]
     if length >= upper + GEOMETRY_TOLERANCE:
