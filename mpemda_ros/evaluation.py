@@ -2,7 +2,9 @@
 Honest evaluation of a path, shared by every planner (Eq. 8, Table 4).
 
 * P_long: the length of the whole path from the start point, through the straight feed, to
-  the goal (Table 4's P_long includes the 7 of the straight feed: 20 < P_long < 23).
+  the goal (Table 4's P_long includes the 7 of the straight feed: 20 < P_long < 23). With a
+  committed prefix (``problem.committed``) the path holds it too, and every metric below is
+  that of the whole path, prefix included.
 * max psi: the largest joint deflection over the whole follow-the-leader motion
   (:mod:`mpemda_ros.follow`), not the angle between path segments: the step rule of Eq. 9-14
   alone does not guarantee the limit for n > 1 (docs/paper_notes.md, point 4). Computed on the
