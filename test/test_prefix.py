@@ -17,7 +17,9 @@ from mpemda_ros import cli, follow, invariants, scene_families
 from mpemda_ros.bounds import CompletionBound, J_upper_bound, max_psi_lower_bound
 from mpemda_ros.evaluation import evaluate_path, path_length
 from mpemda_ros.node import core
-from mpemda_ros.pipeline import COMPLETE, MPE_MDA, plan, plan_continuation, variants
+from mpemda_ros.pipeline import (
+    _run_grid, COMPLETE, MPE_MDA, plan, plan_continuation, variants)
+from mpemda_ros.planners.mpemda import plan_mpemda, plan_mpemda_batch
 from mpemda_ros.problem import cut_path, PlanningProblem, PlanStatus
 from mpemda_ros.refine import refine_path
 from mpemda_ros.scene import scene_from_dict
@@ -334,3 +336,39 @@ def test_cli_plans_a_continuation(tmp_path, capsys):
                  ['--prefix', str(tmp_path / 'missing.yaml')]):
         assert cli.main(argv) == 2, argv
         assert capsys.readouterr().err.startswith('mpemda-plan: ')
+
+
+@pytest.mark.parametrize('connection', ['paper', 'in_range', 'endgame'])
+def test_batched_walks_equal_single_walks_with_a_prefix(continuations, connection):
+    # The batches are an optimization of the walk's rule: with a prefix too, every walk of
+    # a batch is the walk run alone, to the bit.
+    name, base, old, arc = continuations[1]
+    problem = base.continuing(old, arc)
+    problem = dataclasses.replace(problem, config=problem.config.replace(
+        final_connection=connection))
+    specs = [(v, n) for v in ('ES1', 'ES2', 'ES3') for n in (1.0, 1.6, 2.5)]
+    specs += [(v, n) for v in ('VS1', 'VS2', 'VS3') for n in (1.0, 2.0)]
+    batched = plan_mpemda_batch(problem, specs)
+    for (variant, n), result in zip(specs, batched):
+        single = plan_mpemda(problem, variant, n)
+        assert (result.status, result.reason, result.steps) == \
+            (single.status, single.reason, single.steps), (variant, n)
+        assert np.array_equal(result.path, single.path), (variant, n)
+        assert result.info['junction_ok'] == single.info['junction_ok']
+        if single.succeeded and not single.info['forward']:
+            # Backward walks close on the junction only inside its range.
+            assert single.info['junction_ok'], (variant, n)
+
+
+def test_auto_prunes_to_the_same_winner_with_a_prefix(continuations):
+    name, base, old, arc = continuations[0]
+    problem = dataclasses.replace(base.continuing(old, arc), config=base.config.replace(
+        complete_stage=False, fallback=False, time_budget=3600.0))
+    names = list(variants(MPE_MDA))
+    vs = sorted(set(problem.config.search.vs_n_set))
+    full = _run_grid(problem, names, None, None, prune=False, vs_values=vs)
+    best = max((r for r in full if r.succeeded and r.metrics.feasible),
+               key=lambda r: r.metrics.J)
+    auto = plan(problem)
+    assert (auto.variant, auto.n) == (best.variant, best.n)
+    assert np.array_equal(auto.path, best.path)
