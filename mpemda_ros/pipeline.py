@@ -715,12 +715,14 @@ def plan_continuation(problem: PlanningProblem, path: np.ndarray, earliest_arc: 
     Returns
     -------
     (PlanResult, float)
-        The result and the arc length kept: ``earliest_arc`` (clipped to the path's length)
-        when the continuation starts ahead of the tip, smaller when the arm must first
-        retract to it, ``straight_length`` for a new plan from the knee. A failure (no
-        cut has a feasible continuation, the budget spent, cancelled, invalid input) is a
-        result with a failure status and reason, with the arc ``earliest_arc``; ``info``
-        lists the cuts tried (``continuation``: arc, status) and ``kept_arc``.
+        The result and the arc length kept, up to which the new path is the old one:
+        ``earliest_arc`` (clipped to the path's length) when the continuation starts ahead
+        of the tip (also when ``earliest_arc`` lies on the straight feed: nothing beyond
+        the knee was committed), smaller when the arm must first retract to it,
+        ``straight_length`` for a new plan from the knee. A failure (no cut has a feasible
+        continuation, the budget spent, cancelled, invalid input) is a result with a
+        failure status and reason, with the arc ``earliest_arc``; ``info`` lists the cuts
+        tried (``continuation``: arc, status) and ``kept_arc``.
 
     """
     started = time.perf_counter()
@@ -733,8 +735,10 @@ def plan_continuation(problem: PlanningProblem, path: np.ndarray, earliest_arc: 
     if reason:
         return _invalid(problem, reason, started), earliest
     total = path_length(pts)
-    earliest = min(max(earliest, float(problem.straight_length)), total)
-    cuts = _continuation_cuts(pts, earliest, float(problem.straight_length))
+    requested = earliest
+    straight = float(problem.straight_length)
+    earliest = min(max(earliest, straight), total)
+    cuts = _continuation_cuts(pts, earliest, straight)
     deadline = started + problem.config.search.time_budget
     tried = []
     first: Optional[PlanResult] = None
@@ -758,9 +762,14 @@ def plan_continuation(problem: PlanningProblem, path: np.ndarray, earliest_arc: 
             first = result
         if result.status is PlanStatus.CANCELLED or \
                 result.succeeded and result.metrics is not None and result.metrics.feasible:
-            result.info = dict(result.info, continuation=tried, kept_arc=arc)
+            # A cut at the knee keeps the old path up to the tip while it is on the feed.
+            kept = max(min(requested, arc), 0.0) if arc <= straight else arc
+            if not result.succeeded:
+                kept = requested
+            result.info = dict(result.info, continuation=tried,
+                               kept_arc=kept if result.succeeded else None)
             result.planning_ms = (time.perf_counter() - started) * 1e3
-            return result, (arc if result.succeeded else earliest)
+            return result, kept
     if first is None:
         first = PlanResult(status=PlanStatus.NO_PATH, variant=problem.config.variant)
         first.reason = 'the time budget of %g s was spent' % problem.config.search.time_budget
@@ -771,7 +780,7 @@ def plan_continuation(problem: PlanningProblem, path: np.ndarray, earliest_arc: 
         first.reason or first.status.value)
     first.info = dict(first.info, continuation=tried, kept_arc=None)
     first.planning_ms = (time.perf_counter() - started) * 1e3
-    return first, earliest
+    return first, requested
 
 
 def _path_reason(problem: PlanningProblem, path: np.ndarray, earliest: float) -> Optional[str]:

@@ -253,7 +253,8 @@ def test_plan_continuation_keeps_the_earliest_arc(continuations):
     # The tip still on the straight feed: nothing is committed.
     name, base, old, arc = continuations[0]
     result, kept = plan_continuation(base, old, 3.0)
-    assert result.succeeded and kept == base.straight_length
+    assert result.succeeded and kept == 3.0
+    assert np.array_equal(result.path[:2], old[:2])
 
 
 def _wall_problem(**config):
