@@ -1,5 +1,6 @@
 """J-optimal refinement: better than its input, honest, deterministic, cancellable."""
 
+import importlib
 import json
 import math
 
@@ -38,7 +39,12 @@ def independent_metrics(scene, path):
 
 def test_auto_refined_beats_bit_star_on_the_paper_scene(paper_scene, problem_for):
     """AUTO + refinement: J x 100 >= 300 (BIT* + smoothing: 283), all constraints met."""
-    result = plan(problem_for(paper_scene, variant='AUTO', refine=True))
+    # A claim about the quality of the refined path, not its speed: a budget that a loaded
+    # machine cannot exhaust, and scipy.optimize imported beforehand, as a process that has
+    # refined once has it (the refinement imports it lazily, inside its own 0.5 s limit: as
+    # the first test of a run, on a loaded machine, the import alone can spend that limit).
+    importlib.import_module('scipy.optimize')
+    result = plan(problem_for(paper_scene, variant='AUTO', refine=True, time_budget=600.0))
     assert result.status is PlanStatus.SUCCEEDED
     assert result.info['refined'], result.info['refine_reason']
     assert result.info['J_after'] == pytest.approx(result.metrics.J100)
