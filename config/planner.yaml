@@ -65,3 +65,16 @@
     setpoint_rate: 20.0
     # stream joint_setpoints and cable_commands
     stream_setpoints: true
+    # sensor_msgs/JointState topic whose base_feed joint gives where the arm is (closed loop);
+    # empty: open loop, the arm is where the stream put it
+    execution.feedback_topic: ''
+    # seconds without feedback after which the arm is held (closed loop), > 0
+    execution.feedback_timeout: 0.5
+    # a plan accepted while the arm rests (idle, done) starts moving by itself; false: on ~/resume
+    execution.auto_start: true
+    # hold: a blocked arm holds; retract: an obstacle that reaches the body makes the arm retract
+    # along the path, and a plan may continue behind the tip
+    execution.on_blocked: hold
+    # seconds added to time_budget in the stopping distance feed_speed * (time_budget + margin):
+    # the motion the guard checks ahead and the prefix a replan keeps (>= 0)
+    execution.margin: 0.5

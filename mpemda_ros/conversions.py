@@ -740,6 +740,17 @@ def joint_state_msg(joint_names: Sequence[str], positions: Sequence[float],
     return msg
 
 
+def joint_state_position(msg: JointState, name: str) -> float:
+    """Return the position of joint ``name`` in a JointState (ConversionError if none)."""
+    names = list(msg.name)
+    if name not in names:
+        raise ConversionError('no joint %r in the JointState (joints %s)' % (name, names))
+    index = names.index(name)
+    if index >= len(msg.position) or not math.isfinite(float(msg.position[index])):
+        raise ConversionError('joint %r has no finite position' % name)
+    return float(msg.position[index])
+
+
 def robot_description_msg(urdf_text: str) -> String:
     """Return the URDF text as the std_msgs/String of ``robot_description``."""
     return String(data=str(urdf_text))

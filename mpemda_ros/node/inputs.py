@@ -20,11 +20,15 @@ import time
 from typing import Callable, Dict, FrozenSet, Optional, Set, Tuple, Union
 
 from mpemda_ros import scene as scene_mod
+from mpemda_ros.node import parameters
+from mpemda_ros.node.execution import Execution
 from mpemda_ros.node.parameters import ParameterChange
 import numpy as np
 
 #: What :meth:`InputStore.next_request` returns when the worker stayed idle for its timeout.
 IDLE = 'idle'
+#: Requests that follow a scene change: they do not preempt a plan started for one.
+SCENE_KINDS = frozenset(('obstacles', 'blocked'))
 
 
 @dataclasses.dataclass
@@ -114,7 +118,8 @@ class InputStore:
         self._running_kinds: FrozenSet[str] = frozenset()   # what the running plan answers
         self._stop = False
         self._plan: Optional[object] = None     # the published plan (planning.Plan)
-        self._stream_start = time.monotonic()
+        #: Where the arm is and what it does (its own lock: the stream ticks it).
+        self.execution = Execution(parameters.execution_config(settings))
 
     # ------------------------------------------------------------------ reads
     # Attribute reads are atomic: these return references to values that are replaced,
@@ -128,6 +133,11 @@ class InputStore:
     def markers(self) -> Dict[object, object]:
         """Return the marker obstacles by (ns, id) (replaced as a whole on every change)."""
         return self._markers
+
+    @property
+    def base_scene(self) -> scene_mod.Scene:
+        """Return the scene of scene_file (replaced as a whole on every change)."""
+        return self._base_scene
 
     @property
     def cloud(self) -> Optional[np.ndarray]:
@@ -183,8 +193,10 @@ class InputStore:
         # not itself started for obstacles: the restarted plan then covers obstacle changes,
         # so at sensor rates (50 Hz) plans are preempted once at most instead of never
         # finishing; a result is checked against the newest obstacles before it is published.
+        # The stream guard's request for a continuation ('blocked') follows obstacles.
         self._version += 1
-        if kind != 'obstacles' or (self._planning and 'obstacles' not in self._running_kinds):
+        if kind not in SCENE_KINDS or (self._planning and
+                                       not SCENE_KINDS & self._running_kinds):
             self._preempt_version += 1
         self._input_stamp_ns = stamp_ns or self._clock_ns()
         self._input_received = time.perf_counter()
@@ -192,7 +204,11 @@ class InputStore:
         self._wake.notify_all()
 
     def request(self, kind: str) -> None:
-        """Ask the worker to plan with the newest inputs (``'replan'``, ``'startup'``)."""
+        """
+        Ask the worker to plan with the newest inputs (``'replan'``, ``'startup'``).
+
+        ``'blocked'``: the stream guard holds the arm; plan a continuation.
+        """
         with self.lock:
             self._request_locked(kind)
 
@@ -235,6 +251,8 @@ class InputStore:
                 self._goal_direction = None
                 self._goal_stamp_ns = self._clock_ns()
             self._settings = change.settings
+            self.execution.configure(parameters.execution_config(change.settings),
+                                     time.monotonic())
             self._request_locked('params')
 
     def cancel(self) -> bool:
@@ -248,7 +266,9 @@ class InputStore:
     def timers_wanted(self) -> Tuple[bool, bool]:
         """Return (stream setpoints, watch the cloud): which timers should run."""
         with self.lock:
-            streaming = bool(self._settings['stream_setpoints'])
+            # The stream timer also runs the guard and follows the feedback.
+            streaming = bool(self._settings['stream_setpoints']) or \
+                bool(self._settings['execution.feedback_topic'])
             watching = float(self._settings['cloud.timeout']) > 0.0 and \
                 self._cloud_received is not None and not self._cloud_stale
         return streaming, watching
@@ -269,11 +289,6 @@ class InputStore:
                 return None
             self._cloud_stale = True
         return age, timeout
-
-    def stream_state(self) -> Tuple[Optional[object], float, bool]:
-        """Return (published plan, when its stream started (monotonic), streaming on)."""
-        with self.lock:
-            return self._plan, self._stream_start, bool(self._settings['stream_setpoints'])
 
     def stop(self) -> None:
         """Stop the worker: the running plan is stale, the wait ends."""
@@ -374,12 +389,11 @@ class InputStore:
 
     def accept_plan(self, plan: object, goal: np.ndarray, direction: Optional[np.ndarray],
                     goal_stamp_ns: int) -> None:
-        """Make ``plan`` (planned to ``goal``) the published one; its stream starts now."""
+        """Make ``plan`` (planned to ``goal``) the published one (the execution streams it)."""
         with self.lock:
             self._plan = plan
             self._accepted_goal = (np.asarray(goal, float).copy(), direction)
             self._accepted_goal_stamp_ns = goal_stamp_ns
-            self._stream_start = time.monotonic()
 
     def scene_reloaded(self, name: str, base_scene: scene_mod.Scene) -> None:
         """Keep the reloaded scene of ``name`` unless scene_file changed meanwhile."""

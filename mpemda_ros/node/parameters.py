@@ -19,7 +19,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from mpemda_ros import cables, resources
 from mpemda_ros import scene as scene_mod
-from mpemda_ros.node import core
+from mpemda_ros.node import core, execution
 from mpemda_ros.problem import PlannerConfig
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 import yaml
@@ -120,6 +120,19 @@ PARAMETERS: Tuple[ParameterSpec, ...] = (
     ParameterSpec('setpoint_rate', 20.0, 'rate of joint_setpoints and cable_commands (Hz), '
                   '> 0', (0.0, 1000.0)),
     ParameterSpec('stream_setpoints', True, 'stream joint_setpoints and cable_commands'),
+    ParameterSpec('execution.feedback_topic', '', 'sensor_msgs/JointState topic whose '
+                  'base_feed joint gives where the arm is (closed loop); empty: open loop, '
+                  'the arm is where the stream put it'),
+    ParameterSpec('execution.feedback_timeout', 0.5, 'seconds without feedback after which '
+                  'the arm is held (closed loop), > 0', (0.0, 3600.0)),
+    ParameterSpec('execution.auto_start', True, 'a plan accepted while the arm rests (idle, '
+                  'done) starts moving by itself; false: on ~/resume'),
+    ParameterSpec('execution.on_blocked', execution.ON_BLOCKED[0], 'hold: a blocked arm '
+                  'holds; retract: an obstacle that reaches the body makes the arm retract '
+                  'along the path, and a plan may continue behind the tip'),
+    ParameterSpec('execution.margin', 0.5, 'seconds added to time_budget in the stopping '
+                  'distance feed_speed * (time_budget + margin): the motion the guard checks '
+                  'ahead and the prefix a replan keeps (>= 0)', (0.0, 3600.0)),
 )
 NAMES: Tuple[str, ...] = tuple(spec.name for spec in PARAMETERS)
 DEFAULTS: Dict[str, object] = {spec.name: spec.default for spec in PARAMETERS}
@@ -229,6 +242,21 @@ def cable_model(settings: Dict[str, object]) -> cables.CableModel:
                              disc_offset=float(settings['cables.disc_offset']))
 
 
+def execution_config(settings: Dict[str, object]) -> execution.ExecutionConfig:
+    """Return the ExecutionConfig of a full set of parameter values."""
+    speed = float(settings['feed_speed'])
+    return execution.ExecutionConfig(
+        feed_speed=speed, setpoint_rate=float(settings['setpoint_rate']),
+        stopping=execution.stopping_distance(speed, float(settings['time_budget']),
+                                             float(settings['execution.margin'])),
+        auto_start=bool(settings['execution.auto_start']),
+        on_blocked=str(settings['execution.on_blocked']),
+        closed_loop=bool(str(settings['execution.feedback_topic'])),
+        feedback_timeout=float(settings['execution.feedback_timeout']),
+        start_x=float(settings['start'][0]),
+        arm_length=int(settings['num_links']) * float(settings['link_length']))
+
+
 def validate_settings(settings: Dict[str, object]) -> Optional[str]:
     """
     Return None when a full set of parameter values is valid, else the reason.
@@ -241,17 +269,20 @@ def validate_settings(settings: Dict[str, object]) -> Optional[str]:
             return '%s must be 3 finite numbers, got %r' % (name, list(settings[name]))
     for name in ('n', 'time_budget', 'psi_max_deg', 'psi_limit_deg', 'link_length', 'clearance',
                  'straight_length', 'cloud.inflation', 'cloud.voxel_size', 'cloud.timeout',
-                 'cables.radius', 'cables.disc_offset', 'feed_speed', 'setpoint_rate'):
+                 'cables.radius', 'cables.disc_offset', 'feed_speed', 'setpoint_rate',
+                 'execution.feedback_timeout', 'execution.margin'):
         if not math.isfinite(float(settings[name])):
             return '%s must be finite, got %r' % (name, settings[name])
     reason = core.unknown_variant(str(settings['variant'])) or \
         planner_config(settings).validate()
     if reason:
         return reason
-    for name in ('cables.radius', 'cables.disc_offset', 'feed_speed', 'setpoint_rate'):
+    for name in ('cables.radius', 'cables.disc_offset', 'feed_speed', 'setpoint_rate',
+                 'execution.feedback_timeout'):
         if float(settings[name]) <= 0.0:
             return '%s must be positive, got %g' % (name, settings[name])
-    for name in ('straight_length', 'cloud.inflation', 'cloud.voxel_size', 'cloud.timeout'):
+    for name in ('straight_length', 'cloud.inflation', 'cloud.voxel_size', 'cloud.timeout',
+                 'execution.margin'):
         if float(settings[name]) < 0.0:
             return '%s must be >= 0, got %g' % (name, settings[name])
     if int(settings['cables.per_link']) < 1:
@@ -261,6 +292,9 @@ def validate_settings(settings: Dict[str, object]) -> Optional[str]:
             settings['replan_policy'],)
     if not str(settings['frame_id']):
         return 'frame_id must not be empty'
+    if settings['execution.on_blocked'] not in execution.ON_BLOCKED:
+        return 'execution.on_blocked must be hold or retract, got %r' % (
+            settings['execution.on_blocked'],)
     return None
 
 

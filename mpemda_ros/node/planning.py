@@ -23,7 +23,7 @@ from typing import Callable, Dict, List, Optional, Set, Tuple
 
 from mpemda_ros import cables, evaluation, follow, invariants, sweep
 from mpemda_ros import scene as scene_mod
-from mpemda_ros.node import core, parameters
+from mpemda_ros.node import core, execution, parameters
 from mpemda_ros.node.inputs import InputStore, Snapshot
 from mpemda_ros.problem import PlanningProblem, PlanResult, PlanStatus
 import numpy as np
@@ -51,25 +51,41 @@ class Plan:
     input_stamp_ns: int = 0        # stamp of the newest input planned with
     goal_stamp_ns: int = 0         # stamp of the goal planned to
     planning_started_ns: int = 0   # node clock when the worker took its input snapshot
+    motion_clearance: float = math.inf  # over every frame (the stream guard's bound)
 
 
-def body_clearance(scene: scene_mod.Scene, motion: follow.Motion) -> float:
-    """Return the whole-body clearance of ``motion`` on at most BODY_CHECK_FRAMES frames."""
-    joints = np.asarray(motion.joints)
+def body_clearance(scene: scene_mod.Scene, motion: follow.Motion, feed: float = 0.0
+                   ) -> float:
+    """
+    Return the whole-body clearance of ``motion`` on at most BODY_CHECK_FRAMES frames.
+
+    From the frame at ``feed`` on: what the arm has done is behind it.
+    """
+    joints = np.asarray(motion.joints)[execution.frame_index(motion.feeds, feed):]
     step = max(1, int(math.ceil(len(joints) / BODY_CHECK_FRAMES)))
     frames = np.concatenate([joints[::step], joints[-1:]])
     return float(follow.body_clearance(scene, frames))
 
 
-def violation(plan: Plan, scene: scene_mod.Scene, clearance: float) -> Optional[str]:
-    """Return why ``plan`` violates ``clearance`` in ``scene`` (path, then arm), or None."""
-    d_path = evaluation.path_min_distance(scene, plan.result.path)
+def violation(plan: Plan, scene: scene_mod.Scene, clearance: float, feed: float = 0.0
+              ) -> Optional[str]:
+    """
+    Return why ``plan`` violates ``clearance`` in ``scene`` (path, then arm), or None.
+
+    Only what lies ahead of the arm at ``feed`` counts: the path from the tip on and the
+    body from the frame at ``feed`` on.
+    """
+    path = plan.result.path
+    if feed > 0.0:
+        path = execution.path_from(path, execution.tip_arc(plan.motion, feed))
+    d_path = evaluation.path_min_distance(scene, path)
     if d_path < clearance - 1e-9:
         return 'new obstacles: path clearance %.3f < %.3f' % (d_path, clearance)
-    d_body = body_clearance(scene, plan.motion)
-    limit = min(clearance, plan.body_clearance) - 1e-6
+    d_body = body_clearance(scene, plan.motion, feed)
+    limit = execution.clearance_limit(clearance, plan.body_clearance)
     if d_body < limit:
-        return 'new obstacles: arm clearance %.3f < %.3f' % (d_body, limit + 1e-6)
+        return 'new obstacles: arm clearance %.3f < %.3f' % (
+            d_body, limit + execution.LIMIT_TOLERANCE)
     return None
 
 
@@ -111,7 +127,30 @@ def plan_motion(problem: PlanningProblem, result: PlanResult
 
 def setpoint_index(times: np.ndarray, elapsed: float) -> int:
     """Return the motion frame to stream ``elapsed`` s after the start; the last one after."""
-    return int(np.clip(np.searchsorted(times, elapsed, side='right') - 1, 0, len(times) - 1))
+    return execution.frame_index(times, elapsed)
+
+
+def plan_request(problem: PlanningProblem, continuation: Optional[execution.Continuation],
+                 cancel: Callable[[], bool]) -> Tuple[PlanResult, float]:
+    """
+    Plan ``problem`` from where the arm is; return the result and the switch feed.
+
+    The switch feed is the feed up to which the new motion equals the current one: the
+    tip on the kept prefix of the current path. Without a motion (None) every plan is the
+    paper's problem (+inf: the arm can take it anywhere). While the tip stays on the
+    straight feed, common to every path, the whole planned part may change; beyond it,
+    :func:`core.plan_continuation` keeps the longest prefix up to the tip's arc length
+    after the stopping distance from which a feasible continuation exists.
+    """
+    if continuation is None:
+        return core.plan(problem, cancel), math.inf
+    straight = float(problem.straight_length)
+    if continuation.earliest_arc <= straight + execution.FEED_TOLERANCE:
+        return core.plan(problem, cancel), execution.feed_at_tip_arc(continuation.motion,
+                                                                     straight)
+    result, kept = core.plan_continuation(problem, continuation.path,
+                                          continuation.earliest_arc, cancel)
+    return result, execution.feed_at_tip_arc(continuation.motion, max(kept, straight))
 
 
 def diagnostic_values(result: Optional[PlanResult], plan: Optional[Plan], cloud_stale: bool,
@@ -178,6 +217,7 @@ class Output:
 
     def __init__(self, store: InputStore) -> None:
         self.store = store
+        self._last_report: tuple = ('OK', '', None, '', None)
 
     def log(self, level: str, text: str) -> None:
         """Log ``text`` at ``level`` ('debug', 'info', 'warning' or 'error')."""
@@ -197,11 +237,25 @@ class Output:
 
     def report(self, level: str, message: str, result: Optional[PlanResult] = None,
                input_warning: str = '', timing: Optional[Dict[str, float]] = None) -> None:
-        """Publish a status with the values of ``result`` and of the published plan."""
+        """
+        Publish a status with the values of ``result``, the published plan and the arm.
+
+        While the arm is blocked the level is ERROR and the message starts with
+        ``holding: `` or ``retracting: `` and why (:meth:`Execution.status`).
+        """
         store = self.store
-        self.diagnostics(level, message, diagnostic_values(
-            result, store.plan, store.cloud_stale, store.scene_warning, input_warning,
-            timing))
+        self._last_report = (level, message, result, input_warning, timing)
+        values = diagnostic_values(result, store.plan, store.cloud_stale, store.scene_warning,
+                                   input_warning, timing)
+        values.update(store.execution.values())
+        blocked_level, prefix = store.execution.status()
+        if prefix:
+            level, message = blocked_level, '%s; %s' % (prefix, message) if message else prefix
+        self.diagnostics(level, message, values)
+
+    def report_execution(self) -> None:
+        """Publish the last status again with the arm's state now (a change, the repeat)."""
+        self.report(*self._last_report)
 
     def reject(self, what: str, reason: str, level: str = 'WARN') -> None:
         """Log a rejected input and report it on /diagnostics; the plan stays as it is."""
@@ -230,6 +284,7 @@ class Pipeline:
         self._last_mark = 0.0             # perf_counter of the last stage mark
         self._deferred_log = ''           # an info line to log after the path
         self.cloud_cache: Optional[tuple] = None    # (settings key, points, PointCloud)
+        self._latest: Optional[tuple] = None        # (key, scene, inputs) of latest_scene
 
     # ------------------------------------------------------------------ helpers
     def flush_log(self) -> None:
@@ -280,6 +335,28 @@ class Pipeline:
                             straight_length=float(settings['straight_length']),
                             goal=snap.goal, frame_id=str(settings['frame_id']))
 
+    def latest_scene(self) -> Tuple[scene_mod.Scene, int]:
+        """
+        Return the scene of the newest inputs and its serial number (executor thread).
+
+        For the stream guard, which runs where the obstacles arrive. The base scene, the
+        marker obstacles, the cloud and the settings are replaced as a whole on every
+        change: the scene is rebuilt, with the next serial number, when one of them is not
+        the object it was built from.
+        """
+        store = self.store
+        inputs = (store.base_scene, store.markers, store.cloud, store.settings)
+        cached = self._latest
+        if cached is not None and all(a is b for a, b in zip(cached[2], inputs)):
+            return cached[1], cached[0]
+        base, markers, cloud, settings = inputs
+        obstacles = tuple(base.obstacles) + tuple(markers.values())
+        if cloud is not None:
+            obstacles += (self.cloud_obstacle(cloud, settings),)
+        serial = 1 if cached is None else cached[0] + 1
+        self._latest = (serial, base.replace(obstacles=obstacles), inputs)
+        return self._latest[1], serial
+
     def _reload_scene_file(self, snap: Snapshot) -> None:
         """Reload scene_file for ``~/replan``; a missing or invalid file keeps the last scene."""
         name = str(snap.settings['scene_file'])
@@ -309,9 +386,10 @@ class Pipeline:
             store.requeue(kinds)
             return
         plan = store.plan
+        arm = store.execution
         if kinds == {'obstacles'} and settings['replan_policy'] == 'on_invalid' and \
-                plan is not None and self.last_attempt_ok:
-            reason = violation(plan, scene, float(settings['clearance']))
+                plan is not None and self.last_attempt_ok and not arm.guard_blocked():
+            reason = violation(plan, scene, float(settings['clearance']), arm.current_feed())
             self._mark('check')
             if reason is None:
                 output.report('OK', 'SUCCEEDED: plan still valid for the new obstacles',
@@ -328,7 +406,8 @@ class Pipeline:
             return
         problem = make_problem(scene, settings, goal, snap.goal_direction)
         self._mark('prepare')
-        result = core.plan(problem, lambda: store.stale(preempt))
+        result, switch_feed = plan_request(problem, arm.continuation(),
+                                           lambda: store.stale(preempt))
         self._mark('plan')
         if not result.succeeded:
             self.flush_log()  # before the outcome's own log lines
@@ -353,14 +432,17 @@ class Pipeline:
             output.report('ERROR', '%s: %s' % (result.status.value, result.reason),
                           result=result)
             return
-        self._accept(problem, result, snap, kinds)
+        self._accept(problem, result, snap, kinds, switch_feed)
 
     def _accept(self, problem: PlanningProblem, result: PlanResult, snap: Snapshot,
-                kinds: Set[str]) -> None:
-        """Check and publish a SUCCEEDED result (path first), or drop it with the reason."""
-        store, output, settings = self.store, self.output, snap.settings
-        robot = problem.config.robot
-        arm = follow.ArmModel(num_links=robot.num_links, link_length=robot.link_length)
+                kinds: Set[str], switch_feed: float = math.inf) -> None:
+        """
+        Check and publish a SUCCEEDED result (path first), or drop it with the reason.
+
+        ``switch_feed``: the new motion equals the current one up to this feed
+        (:func:`plan_request`); the arm must not have passed it, unless it may retract.
+        """
+        store, output = self.store, self.output
         motion, error = plan_motion(problem, result)
         if motion is None:
             self.flush_log()
@@ -388,6 +470,32 @@ class Pipeline:
         if store.preempted(snap.preempt) and not store.stopped:
             store.requeue(kinds)  # stale while post-processing
             return
+        refused = store.execution.reserve(switch_feed)
+        if refused:
+            self._not_taken(result, snap, kinds, refused)
+            return
+        try:
+            self._publish(problem, result, motion, snap, switch_feed)
+        finally:
+            store.execution.release()   # a no-op once the plan is accepted
+
+    def _not_taken(self, result: PlanResult, snap: Snapshot, kinds: Set[str],
+                   reason: str) -> None:
+        """Report a valid plan that the arm cannot take from where it is."""
+        self.flush_log()
+        self.last_attempt_ok = False
+        if 'goal' in kinds:
+            self.store.restore_goal(snap.version)
+        self.output.log('warning', 'plan %s not taken: %s; the last plan stays published' % (
+            result.status.value, reason))
+        self.output.report('ERROR', 'NOT_TAKEN: %s' % reason, result=result)
+
+    def _publish(self, problem: PlanningProblem, result: PlanResult,
+                 motion: follow.Motion, snap: Snapshot, switch_feed: float) -> None:
+        """Publish an accepted result: the path first, then the plan and the status."""
+        store, output, settings = self.store, self.output, snap.settings
+        robot = problem.config.robot
+        arm = follow.ArmModel(num_links=robot.num_links, link_length=robot.link_length)
         # The path first: it is what clients wait for (and what the replanning latency is
         # measured to); the streaming arrays, the body clearance kept for the next validity
         # check, the trajectory and the markers follow. Once the path is out the plan is
@@ -409,6 +517,11 @@ class Pipeline:
                 body = math.nan
             result.metrics = dataclasses.replace(metrics, min_body_clearance=float(body))
         plan = make_plan(problem, result, motion, settings, snap)
+        refused = store.execution.accept(plan, motion, result.path, execution.clearance_limit(
+            float(settings['clearance']), plan.motion_clearance), switch_feed,
+            time.monotonic())
+        if refused:   # cannot happen after reserve(): the arm stayed behind switch_feed
+            output.log('error', 'the arm did not take the plan: %s' % refused)
         output.publish_plan(plan, frame_id)
         store.accept_plan(plan, problem.goal, problem.goal_direction, plan.goal_stamp_ns)
         self.last_attempt_ok = True
@@ -466,6 +579,8 @@ def make_plan(problem: PlanningProblem, result: PlanResult, motion: follow.Motio
     times = np.asarray(motion.time_from_start(float(settings['feed_speed'])), float)
     return Plan(result=result, problem=problem, motion=motion, displacements=displacements,
                 times=times, body_clearance=body_clearance(problem.scene, motion),
+                motion_clearance=execution.window_clearance(problem.scene, motion, 0.0,
+                                                            motion.feed_end),
                 input_seq=int(snap.version), input_stamp_ns=int(snap.input_stamp_ns),
                 planning_started_ns=int(snap.planning_started_ns),
                 goal_stamp_ns=int(snap.goal_stamp_ns))

@@ -36,7 +36,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from mpemda_ros import conversions, urdf
-from mpemda_ros.node import parameters, planning
+from mpemda_ros.node import execution, parameters, planning
 from mpemda_ros.node.inputs import InputStore
 from mpemda_ros.node.parameters import NODE_NAME
 from mpemda_ros.node.worker import GC_NO_AUTOMATIC_FULL, Worker
@@ -191,9 +191,15 @@ class _NodeOutput(planning.Output):
                                                             _time_msg(stamp_ns)))
 
     def publish_plan(self, plan: planning.Plan, frame_id: str) -> None:
-        """Publish the trajectory and the markers of a plan whose path is published."""
+        """
+        Publish the trajectory and the markers of a plan whose path is published.
+
+        The trajectory starts where the arm is (time 0 = now): the execution has taken
+        the plan.
+        """
+        positions, times = self.store.execution.trajectory()
         self.publish(self.pub_trajectory, conversions.joint_trajectory_msg(
-            plan.motion.joint_names, plan.motion.positions, plan.times, frame_id))
+            plan.motion.joint_names, positions, times, frame_id))
         self.publish(self.pub_markers, conversions.planner_markers_msg(
             plan.problem.scene.obstacles, plan.result.path, plan.motion.joints[-1], frame_id,
             self.now()))
@@ -208,13 +214,15 @@ class _NodeOutput(planning.Output):
             self._description = text
             self.publish(self.pub_description, conversions.robot_description_msg(text))
 
-    def publish_setpoint(self, plan: planning.Plan, index: int) -> None:
-        """Publish frame ``index`` of a plan's motion on joint_setpoints and cable_commands."""
-        msg = conversions.joint_state_msg(plan.motion.joint_names,
-                                          plan.motion.positions[index], self.now())
+    def publish_setpoint(self, setpoint: execution.Setpoint) -> None:
+        """Publish a setpoint of the execution on joint_setpoints and cable_commands."""
+        motion, index = setpoint.motion, setpoint.index
+        msg = conversions.joint_state_msg(motion.joint_names, motion.positions[index],
+                                          self.now())
         self.publish(self.pub_setpoints, msg)
         self.publish(self.pub_joint_states, msg)   # the URDF's joint names
-        self.publish(self.pub_cables, conversions.cable_commands_msg(plan.displacements[index]))
+        self.publish(self.pub_cables, conversions.cable_commands_msg(
+            setpoint.plan.displacements[index]))
 
 
 class PlannerShell:
@@ -303,11 +311,15 @@ class PlannerShell:
         self._services_made = [
             self.create_service(Trigger, '~/replan', self._on_replan),
             self.create_service(Trigger, '~/cancel', self._on_cancel),
+            self.create_service(Trigger, '~/hold', self._on_hold),
+            self.create_service(Trigger, '~/resume', self._on_resume),
             # Its own callback group: with the multi-threaded executor of main() a plan
             # asked for here runs beside the topic callbacks, never blocking them.
             self.create_service(GetPlan, '~/plan', self._on_plan,
                                 callback_group=MutuallyExclusiveCallbackGroup()),
         ]
+        self._feedback_subscription = None
+        self._subscribe_feedback(str(settings['execution.feedback_topic']))
         self._stream_timer = self.create_timer(1.0 / float(settings['setpoint_rate']),
                                                self._on_stream_timer)
         self._diagnostics_timer = self.create_timer(1.0, self._on_diagnostics_timer)
@@ -329,6 +341,7 @@ class PlannerShell:
             return
         for timer in (self._stream_timer, self._diagnostics_timer, self._watchdog_timer):
             self.destroy_timer(timer)
+        self._subscribe_feedback('')
         for subscription in self._subscriptions_made:
             self.destroy_subscription(subscription)
         for service in self._services_made:
@@ -340,6 +353,16 @@ class PlannerShell:
             self.drop_publisher(publisher)
         self._planner_settings = self.store.settings
         self.store = None
+
+    def _subscribe_feedback(self, topic: str) -> None:
+        """Subscribe to the arm's JointState feedback on ``topic`` ('' = none, open loop)."""
+        if self._feedback_subscription is not None:
+            self.destroy_subscription(self._feedback_subscription)
+            self._feedback_subscription = None
+        if topic:
+            self._feedback_subscription = self.create_subscription(
+                JointState, topic, self._on_feedback, own_qos(qos_profile_sensor_data),
+                qos_overriding_options=QOS_OVERRIDES)
 
     def drop_publisher(self, publisher: object) -> None:
         """Destroy a publisher made by :meth:`make_publisher`."""
@@ -390,6 +413,9 @@ class PlannerShell:
             return
         rate_changed = float(change.settings['setpoint_rate']) != \
             float(self.store.settings['setpoint_rate'])
+        topic = str(change.settings['execution.feedback_topic'])
+        if topic != str(self.store.settings['execution.feedback_topic']):
+            self._subscribe_feedback(topic)
         self.store.apply_parameters(change)
         self._output.publish_robot_description(change.settings)
         if rate_changed:
@@ -537,20 +563,49 @@ class PlannerShell:
         response.plan = conversions.path_to_msg(path, frame_id, stamp)
         return response
 
+    def _on_feedback(self, msg: JointState) -> None:
+        position = self._convert('execution.feedback_topic', conversions.joint_state_position,
+                                 msg, 'base_feed')
+        if position is not None:
+            self.store.execution.feedback(position, time.monotonic())
+
+    def _on_hold(self, request: Trigger.Request, response: Trigger.Response
+                 ) -> Trigger.Response:
+        response.success, response.message = self.store.execution.hold(time.monotonic())
+        self._output.report_execution()
+        return response
+
+    def _on_resume(self, request: Trigger.Request, response: Trigger.Response
+                   ) -> Trigger.Response:
+        response.success, response.message = self.store.execution.resume(time.monotonic())
+        self._output.report_execution()
+        return response
+
     def _on_stream_timer(self) -> None:
-        plan, start, streaming = self.store.stream_state()
-        if plan is None or not streaming:
+        """
+        Advance the arm by one setpoint, guarded by the latest scene, and stream it.
+
+        The guard (:meth:`Execution.tick`) runs here, where the obstacles arrive, before
+        the setpoint goes out; when it blocks the motion the worker plans a continuation.
+        After the end of the motion the final setpoint is held (re-sent).
+        """
+        store = self.store
+        arm = store.execution
+        scene, serial = self.pipeline.latest_scene()
+        setpoint = arm.tick(time.monotonic(), scene, serial)
+        if setpoint is None:
             return
-        # Hold the final setpoint after the end of the motion.
-        index = planning.setpoint_index(plan.times, time.monotonic() - start)
-        self._output.publish_setpoint(plan, index)
+        if bool(store.settings['stream_setpoints']):
+            self._output.publish_setpoint(setpoint)
+        if arm.changed:
+            self._output.report_execution()
+            if arm.guard_blocked():
+                store.request('blocked')
 
     def _on_diagnostics_timer(self) -> None:
-        last = self._output.last_diagnostics
-        if last is not None:
-            # A fresh message: the worker may be publishing ``last`` right now.
-            self._output.publish(self._output.pub_diagnostics, DiagnosticArray(
-                header=Header(stamp=self._output.now()), status=last.status))
+        if self._output.last_diagnostics is not None:
+            # Rebuilt: the execution values (the feed) move between two plans.
+            self._output.report_execution()
 
     # ------------------------------------------------------------------ worker
     def stop(self, timeout: float = 0.5) -> None:
