@@ -596,17 +596,21 @@ class Execution:
     def _guard_retract(self, scene: Any, target: float) -> float:
         """Return the next feed of a retraction, or the current one where it must stop."""
         motion, feed = self.motion, self.feed
+        first, last = frame_index(motion.feeds, target), frame_index(motion.feeds, feed)
         if self._pending is None:
-            here = nearest_obstacle(scene, motion.joints[frame_index(motion.feeds, feed)])[3]
+            # Away from an obstacle that reaches the body: until the body is clear, and
+            # never into a pose nearer to an obstacle than the one it leaves.
+            here = nearest_obstacle(scene, motion.joints[last])[3]
             if here >= self.limit:                  # the arm is clear: hold there
                 self._direction, self._inside = 1, False
                 self._checked = self._refused = None
                 return feed
-            limit = min(self.limit, here) - GUARD_SPACING
-        else:
-            limit = self.limit
-        if window_clearance(scene, motion, target, feed) >= limit:
-            return target
+            if nearest_obstacle(scene, motion.joints[first])[3] >= \
+                    min(self.limit, here) - GUARD_SPACING:
+                return target
+        elif follow.body_clearance(scene, motion.joints[first:last + 1],
+                                   spacing=GUARD_SPACING) >= self.limit:
+            return target                           # back to where a new plan continues
         self._block = 'cannot retract: the motion behind comes within the clearance ' \
             'of an obstacle'
         self._direction = 1
