@@ -40,8 +40,13 @@ def use_auto(client):
 
 @pytest.fixture(scope='module')
 def ros():
-    """Yield (planner node, client) spinning in one executor thread of a private context."""
-    with planner_in_process() as pair:
+    """
+    Yield (planner node, client) spinning in one executor thread of a private context.
+
+    The arm does not move (``execution.auto_start`` false): every plan of these tests
+    starts from the initial pose (the moving arm: test_node_motion.py).
+    """
+    with planner_in_process(parameter_overrides={'execution.auto_start': False}) as pair:
         yield pair
 
 

@@ -285,6 +285,8 @@ class Pipeline:
         self._deferred_log = ''           # an info line to log after the path
         self.cloud_cache: Optional[tuple] = None    # (settings key, points, PointCloud)
         self._latest: Optional[tuple] = None        # (key, scene, inputs) of latest_scene
+        #: The execution's clock (the stream timer's): time.monotonic, or a test's.
+        self.clock: Callable[[], float] = time.monotonic
 
     # ------------------------------------------------------------------ helpers
     def flush_log(self) -> None:
@@ -518,8 +520,7 @@ class Pipeline:
             result.metrics = dataclasses.replace(metrics, min_body_clearance=float(body))
         plan = make_plan(problem, result, motion, settings, snap)
         refused = store.execution.accept(plan, motion, result.path, execution.clearance_limit(
-            float(settings['clearance']), plan.motion_clearance), switch_feed,
-            time.monotonic())
+            float(settings['clearance']), plan.motion_clearance), switch_feed, self.clock())
         if refused:   # cannot happen after reserve(): the arm stayed behind switch_feed
             output.log('error', 'the arm did not take the plan: %s' % refused)
         output.publish_plan(plan, frame_id)
