@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from ros_helpers import (path_of, planner_in_process, sphere_marker, status_values, TIMEOUT,
                          wait_status, wait_until)
+from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -370,3 +371,40 @@ def test_over_dds_an_obstacle_ahead_holds_the_arm_clear_of_it_until_it_leaves(mo
     assert client.wait('setpoints', len(stream) + after,
                        lambda m: m.position[0] > held + 0.5, timeout=2 * TIMEOUT)
     assert wait_until(lambda: planner.store.execution.state == ex.DONE, 3 * TIMEOUT)
+
+
+def test_over_dds_closed_loop_follows_the_feedback_and_holds_when_it_stops():
+    overrides = {'feed_speed': SPEED, 'execution.feedback_topic': 'arm_feedback',
+                 'execution.feedback_timeout': 0.5}
+    with planner_in_process(parameter_overrides=overrides) as (planner, client):
+        status = wait_status(client, 0, lambda s: 'no feedback yet' in s.message)
+        assert status is not None and status.level == DiagnosticStatus.ERROR
+        assert status.message.startswith('holding: ')
+        publisher = client.node.create_publisher(JointState, 'arm_feedback', 10)
+        assert wait_until(lambda: publisher.get_subscription_count() > 0)
+        # An arm that is at base_feed -12 m and follows every setpoint.
+        position = [-12.0]
+        after = client.count('setpoints')
+
+        def follow_setpoints():
+            latest = client.latest('setpoints')
+            if latest is not None and client.count('setpoints') > after:
+                position[0] = latest.position[0]
+            publisher.publish(JointState(name=['base_feed'], position=[position[0]]))
+            return position[0] > -9.0
+
+        assert wait_until(follow_setpoints, 2 * TIMEOUT, period=0.05)
+        first = setpoints(client, after)
+        moving = [m.position[0] for m in first if m.position[0] > -12.5]
+        assert moving and moving[0] < -11.5                # from where the arm is
+        status = wait_status(client, 0, lambda s: status_values(s).get('execution') ==
+                             'moving')
+        assert status is not None
+        # The feedback stops: the stream holds and says why.
+        diag = client.count('diagnostics')
+        status = wait_status(client, diag, lambda s: s.message.startswith(
+            'holding: feedback stale'))
+        assert status is not None and status.level == DiagnosticStatus.ERROR
+        held = client.count('setpoints')
+        assert wait_until(lambda: client.count('setpoints') - held >= 5)
+        assert len({m.position[0] for m in setpoints(client, held)}) == 1

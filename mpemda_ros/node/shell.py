@@ -589,6 +589,8 @@ class PlannerShell:
         the setpoint goes out; when it blocks the motion the worker plans a continuation.
         After the end of the motion the final setpoint is held (re-sent).
         """
+        if not self.planning_enabled():
+            return      # an inactive managed node streams nothing: the arm is not moved
         store = self.store
         arm = store.execution
         scene, serial = self.pipeline.latest_scene()
