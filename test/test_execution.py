@@ -28,8 +28,8 @@ MOTION_A = motion_of(PATH_A)
 
 
 def config(**changes):
-    values = dict(feed_speed=0.5, setpoint_rate=RATE, stopping=0.75, start_x=0.0,
-                  arm_length=ARM.arm_length)
+    values = {'feed_speed': 0.5, 'setpoint_rate': RATE, 'stopping': 0.75, 'start_x': 0.0,
+              'arm_length': ARM.arm_length}
     values.update(changes)
     return ex.ExecutionConfig(**values)
 
@@ -206,8 +206,8 @@ def test_a_replan_continues_the_stream_without_a_jump(junction_arc, switch_after
     assert np.all(np.abs(np.diff(feeds)) <= step + 1e-12)
     # The old frames streamed were poses of the new chain too (the prefix is common).
     for p in before[-5:]:
-        assert np.allclose(pose(p), follow.joint_positions(path_b, [p.motion.feeds[p.index]],
-                                                          ARM)[0], atol=1e-9)
+        chain = follow.joint_positions(path_b, [p.motion.feeds[p.index]], ARM)[0]
+        assert np.allclose(pose(p), chain, atol=1e-9)
     # The bound, by brute force on the new path's chain.
     gap = max(np.max(np.diff(MOTION_A.feeds)), np.max(np.diff(motion_b.feeds)))
     dense = np.arange(0.0, motion_b.feed_end, 0.005)
@@ -301,8 +301,8 @@ def test_an_obstacle_on_the_body_is_named_and_held_or_retracted_from():
         reason = machine.reason()
         assert reason.startswith('obstacle hand reaches link')
         if on_blocked == 'hold':
-            assert machine.state == ex.HOLDING and points[-1].feed == pytest.approx(10.0,
-                                                                                   abs=0.03)
+            assert machine.state == ex.HOLDING
+            assert points[-1].feed == pytest.approx(10.0, abs=0.03)
             continue
         assert machine.state == ex.RETRACTING
         t, points = run(machine, t, 30.0, blob, 1)
@@ -341,6 +341,8 @@ def test_closed_loop_follows_the_feedback_and_holds_when_it_is_stale():
     machine = started(closed_loop=True, feedback_timeout=0.5)
     t, points = run(machine, 0.0, 1.0)
     assert machine.state == ex.HOLDING and machine.reason().startswith('no feedback')
+    assert points == [None] * len(points)                    # nothing commanded yet
+    assert machine.status() == ('ERROR', 'holding: ' + machine.reason())
     arm_feed = 4.0                                            # the arm is elsewhere
     for k in range(40):                                       # an arm that follows
         t += 1 / RATE

@@ -282,8 +282,14 @@ SPEED = 2.0
 
 @pytest.fixture
 def moving():
-    """Yield (planner, client, hold, resume) of a planner whose arm moves at 2 m/s."""
-    with planner_in_process(parameter_overrides={'feed_speed': SPEED}) as (planner, client):
+    """
+    Yield (planner, client, hold, resume) of a planner whose arm moves at 2 m/s.
+
+    A margin of 1 s: a plan that takes longer than its budget on a loaded machine still
+    finds the arm on the prefix it keeps.
+    """
+    overrides = {'feed_speed': SPEED, 'execution.margin': 1.0}
+    with planner_in_process(parameter_overrides=overrides) as (planner, client):
         hold = client.node.create_client(Trigger, '%s/hold' % client.planner)
         resume = client.node.create_client(Trigger, '%s/resume' % client.planner)
         yield planner, client, hold, resume

@@ -322,7 +322,8 @@ class Execution:
         with self.lock:
             if not self.blocked():
                 return 'OK', ''
-            return 'ERROR', '%s: %s' % (self.state, self.reason())
+            doing = RETRACTING if self.state == RETRACTING else HOLDING
+            return 'ERROR', '%s: %s' % (doing, self.reason())
 
     def values(self) -> Dict[str, object]:
         """Return the diagnostics values ``execution``, ``feed`` and the reason."""
@@ -489,7 +490,9 @@ class Execution:
 
         The feed moves toward where the clock (open loop) or the measured feed (closed
         loop) puts it, by at most ``feed_speed / setpoint_rate``; with a ``scene`` (the
-        latest, identified by ``scene_key``) the guard may hold the arm first.
+        latest, identified by ``scene_key``) the guard may hold the arm first. Closed loop,
+        nothing is commanded before the first feedback (None), and stale feedback holds
+        the last setpoint.
         :attr:`changed` tells whether the state or its reason changed.
         """
         with self.lock:
@@ -497,6 +500,9 @@ class Execution:
                 return None
             before = (self.state, self.reason())
             self._check_feedback(now)
+            if self.config.closed_loop and self._measured is None:
+                self.changed = (self.state, self.reason()) != before
+                return None     # nothing to command before the arm says where it is
             target = self._target(now)
             if scene is not None and self._started:
                 target = self._guard(scene, scene_key, target)

@@ -595,9 +595,7 @@ class PlannerShell:
         arm = store.execution
         scene, serial = self.pipeline.latest_scene()
         setpoint = arm.tick(time.monotonic(), scene, serial)
-        if setpoint is None:
-            return
-        if bool(store.settings['stream_setpoints']):
+        if setpoint is not None and bool(store.settings['stream_setpoints']):
             self._output.publish_setpoint(setpoint)
         if arm.changed:
             self._output.report_execution()
