@@ -227,7 +227,9 @@ def test_process_sigint_while_planning_exits_within_a_second(client):
     # 3 x 1001 ES walks: planning lasts seconds however fast the planner gets (the time
     # budget is raised so that it does not end the sweep first).
     sweep = [1.0, 3.0, 0.002]
-    process = PlannerProcess()
+    # The arm stays at its initial pose: on a moving arm the 60 s budget's stopping
+    # distance would keep the whole path, and the replan would have nothing to sweep.
+    process = PlannerProcess('--ros-args', '-p', 'execution.auto_start:=false')
     try:
         # The startup plan (the default, fast ES3) first; then the sweep, which the signal
         # must cancel, starts when the parameters ask for it, however long discovery took.
