@@ -360,3 +360,26 @@ def test_closed_loop_follows_the_feedback_and_holds_when_it_is_stale():
     assert machine.state == ex.HOLDING and machine.reason().startswith('feedback stale')
     assert machine.status()[0] == 'ERROR'
     assert points[-1].feed == points[len(points) // 2 + 1].feed
+
+
+def test_the_guard_with_its_cache_streams_what_it_streams_rechecking_every_tick():
+    # The cache of checked windows is an optimization: a guard told that the scene changes
+    # at every tick (it checks every window afresh) streams the same feeds and states.
+    scenario = [(6.0, scene()), (30.0, scene(sphere([17.0, 1.0, 0.0], 0.8))),
+                (3.0, scene(sphere([17.0, 1.0, 0.0], 0.8), sphere([9.0, -3.0, 0.0], 2.0))),
+                (40.0, scene())]
+    streams = []
+    for fresh in (False, True):
+        machine = started()
+        t, stream, key = 0.0, [], 0
+        for seconds, the_scene in scenario:
+            key += 1
+            for _ in range(int(seconds * RATE)):
+                t += 1 / RATE
+                if fresh:
+                    key += 1
+                p = machine.tick(t, the_scene, key)
+                stream.append((p.feed, machine.state, machine.reason()))
+        streams.append(stream)
+    assert streams[0] == streams[1]
+    assert {state for _, state, _ in streams[0]} == {ex.MOVING, ex.HOLDING, ex.DONE}

@@ -31,7 +31,7 @@ machine on a virtual clock.
 import dataclasses
 import math
 import threading
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 from mpemda_ros import follow
 import numpy as np
@@ -164,10 +164,19 @@ def nearest_obstacle(scene: Any, joints: np.ndarray) -> Tuple[str, int, np.ndarr
     if distances.shape[1] == 0:
         return '', 0, joints[-1].copy(), math.inf
     row, column = np.unravel_index(int(np.argmin(distances)), distances.shape)
-    names = [getattr(o, 'name', '') or type(o).__name__ for o in scene.obstacles] + \
-        [getattr(w, 'name', '') or 'wall %d' % i for i, w in enumerate(scene.walls)]
-    return (names[column], int(links[row]), points[row].copy(),
+    return (obstacle_names(scene)[column], int(links[row]), points[row].copy(),
             float(distances[row, column]))
+
+
+def obstacle_names(scene: Any) -> List[str]:
+    """
+    Return the names of a scene's obstacles, then of its walls, as the node reports them.
+
+    In the column order of ``scene.distances_by_obstacle``; an unnamed obstacle is named
+    by its type, an unnamed wall ``wall <i>``.
+    """
+    return [getattr(o, 'name', '') or type(o).__name__ for o in scene.obstacles] + \
+        [getattr(w, 'name', '') or 'wall %d' % i for i, w in enumerate(scene.walls)]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -561,7 +570,9 @@ class Execution:
         motion, feed, config = self.motion, self.feed, self.config
         if self._direction < 0 and self._moving():
             return self._guard_retract(scene, target)
-        high = min(max(target, feed) + config.stopping, motion.feed_end)
+        # The next step and the stopping distance beyond it, also while held (the block
+        # is lifted only when the arm could move on).
+        high = min(feed + config.step + config.stopping, motion.feed_end)
         checked = self._checked
         if checked is not None and checked[0] == key and checked[1] is motion and \
                 checked[2] <= feed and high <= checked[3]:
@@ -570,7 +581,7 @@ class Execution:
         if refused is not None and refused[0] == key and refused[1] is motion and \
                 refused[2] == feed:
             return feed                         # still blocked in the same scene
-        span = min(feed + GUARD_LOOKAHEAD * config.stopping, motion.feed_end)
+        span = min(max(feed + GUARD_LOOKAHEAD * config.stopping, high), motion.feed_end)
         if window_clearance(scene, motion, feed, span) >= self.limit:
             self._checked, self._refused = (key, motion, feed, span), None
             self._block, self._inside = '', False

@@ -94,8 +94,7 @@ def goal_problem(scene: scene_mod.Scene, goal: np.ndarray) -> Optional[str]:
     if float(scene.distance(goal.reshape(1, 3))[0]) > GOAL_FREE_DISTANCE:
         return None  # clear of everything: one stacked evaluation, no names needed
     distances = scene.distances_by_obstacle(goal.reshape(1, 3))[0]
-    names = [getattr(o, 'name', '') or type(o).__name__ for o in scene.obstacles] + \
-        [getattr(w, 'name', '') or 'wall %d' % i for i, w in enumerate(scene.walls)]
+    names = execution.obstacle_names(scene)
     inside = [names[i] for i in np.flatnonzero(distances <= 0.0)]
     if not inside:
         return None
