@@ -383,3 +383,19 @@ def test_the_guard_with_its_cache_streams_what_it_streams_rechecking_every_tick(
         streams.append(stream)
     assert streams[0] == streams[1]
     assert {state for _, state, _ in streams[0]} == {ex.MOVING, ex.HOLDING, ex.DONE}
+
+
+def test_a_late_tick_does_not_call_the_feedback_stale():
+    # The executor was starved for a second: the feedback that came meanwhile may still be
+    # queued behind the tick. Stale only at the next tick on time, if none came.
+    machine = started(closed_loop=True, feedback_timeout=0.5)
+    machine.feedback(machine.config.base_feed(2.0), 0.0)
+    machine.tick(0.05)
+    machine.tick(1.05)
+    assert not machine.blocked() and machine.state == ex.MOVING
+    machine.feedback(machine.config.base_feed(2.1), 1.06)
+    machine.tick(1.1)
+    assert not machine.blocked()
+    machine.tick(2.0)                                          # late again, but not stale
+    machine.tick(2.05)                                         # on time: stale
+    assert machine.reason().startswith('feedback stale')

@@ -271,6 +271,7 @@ class Execution:
         self._checked: Optional[tuple] = None  # (scene key, motion, low, high) found clear
         self._refused: Optional[tuple] = None  # (scene key, motion, feed) found blocked
         self.changed = False                   # the state or its reason changed at a tick
+        self._last_tick: Optional[float] = None
 
     # ------------------------------------------------------------------ reads
     @property
@@ -508,7 +509,13 @@ class Execution:
             if self.motion is None:
                 return None
             before = (self.state, self.reason())
-            self._check_feedback(now)
+            # A tick two periods late: the executor was starved, and feedback that arrived
+            # meanwhile may still wait behind this callback; it does not make the feedback
+            # stale now.
+            late = self._last_tick is not None and \
+                now - self._last_tick > 2.0 / self.config.setpoint_rate
+            self._last_tick = now
+            self._check_feedback(now, late)
             if self.config.closed_loop and self._measured is None:
                 self.changed = (self.state, self.reason()) != before
                 return None     # nothing to command before the arm says where it is
@@ -520,13 +527,15 @@ class Execution:
             return Setpoint(self.motion, frame_index(self.motion.feeds, self.feed),
                             self.feed, self.plan)
 
-    def _check_feedback(self, now: float) -> None:
+    def _check_feedback(self, now: float, late: bool = False) -> None:
         config = self.config
         if not config.closed_loop:
             self._stale = ''
             return
         if self._measured is None:
             self._stale = 'no feedback yet (execution.feedback_topic)'
+        elif now - self._measured[1] > config.feedback_timeout and late and not self._stale:
+            return      # judged at the next tick on time
         elif now - self._measured[1] > config.feedback_timeout:
             self._stale = 'feedback stale: no base_feed for %.2f s (execution.' \
                 'feedback_timeout %g s)' % (now - self._measured[1], config.feedback_timeout)

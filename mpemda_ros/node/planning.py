@@ -216,7 +216,7 @@ class Output:
 
     def __init__(self, store: InputStore) -> None:
         self.store = store
-        self._last_report: tuple = ('OK', '', None, '', None)
+        self._last_report: Optional[tuple] = None     # the arguments of the last report
 
     def log(self, level: str, text: str) -> None:
         """Log ``text`` at ``level`` ('debug', 'info', 'warning' or 'error')."""
@@ -254,7 +254,9 @@ class Output:
 
     def report_execution(self) -> None:
         """Publish the last status again with the arm's state now (a change, the repeat)."""
-        self.report(*self._last_report)
+        last = self._last_report
+        if last is not None:
+            self.report(*last)
 
     def reject(self, what: str, reason: str, level: str = 'WARN') -> None:
         """Log a rejected input and report it on /diagnostics; the plan stays as it is."""
