@@ -388,6 +388,12 @@ def test_over_dds_closed_loop_follows_the_feedback_and_holds_when_it_stops():
         assert status.message.startswith('holding: ')
         publisher = client.node.create_publisher(JointState, 'arm_feedback', 10)
         assert wait_until(lambda: publisher.get_subscription_count() > 0)
+        # Feedback without base_feed is rejected, and the arm does not move.
+        diag = client.count('diagnostics')
+        publisher.publish(JointState(name=['link1_yaw'], position=[0.0]))
+        status = wait_status(client, diag, lambda s: 'feedback_topic rejected' in s.message)
+        assert status is not None and "no joint 'base_feed'" in status.message
+        assert client.count('setpoints') == 0
         # An arm that is at base_feed -12 m and follows every setpoint.
         position = [-12.0]
         after = client.count('setpoints')

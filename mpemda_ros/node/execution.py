@@ -141,10 +141,16 @@ def window(motion: follow.Motion, low: float, high: float) -> np.ndarray:
     return np.asarray(motion.joints[first:last + 1])
 
 
-def window_clearance(scene: Any, motion: follow.Motion, low: float, high: float) -> float:
-    """Return the guaranteed body clearance over the feeds [low, high] of ``motion``."""
+def window_clearance(scene: Any, motion: follow.Motion, low: float, high: float,
+                     threshold: Optional[float] = None) -> float:
+    """
+    Return the guaranteed body clearance over the feeds [low, high] of ``motion``.
+
+    With ``threshold``, the bound stops being refined once it is certain to be at least
+    that (follow.body_clearance): the guard only asks whether the limit is kept.
+    """
     return float(follow.body_clearance(scene, window(motion, low, high),
-                                       spacing=GUARD_SPACING))
+                                       spacing=GUARD_SPACING, threshold=threshold))
 
 
 def nearest_obstacle(scene: Any, joints: np.ndarray) -> Tuple[str, int, np.ndarray, float]:
@@ -591,11 +597,12 @@ class Execution:
                 refused[2] == feed:
             return feed                         # still blocked in the same scene
         span = min(max(feed + GUARD_LOOKAHEAD * config.stopping, high), motion.feed_end)
-        if window_clearance(scene, motion, feed, span) >= self.limit:
+        if window_clearance(scene, motion, feed, span, self.limit) >= self.limit:
             self._checked, self._refused = (key, motion, feed, span), None
             self._block, self._inside = '', False
             return target
-        if span > high and window_clearance(scene, motion, feed, high) >= self.limit:
+        if span > high and window_clearance(scene, motion, feed, high,
+                                            self.limit) >= self.limit:
             self._checked, self._refused = (key, motion, feed, high), None
             self._block, self._inside = '', False
             return target
@@ -635,7 +642,7 @@ class Execution:
                     min(self.limit, here) - GUARD_SPACING:
                 return target
         elif follow.body_clearance(scene, motion.joints[first:last + 1],
-                                   spacing=GUARD_SPACING) >= self.limit:
+                                   spacing=GUARD_SPACING, threshold=self.limit) >= self.limit:
             return target                           # back to where a new plan continues
         self._block = 'cannot retract: the motion behind comes within the clearance ' \
             'of an obstacle'

@@ -581,8 +581,8 @@ def make_plan(problem: PlanningProblem, result: PlanResult, motion: follow.Motio
     times = np.asarray(motion.time_from_start(float(settings['feed_speed'])), float)
     return Plan(result=result, problem=problem, motion=motion, displacements=displacements,
                 times=times, body_clearance=body_clearance(problem.scene, motion),
-                motion_clearance=execution.window_clearance(problem.scene, motion, 0.0,
-                                                            motion.feed_end),
+                motion_clearance=execution.window_clearance(
+                    problem.scene, motion, 0.0, motion.feed_end, float(settings['clearance'])),
                 input_seq=int(snap.version), input_stamp_ns=int(snap.input_stamp_ns),
                 planning_started_ns=int(snap.planning_started_ns),
                 goal_stamp_ns=int(snap.goal_stamp_ns))

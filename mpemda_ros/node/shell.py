@@ -319,6 +319,7 @@ class PlannerShell:
                                 callback_group=MutuallyExclusiveCallbackGroup()),
         ]
         self._feedback_subscription = None
+        self._feedback_error = ''           # the last reason a feedback message was rejected
         self._subscribe_feedback(str(settings['execution.feedback_topic']))
         self._stream_timer = self.create_timer(1.0 / float(settings['setpoint_rate']),
                                                self._on_stream_timer)
@@ -564,10 +565,16 @@ class PlannerShell:
         return response
 
     def _on_feedback(self, msg: JointState) -> None:
-        position = self._convert('execution.feedback_topic', conversions.joint_state_position,
-                                 msg, 'base_feed')
-        if position is not None:
-            self.store.execution.feedback(position, time.monotonic())
+        try:
+            position = conversions.joint_state_position(msg, 'base_feed')
+        except conversions.ConversionError as error:
+            # Rejected once per reason, not at the feedback's rate; the arm goes stale.
+            if str(error) != self._feedback_error:
+                self._feedback_error = str(error)
+                self._output.reject('execution.feedback_topic', str(error))
+            return
+        self._feedback_error = ''
+        self.store.execution.feedback(position, time.monotonic())
 
     def _on_hold(self, request: Trigger.Request, response: Trigger.Response
                  ) -> Trigger.Response:
