@@ -619,7 +619,9 @@ class Execution:
                 self._refused = None
         else:
             self._inside = False
-            worst = min(range(len(frames)), key=lambda i: nearest_obstacle(scene, frames[i])[3])
+            # For the message: the frame whose joints come nearest (one distance query).
+            near = scene.distance(frames.reshape(-1, 3)).reshape(frames.shape[:2])
+            worst = int(np.argmin(near.min(axis=1)))
             name, link, point, distance = nearest_obstacle(scene, frames[worst])
             self._block = 'the motion ahead brings link %d within %.3f of %s at %s ' \
                 '(clearance %.3f)' % (link, distance, name or 'an obstacle',
