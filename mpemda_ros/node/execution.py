@@ -357,9 +357,10 @@ class Execution:
         """
         Return what a new plan must keep, or None when it may start afresh (no motion yet).
 
-        The earliest arc is the tip's arc length at the feed the arm reaches within the
-        stopping distance when it moves (the tip never moves slower along the path than
-        the platform: arc >= chord), or its arc now when it does not move.
+        The earliest arc is the tip's arc length at the feed the arm reaches after the
+        stopping distance when it moves (not the arc now plus that distance: along a bend
+        the tip can move along the path faster than the platform feeds), or its arc now
+        when it does not move.
         """
         with self.lock:
             if self.motion is None or self.path is None:
