@@ -361,9 +361,12 @@ class PlannerShell:
             self.destroy_subscription(self._feedback_subscription)
             self._feedback_subscription = None
         if topic:
+            # Its own callback group: in main()'s two-thread executor the feedback is taken
+            # beside a long callback of the default group (a large cloud), not after it.
             self._feedback_subscription = self.create_subscription(
                 JointState, topic, self._on_feedback, own_qos(qos_profile_sensor_data),
-                qos_overriding_options=QOS_OVERRIDES)
+                qos_overriding_options=QOS_OVERRIDES,
+                callback_group=MutuallyExclusiveCallbackGroup())
 
     def drop_publisher(self, publisher: object) -> None:
         """Destroy a publisher made by :meth:`make_publisher`."""
