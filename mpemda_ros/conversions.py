@@ -223,6 +223,11 @@ def goal_from_pose_stamped(msg: PoseStamped, frame_id: str, use_orientation: boo
 #: How far the start of a ``~/plan`` request may be from the ``start`` parameter (m).
 PLAN_START_TOLERANCE = 1e-3
 
+#: The largest coordinate (m) of a marker obstacle's position, scale or mesh vertex. No arm
+#: plans in a scene a thousand km wide, and far beyond it the distance arithmetic
+#: overflows (squares to inf, then inf - inf = NaN): such a marker is rejected by name.
+MAX_COORDINATE = 1e6
+
 
 def get_plan_request(request: object, frame_id: str, start: Sequence[float],
                      use_orientation: bool) -> Tuple[np.ndarray, Optional[np.ndarray]]:
@@ -300,6 +305,9 @@ def marker_to_obstacle(marker: Marker, frame_id: str) -> Tuple[object, List[str]
     if not np.all(np.isfinite(scale)) or np.any(scale <= 0.0):
         raise ConversionError('%s: scale must be finite and positive, got %s'
                               % (what, scale.tolist()))
+    if np.max(np.abs(position)) > MAX_COORDINATE or np.max(scale) > MAX_COORDINATE:
+        raise ConversionError('%s: position %s or scale %s beyond %g m' % (
+            what, position.tolist(), scale.tolist(), MAX_COORDINATE))
     warnings: List[str] = []
     try:
         return _marker_solid(marker, name, what, scale, position, quat, warnings), warnings
@@ -345,6 +353,9 @@ def _marker_solid(marker: Marker, name: str, what: str, scale: np.ndarray,
     if not np.all(np.isfinite(points)):
         raise ConversionError('%s: non-finite vertex' % what)
     points = points * scale  # RViz scales TRIANGLE_LIST vertices by marker.scale
+    if np.max(np.abs(points)) > MAX_COORDINATE:
+        raise ConversionError('%s: a vertex (scaled by marker.scale) beyond %g m'
+                              % (what, MAX_COORDINATE))
     # Shared corners become one vertex, so that the mesh is closed for the inside test.
     vertices, inverse = np.unique(np.round(points, 9), axis=0, return_inverse=True)
     faces = np.asarray(inverse, dtype=int).reshape(-1, 3)

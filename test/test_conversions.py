@@ -139,6 +139,29 @@ def test_marker_bad_values_rejected():
         conv.marker_to_obstacle(_marker(Marker.CUBE, frame='odom'), 'world')
 
 
+@pytest.mark.parametrize('kind', [Marker.CUBE, Marker.SPHERE, Marker.CYLINDER,
+                                  Marker.TRIANGLE_LIST])
+def test_marker_beyond_the_coordinate_bound_is_rejected_and_within_it_has_distances(kind):
+    # Found by test_fuzz: a mesh at z = 1.7e308 was accepted and gave NaN distances.
+    points = _cube_triangles() if kind == Marker.TRIANGLE_LIST else []
+    far = _marker(kind, xyz=(0, 0, 1.7e308))
+    far.points = points
+    with pytest.raises(conv.ConversionError, match='marker obs/0 .*beyond 1e\\+06 m'):
+        conv.marker_to_obstacle(far, 'world')
+    big = _marker(kind, scale=(2e6, 2e6, 2e6))
+    big.points = points
+    with pytest.raises(conv.ConversionError, match='beyond 1e\\+06 m'):
+        conv.marker_to_obstacle(big, 'world')
+    edge = _marker(kind, xyz=(0, 0, 0.9e6), scale=(2, 2, 2))
+    edge.points = points
+    obstacle, _ = conv.marker_to_obstacle(edge, 'world')
+    d = obstacle.distance(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.9e6]]))
+    # The centre is inside (<= 0) and the origin about 0.9e6 - 1 (or -2 for the mesh's
+    # scaled half-width 2) away: finite, no NaN.
+    assert np.all(np.isfinite(d)) and d[1] <= 0.0 < d[0]
+    assert d[0] == pytest.approx(0.9e6 - 2.0, abs=1.5)
+
+
 @pytest.mark.parametrize('kind', [Marker.SPHERE, Marker.CYLINDER])
 def test_marker_whose_radius_underflows_is_rejected_by_name(kind):
     # A positive subnormal scale passes the scale check, but its half is 0: the scene's
