@@ -25,7 +25,9 @@ Body frames (as in the paper, Fig. 2 and Table 1):
 :meth:`Scene.distance` evaluates every primitive at once: the points of a chunk are taken
 into all primitive body frames and onto all wall normals by ONE matrix product (homogeneous
 coordinates, a ``(R, 4)`` matrix of stacked rotations), then each kind of primitive is
-evaluated for all its instances with in-place float64 array operations.  There is no Python
+evaluated for all its instances by its element function of :mod:`mpemda_ros.kernels`,
+as numpy on blocks of rows, or, once numba has loaded them, by their compiled loop
+(:func:`mpemda_ros.kernels.chunk_distance`): the same bits either way.  There is no Python
 loop over points, only over the few obstacle kinds and over chunks of rows.
 
 All arrays are float64.  Points are ``(M, 3)`` arrays; distances are ``(M,)``.
@@ -37,6 +39,7 @@ import os
 from typing import Any, Dict, List, Optional, Sequence, Tuple, TYPE_CHECKING
 import warnings as _warnings
 
+from mpemda_ros import kernels
 import numpy as np
 import yaml
 
@@ -267,151 +270,20 @@ class Pose:
 
 
 # ---------------------------------------------------------------------------------------
-# Body-frame kernels.  Each takes the body coordinates of m points in n obstacles of one kind
-# as a (3 n, m) block (rows: the n x, then the n y, then the n z coordinates; scratch, it is
-# overwritten), n, and the parameters: a tuple of (n, 1) columns followed by all of them
-# stacked into one (k n, 1) column.  ``signed`` kernels return a value that is the exact
-# distance outside and <= 0 inside; ``squared`` kernels return the exact squared distance
-# (0 inside).  A call costs a few microseconds per numpy operation whatever m is (the
-# planner asks a few hundred points at a time), so the kernels use as few as they can:
-# whole-block operations where all rows are treated alike.
+# Body-frame kernels: the element functions of mpemda_ros.kernels (Eq. 3-6), evaluated
+# here as numpy on blocks (the rows of n obstacles of one kind for m points, parameters as
+# (n, 1) columns) and there compiled, point by point, when numba is loaded.
 # ---------------------------------------------------------------------------------------
 
-def _radial(b: np.ndarray, n: int) -> np.ndarray:
-    """
-    Return sqrt(x^2 + y^2) (n, m) in the x rows of a block (its y rows are overwritten).
-
-    (np.hypot is exact too, but several times slower per element.)
-    """
-    x, y = b[:n], b[n:2 * n]
-    x *= x
-    y *= y
-    x += y
-    return np.sqrt(x, out=x)
-
-
-def _k_sphere(b, n, p):
-    """Signed distance to spheres of radius ``p[0]`` (centre at the origin)."""
-    b *= b
-    r = b[:n]
-    r += b[n:2 * n]
-    r += b[2 * n:]
-    np.sqrt(r, out=r)
-    r -= p[0]
-    return r
-
-
-def _k_cuboid(b, n, p):
-    """Squared distance to boxes of half extents ``p[0:3]`` (centre at the origin)."""
-    np.abs(b, out=b)
-    b -= p[-1]                                   # the half extents, stacked like b's rows
-    np.maximum(b, 0.0, out=b)
-    b *= b
-    out = b[:n]
-    out += b[n:2 * n]
-    out += b[2 * n:]
-    return out
-
-
-def _k_cylinder(b, n, p):
-    """Squared distance to cylinders, radius ``p[0]``, half height ``p[1]``, z in [0, h]."""
-    r, hc = p[0], p[1]
-    rho = _radial(b, n)
-    rho -= r
-    np.maximum(rho, 0.0, out=rho)
-    rho *= rho
-    z = b[2 * n:]
-    z -= hc
-    np.abs(z, out=z)
-    z -= hc
-    np.maximum(z, 0.0, out=z)
-    z *= z
-    rho += z
-    return rho
-
-
-def _k_cone(b, n, p):
-    """
-    Squared distance to cones: apex at the origin, axis +z, base radius r at z = h.
-
-    The cone is a solid of revolution, so the distance is the 2D distance in the meridian
-    half-plane (rho = sqrt(x^2 + y^2) >= 0, z) to the triangle (0, 0), (r, h), (0, h).  Its
-    boundary there is the base segment {(s, h): 0 <= s <= r} and the slant segment from the
-    apex to (r, h); the axis is not boundary.  Outside: min of the two squared segment
-    distances; inside (z <= h and h rho <= r z): 0.  This reproduces Eq. 3 area by area.
-    """
-    r, h, inv_l2 = p[0], p[1], p[2]
-    rho = _radial(b, n)
-    z = b[2 * n:]
-    # slant: t = clip((r rho + h z) / (r^2 + h^2), 0, 1), |(rho, z) - t (r, h)|^2
-    t = np.multiply(rho, r, out=b[n:2 * n])
-    hz = z * h
-    t += hz
-    t *= inv_l2
-    np.maximum(t, 0.0, out=t)
-    np.minimum(t, 1.0, out=t)
-    inside = z * r >= rho * h                    # inside the slant line: h rho <= r z
-    ex = rho - t * r
-    ex *= ex
-    t *= h
-    ez = np.subtract(z, t, out=t)
-    ez *= ez
-    ex += ez                                     # slant^2
-    # cap: (max(rho - r, 0))^2 + (z - h)^2
-    rho -= r
-    np.maximum(rho, 0.0, out=rho)
-    rho *= rho
-    z -= h
-    inside &= z <= 0.0
-    z *= z
-    rho += z                                     # cap^2
-    np.minimum(rho, ex, out=rho)
-    rho[inside] = 0.0
-    return rho
-
-
-def _k_incyl(b, n, p):
-    """
-    Squared distance to incomplete cylinders (see :class:`IncompleteCylinder`).
-
-    Parameters ``p``: radius r, cut a, half chord s = sqrt(r^2 - a^2), half height h/2.
-    """
-    r, a, s, hc = p[0], p[1], p[2], p[3]
-    x, y = b[:n], b[n:2 * n]
-    ay = np.abs(y)
-    wedge = s * x
-    wedge += a * ay
-    wedge = wedge < 0.0                          # behind the flat face: s x + a |y| < 0
-    # flat face and its two edges: dx = max(-a - x, 0), dy = max(|y| - s, 0)
-    dx = np.negative(x)
-    dx -= a
-    np.maximum(dx, 0.0, out=dx)
-    dx *= dx
-    ay -= s
-    np.maximum(ay, 0.0, out=ay)
-    ay *= ay
-    dx += ay
-    # arc: max(rho - r, 0)
-    rho = _radial(b, n)
-    rho -= r
-    np.maximum(rho, 0.0, out=rho)
-    rho *= rho
-    np.copyto(rho, dx, where=wedge)
-    z = b[2 * n:]
-    z -= hc
-    np.abs(z, out=z)
-    z -= hc
-    np.maximum(z, 0.0, out=z)
-    z *= z
-    rho += z
-    return rho
-
-
 def _kernel_params(rows: np.ndarray) -> Tuple[np.ndarray, ...]:
-    """Return a kernel's parameters from an (n, k) table: k columns (n, 1), then (k n, 1)."""
+    """Return a kernel's parameters from an (n, k) table: k columns (n, 1)."""
     rows = np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)
-    columns = tuple(np.ascontiguousarray(rows[:, j:j + 1]) for j in range(rows.shape[1]))
-    return columns + (np.ascontiguousarray(rows.T.reshape(-1, 1)),)
+    return tuple(np.ascontiguousarray(rows[:, j:j + 1]) for j in range(rows.shape[1]))
+
+
+def _block(kernel, b: np.ndarray, n: int, params: Tuple[np.ndarray, ...]) -> np.ndarray:
+    """Evaluate a kernel on a block b (3 n, m) of body coordinates: (n, m)."""
+    return kernel(b[:n], b[n:2 * n], b[2 * n:], params)
 
 
 def _eval_kernel(kernel, squared: bool, params: Tuple[float, ...],
@@ -419,7 +291,7 @@ def _eval_kernel(kernel, squared: bool, params: Tuple[float, ...],
     """Evaluate one primitive's kernel on world points: (M, 3) -> (M,)."""
     p = _as_points(points)
     local = np.ascontiguousarray(((p - pose.translation) @ pose.rotation).T)
-    out = kernel(local, 1, _kernel_params([params]))[0]
+    out = _block(kernel, local, 1, _kernel_params([params]))[0]
     if squared:
         np.sqrt(out, out=out)
     np.maximum(out, 0.0, out=out)
@@ -466,7 +338,7 @@ class Sphere(_Primitive):
     pose: Pose = dataclasses.field(default_factory=_default_pose)
     name: str = ''
 
-    _kernel = staticmethod(_k_sphere)
+    _kernel = staticmethod(kernels.sphere)
     _squared = False
 
     def __post_init__(self) -> None:
@@ -497,7 +369,7 @@ class Cuboid(_Primitive):
     pose: Pose = dataclasses.field(default_factory=_default_pose)
     name: str = ''
 
-    _kernel = staticmethod(_k_cuboid)
+    _kernel = staticmethod(kernels.cuboid)
 
     def __post_init__(self) -> None:
         s = tuple(float(v) for v in self.size)
@@ -557,7 +429,7 @@ class Cylinder(_RoundSolid):
     ``rho = sqrt(x^2 + y^2)`` and ``dz = max(-z, z - h, 0)``.
     """
 
-    _kernel = staticmethod(_k_cylinder)
+    _kernel = staticmethod(kernels.cylinder)
 
     def _params(self) -> Tuple[float, ...]:
         return (self.radius, 0.5 * self.height)
@@ -577,7 +449,7 @@ class Cone(_RoundSolid):
     inside.
     """
 
-    _kernel = staticmethod(_k_cone)
+    _kernel = staticmethod(kernels.cone)
 
     def _params(self) -> Tuple[float, ...]:
         r, h = self.radius, self.height
@@ -627,7 +499,7 @@ class IncompleteCylinder(_Primitive):
     pose: Pose = dataclasses.field(default_factory=_default_pose)
     name: str = ''
 
-    _kernel = staticmethod(_k_incyl)
+    _kernel = staticmethod(kernels.incomplete_cylinder)
 
     def __post_init__(self) -> None:
         r = _finite_positive(self.radius, 'radius')
@@ -1166,13 +1038,17 @@ class PointCloud:
 # Scene and its fused evaluator
 # ---------------------------------------------------------------------------------------
 
+#: Per kind of primitive: its class, its element function, squared (else signed).
 _KINDS = (
-    (Sphere, _k_sphere, False),
-    (Cuboid, _k_cuboid, True),
-    (Cylinder, _k_cylinder, True),
-    (Cone, _k_cone, True),
-    (IncompleteCylinder, _k_incyl, True),
+    (Sphere, kernels.sphere, False),
+    (Cuboid, kernels.cuboid, True),
+    (Cylinder, kernels.cylinder, True),
+    (Cone, kernels.cone, True),
+    (IncompleteCylinder, kernels.incomplete_cylinder, True),
 )
+
+
+_KIND_IDS = {kernel: kernels.KIND_IDS[kernel.__name__] for _, kernel, _ in _KINDS}
 
 
 def _cull_table(primitives: Sequence[Any]) -> np.ndarray:
@@ -1193,6 +1069,36 @@ def _cull_table(primitives: Sequence[Any]) -> np.ndarray:
         table[0, k, :3], table[0, k, 3:] = world.min(axis=0), -world.max(axis=0)
         table[1, k, :3], table[1, k, 3:] = c, -c
     return table
+
+
+class _Plan(list):
+    """The groups a chunk evaluates, with their primitives packed for the compiled loop."""
+
+    _packed = None
+
+    def packed(self, walls: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """
+        Return (index (K, 4), params (K, 4)) of ``kernels.chunk_distance``: the walls of rows
+        ``walls``, then the primitives of the groups.
+
+        Primitive i of a group of n holds its body x, y, z in rows i, n + i, 2 n + i of the
+        group's rows, its parameters in row i of the group's columns.
+        """
+        if self._packed is None:
+            index = [np.column_stack([np.full(len(walls), kernels.KIND_IDS['wall'])]
+                                     + [walls] * 3)]
+            params = [np.zeros((len(walls), 4))]
+            for kernel, _, rows, n, columns in self:
+                rows = np.arange(rows.start, rows.stop) if isinstance(rows, slice) \
+                    else np.asarray(rows)
+                index.append(np.column_stack([np.full(n, _KIND_IDS[kernel]),
+                                              rows.reshape(3, n).T]))
+                table = np.zeros((n, 4))
+                table[:, :len(columns)] = np.concatenate(columns, axis=1)
+                params.append(table)
+            self._packed = (np.ascontiguousarray(np.concatenate(index), dtype=np.int64),
+                            np.ascontiguousarray(np.concatenate(params)))
+        return self._packed
 
 
 class _Evaluator:
@@ -1249,6 +1155,8 @@ class _Evaluator:
         self.n_walls = len(walls)
         for w in walls:
             rows.append(np.append(w.normal, -w.offset))
+        self.wall_rows = np.arange(self.wall_start, len(rows), dtype=np.int64)
+        self.groups = _Plan(self.groups)
         self.extras = tuple(o for o in obstacles if type(o) not in [k[0] for k in _KINDS])
         self.count = len(primitives)
         self.bounds = None
@@ -1266,6 +1174,7 @@ class _Evaluator:
         out = np.empty(m_all)
         if m_all == 0:
             return out
+        impl = None
         if self.wt.shape[0] == 0:
             out.fill(np.inf)
         else:
@@ -1273,11 +1182,17 @@ class _Evaluator:
             rows = min(m_all, CHUNK_ROWS, serial)
             ph = np.empty((rows, 4))
             ph[:, 3] = 1.0
+            impl = kernels.compiled()
             for i in range(0, m_all, rows):
                 m = min(rows, m_all - i)
                 hp = ph[:m]
                 hp[:, :3] = p[i:i + m]
-                out[i:i + m] = self._chunk(hp, m)
+                if impl is None:
+                    out[i:i + m] = self._chunk(hp, m)
+                else:
+                    self._chunk_compiled(impl, hp, out[i:i + m])
+        if impl is not None and not self.extras:
+            return out                            # clipped by the compiled loop
         for o in self.extras:
             np.minimum(out, o.distance(p), out=out)
         np.maximum(out, 0.0, out=out)
@@ -1313,7 +1228,7 @@ class _Evaluator:
         if kept is None:
             if len(self._plans) >= CULL_CACHE:
                 self._plans.clear()
-            kept = self._plans[key] = self._subset(drop)
+            kept = self._plans[key] = _Plan(self._subset(drop))
         return kept
 
     def _subset(self, drop: np.ndarray) -> list:
@@ -1337,7 +1252,7 @@ class _Evaluator:
             wl = loc[self.wall_start:self.wall_start + self.n_walls]
             direct = wl[0].copy() if self.n_walls == 1 else wl.min(axis=0)
         for kernel, squared, rows, n, params in self._kept_groups(loc, direct):
-            res = kernel(loc[rows], n, params)    # a view (all kept) or a copy (scratch)
+            res = _block(kernel, loc[rows], n, params)
             red = res[0] if n == 1 else res.min(axis=0)
             if squared:
                 if sq is None:
@@ -1355,6 +1270,19 @@ class _Evaluator:
             np.minimum(sq, direct, out=sq)
             return sq
         return direct
+
+
+    def _chunk_compiled(self, impl: Any, hp: np.ndarray, out: np.ndarray) -> None:
+        """Write the chunk's d_obs (``_chunk``'s, clipped at 0) to ``out``, compiled."""
+        loc = self.wt @ hp.T
+        if self.bounds is None:
+            plan = self.groups
+        else:
+            walls = None
+            if self.n_walls:
+                walls = loc[self.wall_start:self.wall_start + self.n_walls].min(axis=0)
+            plan = self._kept_groups(loc, walls)
+        impl.chunk_distance(loc, *plan.packed(self.wall_rows), out)
 
 
 def _vec3(value: Any, what: str) -> np.ndarray:

@@ -16,8 +16,9 @@ import pytest
 # package must match one pattern here (dotted names inside the package; ``*`` also matches
 # subpackages): a new module fails test_every_module_is_placed until it is placed.
 LAYERS = (
-    ('geometry and kinematics', ('__init__', 'scene', 'scene_families', 'potential',
-                                 'selection', 'follow', 'cables', 'resources', 'urdf')),
+    ('geometry and kinematics', ('__init__', 'kernels', 'scene', 'scene_families',
+                                 'potential', 'selection', 'follow', 'cables', 'resources',
+                                 'urdf')),
     ('problem types', ('problem',)),
     ('path sweep and evaluation', ('sweep', 'evaluation', 'bounds', 'invariants')),
     ('planners', ('planners', 'planners.*', 'refine')),
@@ -43,6 +44,7 @@ FUNCTION_LEVEL_IMPORTS = {
     ('refine', 'matplotlib'), ('refine', 'matplotlib.pyplot'),
     ('resources', 'ament_index_python.packages'),
     ('cables', 'scipy.optimize'), ('refine', 'scipy.optimize'), ('scene', 'scipy.spatial'),
+    ('kernels', 'numba'),
 }
 
 PACKAGE_NAME = 'mpemda_ros'

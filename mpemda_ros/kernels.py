@@ -1,0 +1,353 @@
+"""
+The compiled hot paths: one source, run by numba when it loads, as numpy when it does not.
+
+A plan is dominated by the fixed cost of numpy calls, not by arithmetic: a step asks a few
+hundred points, and each numpy operation costs microseconds whatever its size.  The hot
+paths are therefore written once, as element functions (scalars in, a scalar out) built
+from arithmetic and the four helpers :func:`vmax`, :func:`vmin`, :func:`select` and
+``np.sqrt`` / ``np.abs``:
+
+* run as numpy, an element function takes arrays and broadcasts (the helpers are
+  ``np.maximum``, ``np.minimum``, ``np.where``): this is the path without numba;
+* compiled, the same source is taken by numba with scalar helpers of the same semantics,
+  and a loop driver (:func:`chunk_distance`) calls it point by point, with no array
+  temporaries and no Python in between.
+
+Both give the same bits: the same operations in the same order on IEEE doubles (numba is
+run without fastmath, so nothing is reassociated or contracted into fused multiply-adds).
+test/test_compiled.py holds the two equal, and the compiled functions equal to their
+Python run (:func:`python_functions`).
+
+Loading.  numba costs about 0.4 s to import and, on a cold cache, seconds to compile, so by
+default (:data:`MODE_ENV` unset or ``auto``) the first call of :func:`compiled` starts a
+background thread that imports numba and compiles (or loads from the cache) every compiled
+function, and the numpy path serves until it is ready: start-up to the first path is not
+slower than without numba, and results do not change when the switch happens.  ``wait``
+loads at the first call and blocks; ``off`` never loads.  The cache is numba's
+(``cache=True``): next to this file when its folder is writable, else the user cache
+folder, else ``NUMBA_CACHE_DIR`` or a folder in the temp dir; without any, compiling runs
+in every process.  If numba is missing or fails, the numpy path stays, said once in the log
+(logger ``mpemda_ros.kernels``) and by :func:`status`.
+"""
+
+import logging
+import math
+import os
+import tempfile
+import threading
+import types
+from typing import Any, Dict, Optional, Tuple
+
+import numpy as np
+
+__all__ = ['MODE_ENV', 'compiled', 'load', 'status', 'python_functions', 'vmax', 'vmin',
+           'select', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
+           'chunk_distance', 'KIND_IDS']
+
+#: Environment variable: ``auto`` (default, load in the background), ``wait``, ``off``.
+MODE_ENV = 'MPEMDA_COMPILED'
+
+_log = logging.getLogger('mpemda_ros.kernels')
+
+# ---------------------------------------------------------------------------------------
+# Helpers: numpy's semantics on arrays, the same on scalars once compiled.
+# ---------------------------------------------------------------------------------------
+
+vmax = np.maximum
+vmin = np.minimum
+select = np.where
+
+
+def _scalar_max(a, b):
+    """Return np.maximum(a, b) of two floats: NaN propagates, a tie gives ``b``."""
+    if a != a:
+        return a
+    return a if a > b else b
+
+
+def _scalar_min(a, b):
+    """Return np.minimum(a, b) of two floats: NaN propagates, a tie gives ``b``."""
+    if a != a:
+        return a
+    return a if a < b else b
+
+
+def _scalar_select(condition, a, b):
+    """Return np.where(condition, a, b) of scalars."""
+    return a if condition else b
+
+
+# ---------------------------------------------------------------------------------------
+# Distance kernels of the primitives in their body frames (Eq. 3-6).  Each takes body
+# coordinates x, y, z (scalars, or (n, m) arrays with parameters of shape (n, 1)) and the
+# tuple p of its parameters.  ``sphere`` returns the signed distance (exact outside, <= 0
+# inside); the others the exact squared distance (0 inside).  The derivations are in the
+# docstrings of the classes in mpemda_ros.scene.
+# ---------------------------------------------------------------------------------------
+
+def radius(x, y):
+    """Return rho = sqrt(x^2 + y^2) (np.hypot is exact too, but several times slower)."""
+    return np.sqrt(x * x + y * y)
+
+
+def slab(z, hc):
+    """Return the squared distance to the slab 0 <= z <= 2 hc: max(|z - hc| - hc, 0)^2."""
+    dz = vmax(np.abs(z - hc) - hc, 0.0)
+    return dz * dz
+
+
+def sphere(x, y, z, p):
+    """Return the signed distance to the sphere of radius p[0] about the origin."""
+    return np.sqrt(x * x + y * y + z * z) - p[0]
+
+
+def cuboid(x, y, z, p):
+    """Return the squared distance to the box of half extents p[0:3] about the origin."""
+    dx = vmax(np.abs(x) - p[0], 0.0)
+    dy = vmax(np.abs(y) - p[1], 0.0)
+    dz = vmax(np.abs(z) - p[2], 0.0)
+    return dx * dx + dy * dy + dz * dz
+
+
+def cylinder(x, y, z, p):
+    """Return the squared distance to the cylinder of radius p[0], z in [0, 2 p[1]]."""
+    dr = vmax(radius(x, y) - p[0], 0.0)
+    return dr * dr + slab(z, p[1])
+
+
+def cone(x, y, z, p):
+    """
+    Return the squared distance to the cone: apex at the origin, axis +z, base r at z = h.
+
+    p = (r, h, 1 / (r^2 + h^2)).  In the meridian half-plane (rho, z) the cone is the
+    triangle (0, 0), (r, h), (0, h): the minimum of the squared distances to the slant
+    segment (apex to (r, h)) and to the base segment, 0 inside (z <= h, h rho <= r z).
+    """
+    r, h, inv_l2 = p[0], p[1], p[2]
+    rho = radius(x, y)
+    t = vmin(vmax((rho * r + z * h) * inv_l2, 0.0), 1.0)
+    ex = rho - t * r
+    ez = z - t * h
+    slant = ex * ex + ez * ez
+    dr = vmax(rho - r, 0.0)
+    zh = z - h
+    inside = (z * r >= rho * h) & (zh <= 0.0)
+    return select(inside, 0.0, vmin(dr * dr + zh * zh, slant))
+
+
+def incomplete_cylinder(x, y, z, p):
+    """
+    Return the squared distance to the incomplete cylinder (flat face at x = -a).
+
+    p = (r, a, s = sqrt(r^2 - a^2), h / 2).  Inside the wedge s x + a |y| < 0 the distance
+    is hypot(max(-a - x, 0), max(|y| - s, 0)) (the face and its edges), elsewhere
+    max(rho - r, 0) (the arc); the slab adds dz^2.  A cylinder is the cut a = r, s = 0.
+    """
+    r, a, s, hc = p[0], p[1], p[2], p[3]
+    ay = np.abs(y)
+    dx = vmax(-x - a, 0.0)
+    dy = vmax(ay - s, 0.0)
+    dr = vmax(radius(x, y) - r, 0.0)
+    return select(s * x + a * ay < 0.0, dx * dx + dy * dy, dr * dr) + slab(z, hc)
+
+
+#: Kind numbers of the primitive kernels in :func:`chunk_distance`.
+KIND_IDS = {'sphere': 0, 'cuboid': 1, 'cylinder': 2, 'cone': 3, 'incomplete_cylinder': 4,
+            'wall': 5}
+
+
+def chunk_distance(loc, index, params, out):
+    """
+    Write d_obs of a chunk of points to out: the loop form of the fused evaluator.
+
+    d_obs = max(min(sqrt(min squared distance), min signed and wall distance), 0), as the
+    numpy form in mpemda_ros.scene computes it from the same kernels on blocks of rows.
+
+    Parameters
+    ----------
+    loc : ndarray, shape (R, m)
+        The chunk's product: body coordinates and wall distances of m points.
+    index : ndarray of int64, shape (K, 4)
+        Per primitive or wall: its :data:`KIND_IDS` number and the rows of loc holding its
+        body x, y and z (a wall: its distance row, three times).
+    params : ndarray, shape (K, 4)
+        Each primitive's kernel parameters (zero-padded).
+    out : ndarray, shape (m,)
+        Receives the result (+inf where nothing is evaluated).
+
+    """
+    # Primitive by primitive over all points: each inner loop is one kernel, branch-free.
+    m = loc.shape[1]
+    sq = np.full(m, math.inf)
+    out[:] = math.inf
+    for k in range(index.shape[0]):
+        kind = index[k, 0]
+        x, y, z = loc[index[k, 1]], loc[index[k, 2]], loc[index[k, 3]]
+        p = (params[k, 0], params[k, 1], params[k, 2], params[k, 3])
+        if kind == 5:
+            for j in range(m):
+                out[j] = vmin(out[j], x[j])
+        elif kind == 0:
+            for j in range(m):
+                out[j] = vmin(out[j], sphere(x[j], y[j], z[j], p))
+        elif kind == 1:
+            for j in range(m):
+                sq[j] = vmin(sq[j], cuboid(x[j], y[j], z[j], p))
+        elif kind == 2:
+            for j in range(m):
+                sq[j] = vmin(sq[j], cylinder(x[j], y[j], z[j], p))
+        elif kind == 3:
+            for j in range(m):
+                sq[j] = vmin(sq[j], cone(x[j], y[j], z[j], p))
+        else:
+            for j in range(m):
+                sq[j] = vmin(sq[j], incomplete_cylinder(x[j], y[j], z[j], p))
+    for j in range(m):
+        out[j] = vmax(vmin(np.sqrt(sq[j]), out[j]), 0.0)
+
+
+# ---------------------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------------------
+
+#: The element functions, in dependency order, and the compiled entry points.
+_ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder')
+_ENTRY = ('chunk_distance',)
+_SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'select': _scalar_select}
+
+
+def _warm_up(ns: Any) -> None:
+    """Call every entry point once with the argument types of its callers (compile/load)."""
+    for kind in range(6):
+        ns.chunk_distance(np.zeros((3, 2)), np.array([[kind, 0, 1, 2]], np.int64),
+                          np.ones((1, 4)), np.empty(2))
+
+
+def _rebound(names, helpers: Dict[str, Any], wrap) -> types.SimpleNamespace:
+    """Return the functions ``names`` of this module bound to ``helpers``, each wrapped."""
+    space = dict(globals())
+    space.update(helpers)
+    out = {}
+    for name in _ELEMENT + _ENTRY:
+        fn = globals()[name]
+        copy = types.FunctionType(fn.__code__, space, name, fn.__defaults__)
+        copy.__qualname__, copy.__module__, copy.__doc__ = fn.__qualname__, __name__, fn.__doc__
+        space[name] = out[name] = wrap(copy)
+    return types.SimpleNamespace(**{name: out[name] for name in names})
+
+
+def python_functions() -> types.SimpleNamespace:
+    """Return the compiled functions as plain Python (scalar helpers): the reference run."""
+    return _rebound(_ENTRY, dict(_SCALAR_HELPERS), lambda fn: fn)
+
+
+def _cache_ready(numba: Any) -> bool:
+    """Make numba's cache usable (see the module doc); return False when there is none."""
+    try:
+        numba.njit(cache=True)(_scalar_select)
+        return True
+    except RuntimeError:        # no writable folder beside the source or in the user cache
+        pass
+    folder = os.path.join(tempfile.gettempdir(), 'mpemda_ros-numba-%d' % os.getuid())
+    try:
+        os.makedirs(folder, exist_ok=True)
+        numba.config.CACHE_DIR = folder
+        numba.njit(cache=True)(_scalar_select)
+        return True
+    except (OSError, RuntimeError):
+        numba.config.CACHE_DIR = ''
+        return False
+
+
+def _build() -> types.SimpleNamespace:
+    # Imported here: numba is optional and costs ~0.4 s to import (start-up time).
+    import numba
+    if numba.config.DISABLE_JIT:
+        _set_status('python', 'NUMBA_DISABLE_JIT is set: the compiled functions run as Python')
+        return python_functions()
+    cache = _cache_ready(numba)
+    options = {'cache': cache, 'nogil': True, 'error_model': 'numpy'}
+    # The helpers and element functions are inlined into the loops (numba IR inlining):
+    # a call per element would cost as much as the arithmetic.
+    inline = dict(options, inline='always')
+    helpers = {name: numba.njit(**inline)(fn) for name, fn in _SCALAR_HELPERS.items()}
+    ns = _rebound(_ENTRY, helpers, lambda fn: numba.njit(
+        **(options if fn.__name__ in _ENTRY else inline))(fn))
+    _warm_up(ns)
+    _set_status('compiled', 'numba %s%s' % (numba.__version__,
+                                             '' if cache else ', no cache folder'))
+    return ns
+
+
+_lock = threading.Lock()
+_state: Dict[str, Any] = {'impl': None, 'status': 'not loaded', 'detail': '',
+                          'thread': None, 'done': False}
+
+
+def _set_status(status: str, detail: str) -> None:
+    _state['status'], _state['detail'] = status, detail
+
+
+def _load_now() -> None:
+    try:
+        impl: Optional[types.SimpleNamespace] = _build()
+    except Exception as exc:    # noqa: B902  (any failure leaves the numpy path)
+        impl = None
+        _set_status('off', '%s: %s' % (type(exc).__name__, exc))
+        _log.warning('compiled kernels unavailable (%s): using the numpy path',
+                     _state['detail'])
+    with _lock:
+        _state['impl'] = impl
+        _state['done'] = True
+
+
+def _mode() -> str:
+    mode = os.environ.get(MODE_ENV, 'auto').strip().lower()
+    return mode if mode in ('auto', 'wait', 'off') else 'auto'
+
+
+def compiled() -> Optional[types.SimpleNamespace]:
+    """
+    Return the compiled functions, or None while (or when) the numpy path serves.
+
+    The first call starts loading them (module doc); the calls are cheap after that.
+    """
+    impl = _state['impl']
+    if impl is not None or _state['done']:
+        return impl
+    mode = _mode()
+    if mode == 'off':
+        with _lock:
+            if not _state['done']:
+                _set_status('off', '%s=off' % MODE_ENV)
+                _state['done'] = True
+        return None
+    if mode == 'wait':
+        return load()
+    with _lock:
+        if _state['thread'] is None:
+            _state['thread'] = threading.Thread(target=_load_now, name='mpemda-kernels',
+                                                daemon=True)
+            _state['thread'].start()
+    return _state['impl']
+
+
+def load() -> Optional[types.SimpleNamespace]:
+    """Load the compiled functions now (or wait for the loading thread); return them."""
+    with _lock:
+        thread = _state['thread']
+        if thread is None and not _state['done']:
+            thread = _state['thread'] = threading.current_thread()
+            own = True
+        else:
+            own = False
+    if own:
+        _load_now()
+    elif thread is not None and thread is not threading.current_thread():
+        thread.join()
+    return _state['impl']
+
+
+def status() -> Tuple[str, str]:
+    """Return (state, detail): 'compiled', 'python', 'off' or 'not loaded', and why."""
+    return _state['status'], _state['detail']
