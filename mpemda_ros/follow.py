@@ -48,6 +48,7 @@ import dataclasses
 import math
 from typing import Any, List, Optional, Sequence, Tuple
 
+from mpemda_ros import kernels
 import numpy as np
 
 _E_X = np.array([1.0, 0.0, 0.0])
@@ -132,9 +133,11 @@ class _ExtendedPath:
         self._segdata = np.hstack([verts[:-1], dirs, lens[:, None], cum[:-1, None]])
         # The vectorized chain works on contiguous 1-D coordinate arrays (a numpy call on
         # F values costs about as much as one on F x 3, and far less than a strided one).
-        self._vx, self._vy, self._vz = np.array(verts.T)                      # (K+1,) each
+        self._verts = np.array(verts.T)                                       # (3, K+1)
+        self._segs = np.array(self._segdata.T)                                # (8, K)
+        self._vx, self._vy, self._vz = self._verts                            # (K+1,) each
         self._sx, self._sy, self._sz, self._ux, self._uy, self._uz, self._slen, \
-            self._scum = np.array(self._segdata.T)                          # (K,) each
+            self._scum = self._segs                                           # (K,) each
         # The vertices less than L of arc length beyond a joint on the path are inside its
         # ball (chord <= arc): the search starts at the first vertex at least ``_skip`` of
         # arc beyond it. The margin covers rounding and joint 0's offset from the path
@@ -161,26 +164,23 @@ class _ExtendedPath:
         again, one vertex further each time.
         """
         l2 = self.arm.link_length ** 2
+        impl = kernels.compiled()
+        if impl is not None:
+            out = np.empty((4, len(m)))
+            impl.follow_step(m, np.ascontiguousarray(x), np.ascontiguousarray(y),
+                             np.ascontiguousarray(z), self._verts, self._segs, l2, out)
+            return m - 1, out[0], out[1], out[2], out[3]
         vx, vy, vz = self._vx, self._vy, self._vz
-        dx, dy, dz = vx[m] - x, vy[m] - y, vz[m] - z
-        miss = (dx * dx + dy * dy + dz * dz < l2).nonzero()[0]
+        miss = kernels.inside_ball(vx[m], vy[m], vz[m], x, y, z, l2).nonzero()[0]
         while miss.size:   # one or two vertex steps on a few rows (the sentinel is a hit)
             mm = m[miss] + 1
             m[miss] = mm
-            dx, dy, dz = vx[mm] - x[miss], vy[mm] - y[miss], vz[mm] - z[miss]
-            miss = miss[dx * dx + dy * dy + dz * dz < l2]
+            miss = miss[kernels.inside_ball(vx[mm], vy[mm], vz[mm], x[miss], y[miss],
+                                            z[miss], l2)]
         seg = m - 1
         ax, ay, az = self._sx[seg], self._sy[seg], self._sz[seg]
         ux, uy, uz = self._ux[seg], self._uy[seg], self._uz[seg]
-        wx, wy, wz = ax - x, ay - y, az - z
-        b = ux * wx + uy * wy + uz * wz
-        c = (wx * wx + wy * wy + wz * wz) - l2
-        c = b * b - c
-        np.maximum(c, 0.0, out=c)
-        t = np.sqrt(c, out=c)
-        t -= b
-        np.maximum(t, 0.0, out=t)
-        np.minimum(t, self._slen[seg], out=t)
+        t = kernels.chord_root(ax, ay, az, ux, uy, uz, self._slen[seg], x, y, z, l2)
         return seg, self._scum[seg] + t, ax + t * ux, ay + t * uy, az + t * uz
 
     def _start(self, s: np.ndarray) -> np.ndarray:

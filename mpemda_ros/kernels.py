@@ -42,7 +42,7 @@ import numpy as np
 
 __all__ = ['MODE_ENV', 'compiled', 'load', 'status', 'python_functions', 'vmax', 'vmin',
            'select', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
-           'chunk_distance', 'KIND_IDS']
+           'chunk_distance', 'KIND_IDS', 'inside_ball', 'chord_root', 'follow_step']
 
 #: Environment variable: ``auto`` (default, load in the background), ``wait``, ``off``.
 MODE_ENV = 'MPEMDA_COMPILED'
@@ -207,12 +207,61 @@ def chunk_distance(loc, index, params, out):
 
 
 # ---------------------------------------------------------------------------------------
+# Follow-the-leader: the next joint on the path (the chord step of mpemda_ros.follow).
+# ---------------------------------------------------------------------------------------
+
+def inside_ball(vx, vy, vz, x, y, z, l2):
+    """Return whether the vertex v lies closer than L to the joint (x, y, z)."""
+    dx, dy, dz = vx - x, vy - y, vz - z
+    return dx * dx + dy * dy + dz * dz < l2
+
+
+def chord_root(ax, ay, az, ux, uy, uz, length, x, y, z, l2):
+    """
+    Return t of the next joint a + t u on a segment: the larger root of |a + t u - J| = L.
+
+    ``|a + t u - J|^2 = L^2`` with unit u and w = a - J is ``t^2 + 2 b t + c = 0``,
+    b = u.w, c = |w|^2 - L^2; the larger root -b + sqrt(b^2 - c), clipped to the segment
+    [0, length] (and the discriminant at 0 against rounding).
+    """
+    wx, wy, wz = ax - x, ay - y, az - z
+    b = ux * wx + uy * wy + uz * wz
+    c = (wx * wx + wy * wy + wz * wz) - l2
+    return vmin(vmax(np.sqrt(vmax(b * b - c, 0.0)) - b, 0.0), length)
+
+
+def follow_step(m, x, y, z, verts, seg, l2, out):
+    """
+    Advance the joints x, y, z (F,) by one link: the loop form of the path's chain step.
+
+    ``m`` (F,) is the first vertex that may end each next joint's segment; it is advanced
+    in place to the first vertex at distance >= L (the sentinel always is). ``verts``
+    (3, V) holds the vertex coordinates, ``seg`` (8, V - 1) the segments' start, unit
+    direction, length and arc length at the start. ``out`` (4, F) receives s_next and the
+    next joint's x, y, z; the next joint's segment is m - 1.
+    """
+    for j in range(m.shape[0]):
+        k = m[j]
+        while inside_ball(verts[0, k], verts[1, k], verts[2, k], x[j], y[j], z[j], l2):
+            k += 1
+        m[j] = k
+        k -= 1
+        t = chord_root(seg[0, k], seg[1, k], seg[2, k], seg[3, k], seg[4, k], seg[5, k],
+                       seg[6, k], x[j], y[j], z[j], l2)
+        out[0, j] = seg[7, k] + t
+        out[1, j] = seg[0, k] + t * seg[3, k]
+        out[2, j] = seg[1, k] + t * seg[4, k]
+        out[3, j] = seg[2, k] + t * seg[5, k]
+
+
+# ---------------------------------------------------------------------------------------
 # Loading
 # ---------------------------------------------------------------------------------------
 
 #: The element functions, in dependency order, and the compiled entry points.
-_ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder')
-_ENTRY = ('chunk_distance',)
+_ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
+            'inside_ball', 'chord_root')
+_ENTRY = ('chunk_distance', 'follow_step')
 _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'select': _scalar_select}
 
 
@@ -221,6 +270,8 @@ def _warm_up(ns: Any) -> None:
     for kind in range(6):
         ns.chunk_distance(np.zeros((3, 2)), np.array([[kind, 0, 1, 2]], np.int64),
                           np.ones((1, 4)), np.empty(2))
+    ns.follow_step(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros(1),
+                   np.ones((3, 1)), np.ones((8, 1)), 0.5, np.empty((4, 1)))
 
 
 def _rebound(names, helpers: Dict[str, Any], wrap) -> types.SimpleNamespace:
