@@ -326,7 +326,7 @@ def _build() -> types.SimpleNamespace:
         **(options if fn.__name__ in _ENTRY else inline))(fn))
     _warm_up(ns)
     _set_status('compiled', 'numba %s%s' % (numba.__version__,
-                                             '' if cache else ', no cache folder'))
+                                            '' if cache else ', no cache folder'))
     return ns
 
 

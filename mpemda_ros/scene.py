@@ -1078,9 +1078,9 @@ class _Plan(list):
 
     def packed(self, walls: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """
-        Return (index (K, 4), params (K, 4)) of ``kernels.chunk_distance``: the walls of rows
-        ``walls``, then the primitives of the groups.
+        Return (index (K, 4), params (K, 4)) of ``kernels.chunk_distance``.
 
+        First the walls (their rows ``walls``), then the primitives of the groups.
         Primitive i of a group of n holds its body x, y, z in rows i, n + i, 2 n + i of the
         group's rows, its parameters in row i of the group's columns.
         """
@@ -1270,7 +1270,6 @@ class _Evaluator:
             np.minimum(sq, direct, out=sq)
             return sq
         return direct
-
 
     def _chunk_compiled(self, impl: Any, hp: np.ndarray, out: np.ndarray) -> None:
         """Write the chunk's d_obs (``_chunk``'s, clipped at 0) to ``out``, compiled."""
