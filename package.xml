@@ -30,6 +30,8 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-threadpoolctl</exec_depend>
+  <!-- The compiled hot paths (mpemda_ros/kernels.py); without it the numpy path runs. -->
+  <exec_depend>python3-numba</exec_depend>
   <!-- The plots of mpemda-plan and of the refinement (imported only when used). -->
   <exec_depend>python3-matplotlib</exec_depend>
   <!-- Launch: launch/planner.launch.py. -->

@@ -23,6 +23,9 @@ setup(
     # in a venv, from the ROS wheels that scripts/bootstrap.sh installs: never from here.
     install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML', 'threadpoolctl'],
     extras_require={
+        # The compiled hot paths (mpemda_ros/kernels.py): optional, the numpy path runs
+        # where numba has no wheel; rosdep installs it (package.xml: python3-numba).
+        'compiled': ['numba>=0.58'],
         'plot': ['matplotlib'],
         'test': ['pytest', 'hypothesis', 'flake8', 'flake8-quotes', 'pydocstyle', 'psutil',
                  'pytransform3d'],

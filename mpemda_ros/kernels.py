@@ -30,19 +30,21 @@ in every process.  If numba is missing or fails, the numpy path stays, said once
 (logger ``mpemda_ros.kernels``) and by :func:`status`.
 """
 
+import contextlib
 import logging
 import math
 import os
 import tempfile
 import threading
 import types
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, Iterator, Optional, Tuple
 
 import numpy as np
 
-__all__ = ['MODE_ENV', 'compiled', 'load', 'status', 'python_functions', 'vmax', 'vmin',
-           'select', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
-           'chunk_distance', 'KIND_IDS', 'inside_ball', 'chord_root', 'follow_step']
+__all__ = ['MODE_ENV', 'compiled', 'load', 'status', 'numpy_path', 'python_functions',
+           'vmax', 'vmin', 'select', 'sphere', 'cuboid', 'cylinder', 'cone',
+           'incomplete_cylinder', 'chunk_distance', 'KIND_IDS', 'inside_ball', 'chord_root',
+           'follow_step']
 
 #: Environment variable: ``auto`` (default, load in the background), ``wait``, ``off``.
 MODE_ENV = 'MPEMDA_COMPILED'
@@ -332,7 +334,7 @@ def _build() -> types.SimpleNamespace:
 
 _lock = threading.Lock()
 _state: Dict[str, Any] = {'impl': None, 'status': 'not loaded', 'detail': '',
-                          'thread': None, 'done': False}
+                          'thread': None, 'done': False, 'suspended': 0}
 
 
 def _set_status(status: str, detail: str) -> None:
@@ -363,6 +365,8 @@ def compiled() -> Optional[types.SimpleNamespace]:
 
     The first call starts loading them (module doc); the calls are cheap after that.
     """
+    if _state['suspended']:
+        return None
     impl = _state['impl']
     if impl is not None or _state['done']:
         return impl
@@ -397,6 +401,18 @@ def load() -> Optional[types.SimpleNamespace]:
     elif thread is not None and thread is not threading.current_thread():
         thread.join()
     return _state['impl']
+
+
+@contextlib.contextmanager
+def numpy_path() -> Iterator[None]:
+    """Run the numpy path inside the block, in every thread (comparisons, benchmarks)."""
+    with _lock:
+        _state['suspended'] += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _state['suspended'] -= 1
 
 
 def status() -> Tuple[str, str]:

@@ -25,7 +25,7 @@ SHARE = os.path.join(PREFIX, 'share', 'mpemda_ros')
 ROSDEP_KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml',
                'threadpoolctl': 'python3-threadpoolctl', 'matplotlib': 'python3-matplotlib',
                'pytest': 'python3-pytest', 'hypothesis': 'python3-hypothesis',
-               'psutil': 'python3-psutil'}
+               'psutil': 'python3-psutil', 'numba': 'python3-numba'}
 #: Imported but not a dependency: this repository's own modules, and pytransform3d (no
 #: rosdep key; setup.py's 'test' extra, test_urdf skips without it).
 NOT_DEPENDENCIES = {'mpemda_ros', 'pytransform3d'}

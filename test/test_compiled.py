@@ -1,0 +1,267 @@
+"""
+The compiled hot paths (mpemda_ros.kernels) run both ways, and the package runs without them.
+
+One source, three runs: compiled by numba, the same functions run as plain Python
+(:func:`kernels.python_functions`, and numba's own NUMBA_DISABLE_JIT), and the element
+functions evaluated as numpy on blocks (the path without numba).  The truth of each
+comparison is the other run, to the bit; the truth of the kernels themselves (exact
+distances, Eq. 3-6) is test_scene's.  Without numba (its import blocked) the package
+imports, plans the same paths and says so once in the log; a cache folder that cannot be
+written leaves the compiled path working.
+"""
+
+import contextlib
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+from mpemda_ros import evaluation, follow, kernels, scene_families
+from mpemda_ros.pipeline import plan
+from mpemda_ros.problem import PlanningProblem
+from mpemda_ros.scene import (Cone, Cuboid, Cylinder, HalfSpace, IncompleteCylinder, load_scene,
+                              Pose, Scene, scene_from_dict, Sphere)
+from mpemda_ros.sweep import sweep_limits
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PAPER = os.path.join(ROOT, 'config', 'paper_scene.yaml')
+numba = pytest.importorskip('numba', reason='the compiled path needs numba')
+
+
+@pytest.fixture(scope='module')
+def impl():
+    """Return the compiled functions (loaded now)."""
+    ns = kernels.load()
+    assert ns is not None and kernels.status()[0] == 'compiled', kernels.status()
+    return ns
+
+
+def _bits(a):
+    return np.ascontiguousarray(a, dtype=np.float64).tobytes()
+
+
+def _family_scenes():
+    out = [load_scene(PAPER)]
+    for family in scene_families.FAMILIES:
+        out += [scene_from_dict(scene_families.generate(family, seed)) for seed in range(3)]
+    return out + [scene_from_dict(scene_families.constructed(name))
+                  for name in scene_families.CONSTRUCTED]
+
+
+def _points(scene, rng, count):
+    lo = np.minimum(scene.start, scene.goal) - 5.0
+    hi = np.maximum(scene.start, scene.goal) + 5.0
+    return rng.uniform(lo, hi, (count, 3))
+
+
+def test_chunk_distance_compiled_equals_its_python_run(impl):
+    """The compiled loop and the same source run as Python give the same bits, every kind."""
+    py = kernels.python_functions()
+    rng = np.random.default_rng(3)
+    for trial in range(30):
+        count = int(rng.integers(1, 7))
+        loc = rng.normal(0.0, 2.0, (3 * count + 2, 40))
+        kinds = rng.integers(0, 6, count)
+        index = np.column_stack([kinds, np.arange(count) * 3, np.arange(count) * 3 + 1,
+                                 np.arange(count) * 3 + 2]).astype(np.int64)
+        params = np.abs(rng.normal(1.0, 0.5, (count, 4)))
+        params[:, 2] = np.minimum(params[:, 2], params[:, 0])
+        a, b = np.empty(40), np.empty(40)
+        impl.chunk_distance(loc, index, params, a)
+        py.chunk_distance(loc, index, params, b)
+        assert _bits(a) == _bits(b)
+        assert np.all(a >= 0.0)
+
+
+def test_scene_distance_is_bit_identical_both_ways(impl):
+    """Scene.distance compiled equals the numpy path on the paper scene and the families."""
+    rng = np.random.default_rng(11)
+    for scene in _family_scenes():
+        for count in (1, 50, 240, 2000, 9000):
+            pts = _points(scene, rng, count)
+            got = scene.distance(pts)
+            with kernels.numpy_path():
+                want = scene.distance(pts)
+            assert _bits(got) == _bits(want)
+        seg = scene.segment_distance(pts[:300], pts[300:600], with_upper=True)
+        with kernels.numpy_path():
+            want = scene.segment_distance(pts[:300], pts[300:600], with_upper=True)
+        assert _bits(seg[0]) == _bits(want[0]) and _bits(seg[1]) == _bits(want[1])
+
+
+def test_broad_phase_scenes_are_bit_identical_both_ways(impl):
+    """Scenes of many primitives (the broad phase keeps subsets of groups), inside points too."""
+    rng = np.random.default_rng(5)
+    makers = [lambda p: Sphere(1.0, p), lambda p: Cuboid((1.0, 2.0, 0.5), p),
+              lambda p: Cylinder(0.7, 2.0, p), lambda p: Cone(1.0, 1.5, p),
+              lambda p: IncompleteCylinder(1.0, 2.0, 0.4, p)]
+    for trial in range(8):
+        obs = [makers[int(rng.integers(5))](Pose.from_xyz_rpy(rng.uniform(-15, 15, 3),
+                                                              rng.uniform(-3, 3, 3)))
+               for _ in range(int(rng.integers(16, 60)))]
+        walls = (HalfSpace([0, 0, -9], [0, 0, 1]),) if trial % 2 else ()
+        s = Scene(obstacles=tuple(obs), walls=walls, start=[0, 0, 0], straight_length=1.0,
+                  goal=[1, 0, 0])
+        assert s._ev.bounds is not None
+        for width in (0.5, 4.0, 30.0):
+            pts = rng.uniform(-15, 15, 3) + rng.uniform(-width, width, (500, 3))
+            pts[:20] = [o.pose.translation for o in obs[:20]]       # inside
+            got = s.distance(pts)
+            with kernels.numpy_path():
+                want = s.distance(pts)
+            assert _bits(got) == _bits(want)
+
+
+def test_follow_chain_and_sweep_are_bit_identical_both_ways(impl, paper_problem):
+    """The chord step: the chain, the sampled motion and the sweep, compiled and numpy."""
+    path = plan(paper_problem).path
+    arm = evaluation.arm_model(paper_problem)
+    straight = paper_problem.scene.straight_length
+    ext = follow._ExtendedPath(path, arm)
+    feeds = np.linspace(0.0, ext.total, 700)
+    runs = []
+    for numpy_path in (False, True):
+        with kernels.numpy_path() if numpy_path else contextlib.nullcontext():
+            params, joints = ext.chain(feeds)
+            motion = follow.compute_motion(path, arm, straight, paper_problem.scene)
+            limits = sweep_limits(path, arm, straight, paper_problem.scene)
+        runs.append([_bits(params), _bits(joints), _bits(motion.joints), _bits(motion.feeds),
+                     _bits(motion.params)]
+                    + [_bits(getattr(limits, f.name)) if not isinstance(
+                        getattr(limits, f.name), bool) else getattr(limits, f.name)
+                       for f in dataclasses.fields(limits)])
+    assert runs[0] == runs[1]
+
+
+def _result_bits(result):
+    metrics = None if result.metrics is None else [
+        float(getattr(result.metrics, key)).hex()
+        for key in ('P_long', 'max_psi_deg', 'min_d_obs', 'J')]
+    return (result.status.value, result.reason, result.steps, _bits(np.asarray(result.path)),
+            metrics)
+
+
+@pytest.mark.parametrize('variant', ['ES3', 'VS3', 'AUTO'])
+def test_plans_are_bit_identical_both_ways(impl, variant):
+    """ES3, VS3 and AUTO plan the same paths and metrics compiled and numpy."""
+    for scene in _family_scenes()[:7]:
+        problem = PlanningProblem.from_scene(scene, variant=variant, time_budget=3600.0,
+                                             fallback=False, complete_stage=False)
+        got = _result_bits(plan(problem))
+        with kernels.numpy_path():
+            want = _result_bits(plan(problem))
+        assert got == want
+
+
+def _run(code, **env):
+    full = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get('PYTHONPATH', ''),
+                **env)
+    done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          env=full, timeout=600, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    return done
+
+
+_PLAN_CODE = """
+import json, sys
+import numpy as np
+%s
+from mpemda_ros import kernels
+from mpemda_ros.pipeline import plan
+from mpemda_ros.problem import PlanningProblem
+from mpemda_ros.scene import load_scene
+scene = load_scene('config/paper_scene.yaml')
+pts = np.random.default_rng(1).uniform(-5, 25, (300, 3))
+d = scene.distance(pts)
+result = plan(PlanningProblem.from_scene(scene, variant='ES3'))
+kernels.load()      # waits for a loading thread, if any
+d2 = scene.distance(pts)
+print(json.dumps({'status': kernels.status(), 'd': d.tobytes().hex(), 'd2': d2.tobytes().hex(),
+                  'plan': result.status.value,
+                  'path': np.asarray(result.path).tobytes().hex()}))
+"""
+
+
+def test_without_numba_the_package_plans_and_says_so_once(paper_scene):
+    """Without numba (unimportable): the same distances and path, the numpy path, one log line."""
+    block = "sys.modules['numba'] = None   # import numba raises ImportError"
+    done = _run(_PLAN_CODE % block, MPEMDA_COMPILED='wait')
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out['status'][0] == 'off' and 'numba' in out['status'][1]
+    assert done.stderr.count('compiled kernels unavailable') == 1, done.stderr
+    pts = np.random.default_rng(1).uniform(-5, 25, (300, 3))
+    result = plan(PlanningProblem.from_scene(paper_scene, variant='ES3'))
+    assert out['d'] == out['d2'] == paper_scene.distance(pts).tobytes().hex()
+    assert out['plan'] == 'SUCCEEDED'
+    assert out['path'] == np.asarray(result.path).tobytes().hex()
+
+
+def test_disable_jit_runs_the_same_functions_as_python(paper_scene):
+    """NUMBA_DISABLE_JIT=1: the compiled functions run as Python, with the same results."""
+    code = """
+import json
+import numpy as np
+from mpemda_ros import kernels
+from mpemda_ros.scene import load_scene
+scene = load_scene('config/paper_scene.yaml')
+assert kernels.load() is not None
+pts = np.random.default_rng(1).uniform(-5, 25, (60, 3))
+print(json.dumps({'status': kernels.status(), 'd': scene.distance(pts).tobytes().hex()}))
+"""
+    done = _run(code, NUMBA_DISABLE_JIT='1', MPEMDA_COMPILED='wait')
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out['status'][0] == 'python'
+    pts = np.random.default_rng(1).uniform(-5, 25, (60, 3))
+    with kernels.numpy_path():
+        assert out['d'] == paper_scene.distance(pts).tobytes().hex()
+
+
+@pytest.mark.parametrize('locators, cached', [('IPythonCacheLocator', False),
+                                              ('UserProvidedCacheLocator', True)])
+def test_a_cache_that_cannot_be_written_leaves_the_compiled_path(paper_scene, tmp_path,
+                                                                 locators, cached):
+    """
+    No writable cache folder next to the source or in the user cache (a read-only install).
+
+    numba's locators are limited to one that finds nothing (IPython's, outside IPython) or
+    to NUMBA_CACHE_DIR left unset: the loader then caches in the temp dir, else compiles
+    without a cache; the compiled path works either way.
+    """
+    code = _PLAN_CODE % ''
+    env = {'MPEMDA_COMPILED': 'wait', 'NUMBA_CACHE_LOCATOR_CLASSES': locators,
+           'TMPDIR': str(tmp_path)}
+    env.pop('NUMBA_CACHE_DIR', None)
+    done = _run(code, **env)
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out['status'][0] == 'compiled'
+    assert ('no cache folder' not in out['status'][1]) == cached
+    written = [name for _, _, files in os.walk(tmp_path) for name in files]
+    assert bool([n for n in written if n.endswith('.nbi')]) == cached
+    pts = np.random.default_rng(1).uniform(-5, 25, (300, 3))
+    with kernels.numpy_path():
+        assert out['d'] == paper_scene.distance(pts).tobytes().hex()
+
+
+def test_background_loading_switches_without_changing_results(paper_scene):
+    """The default mode plans with numpy until numba is ready, then compiled: same results."""
+    done = _run(_PLAN_CODE % '', MPEMDA_COMPILED='auto')
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out['status'][0] == 'compiled'
+    pts = np.random.default_rng(1).uniform(-5, 25, (300, 3))
+    with kernels.numpy_path():
+        want = paper_scene.distance(pts).tobytes().hex()
+        path = np.asarray(plan(PlanningProblem.from_scene(paper_scene,
+                                                          variant='ES3')).path)
+    assert out['d'] == out['d2'] == want
+    assert out['path'] == path.tobytes().hex()
+
+
+def test_mode_off_never_loads(paper_scene):
+    """MPEMDA_COMPILED=off: numba is not imported, the numpy path serves."""
+    code = _PLAN_CODE % '' + "\nassert 'numba' not in sys.modules\n"
+    done = _run(code, MPEMDA_COMPILED='off')
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out['status'][0] == 'off' and out['plan'] == 'SUCCEEDED'
