@@ -20,9 +20,11 @@ Python run (:func:`python_functions`).
 
 Loading.  numba costs about 0.4 s to import and, on a cold cache, seconds to compile, so by
 default (:data:`MODE_ENV` unset or ``auto``) the first call of :func:`compiled` starts a
-background thread that imports numba and compiles (or loads from the cache) every compiled
-function, and the numpy path serves until it is ready: start-up to the first path is not
-slower than without numba, and results do not change when the switch happens.  ``wait``
+background thread that, :data:`LOAD_DELAY_S` later, imports numba and compiles (or loads
+from the cache) every compiled function; the numpy path serves until it is ready.  So the
+first plans of a process do not share the interpreter with the import (start-up to the
+first path is not slower than without numba), a single CLI plan never imports numba, and
+results do not change when the switch happens.  ``wait``
 loads at the first call and blocks; ``off`` never loads.  The cache is numba's
 (``cache=True``): next to this file when its folder is writable, else the user cache
 folder, else ``NUMBA_CACHE_DIR`` or a folder in the temp dir; without any, compiling runs
@@ -332,7 +334,11 @@ def _build() -> types.SimpleNamespace:
     return ns
 
 
+#: The background loading starts this long after the first call (module doc).
+LOAD_DELAY_S = 1.0
+
 _lock = threading.Lock()
+_wake = threading.Event()
 _state: Dict[str, Any] = {'impl': None, 'status': 'not loaded', 'detail': '',
                           'thread': None, 'done': False, 'suspended': 0}
 
@@ -381,10 +387,17 @@ def compiled() -> Optional[types.SimpleNamespace]:
         return load()
     with _lock:
         if _state['thread'] is None:
-            _state['thread'] = threading.Thread(target=_load_now, name='mpemda-kernels',
+            _state['thread'] = threading.Thread(target=_load_later, name='mpemda-kernels',
                                                 daemon=True)
             _state['thread'].start()
     return _state['impl']
+
+
+def _load_later() -> None:
+    # Sleeping holds no GIL: the first plans run undisturbed, and a process that ends
+    # within the delay (one CLI plan) never imports numba.
+    _wake.wait(LOAD_DELAY_S)
+    _load_now()
 
 
 def load() -> Optional[types.SimpleNamespace]:
@@ -399,6 +412,7 @@ def load() -> Optional[types.SimpleNamespace]:
     if own:
         _load_now()
     elif thread is not None and thread is not threading.current_thread():
+        _wake.set()
         thread.join()
     return _state['impl']
 

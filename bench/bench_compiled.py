@@ -1,0 +1,255 @@
+"""
+The compiled hot paths side by side with a base source tree, in one run, as ratios.
+
+Run: ``python bench/bench_compiled.py --base TREE [--quick] [--no-latency]``, TREE a
+checkout of the commit to compare with (``git worktree add /tmp/base <commit>``). Every
+measurement runs in a fresh worker process (``--worker``) with ``PYTHONPATH`` set to the
+tree it measures (this one or the base), the workers of the two trees alternating round by
+round so that the load of a shared machine falls on both alike; each number is the best
+(timings) or the median (latencies) over the rounds. Ratios are base / this (> 1: this tree
+is faster), except start-up, which is this / base (<= 1: not slower).
+
+* distance per call at 50, 240, 2000 and 1e5 points on the paper scene;
+* plan() of ES3, VS3 and AUTO on the paper scene (best of the repeats);
+* time to a feasible path on the generated scene families (the default configuration:
+  ES3 with its fallback; the planning_ms of each scene, summed per family);
+* start-up to the first path of a fresh process (import, scene, ES3 plan), with a cold
+  numba cache (deleted first) and a warm one, and (this tree) until the compiled path is
+  ready after it (``kernels.load()`` cuts the background loading's delay short);
+* obstacle -> planned_path latency over DDS of the node (bench_latency.py's run, fewer
+  updates), and its ratio to plan().
+
+The worker of this tree loads the compiled path before timing (``kernels.load()``), except
+for start-up, which runs the default (background) loading. Writes
+``bench/results/compiled.json``.
+"""
+
+import glob
+import json
+import os
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
+
+SIZES = (50, 240, 2000, 100000)
+VARIANTS = ('ES3', 'VS3', 'AUTO')
+LOW, HIGH = (-2.0, -4.0, -3.0), (22.0, 6.0, 4.0)
+
+
+# ---------------------------------------------------------------------------------------
+# Workers (run with PYTHONPATH = the tree measured)
+# ---------------------------------------------------------------------------------------
+
+def _use_tree(tree: str) -> None:
+    """Import mpemda_ros from ``tree`` (common put this tree's root first)."""
+    sys.path[:] = [p for p in sys.path if os.path.abspath(p or '.') != common.ROOT]
+    sys.path.insert(0, tree)
+
+
+def _load_compiled() -> str:
+    try:
+        from mpemda_ros import kernels
+    except ImportError:
+        return 'none'
+    kernels.load()
+    return kernels.status()[0]
+
+
+def _best_us(fn, calls: int, rounds: int = 5) -> float:
+    fn()
+    best = float('inf')
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / calls)
+    return best * 1e6
+
+
+def work_timing(quick: bool) -> dict:
+    """Distance per call, plan() of the variants, time to feasible on the families."""
+    import numpy as np
+    from mpemda_ros import scene_families
+    from mpemda_ros.scene import scene_from_dict
+    mode = _load_compiled()
+    scene = common.paper_scene()
+    rng = np.random.default_rng(0)
+    out = {'mode': mode, 'distance_us': {}, 'plan_ms': {}, 'families_ms': {}}
+    for m in SIZES:
+        pts = rng.uniform(LOW, HIGH, (m, 3))
+        out['distance_us'][str(m)] = _best_us(lambda: scene.distance(pts),
+                                              max(3, int(1e5 // m) // (4 if quick else 1)))
+    for variant in VARIANTS:
+        problem = common.problem_for(scene, variant=variant)
+        out['plan_ms'][variant] = min(common.time_ms(lambda: common.plan(problem),
+                                                     5 if quick else 15, warmup=2))
+    for family in scene_families.FAMILIES:
+        total, feasible = 0.0, 0
+        for seed in range(3 if quick else 6):
+            problem = common.problem_for(scene_from_dict(scene_families.generate(family, seed)))
+            common.plan(problem)                            # warm-up
+            result = common.plan(problem)
+            feasible += result.status.value == 'SUCCEEDED'
+            total += result.planning_ms
+        out['families_ms'][family] = {'ms': total, 'feasible': feasible}
+    return out
+
+
+def work_startup() -> dict:
+    """Seconds from interpreter start to the first path (import, scene, ES3 plan)."""
+    t0 = time.perf_counter()
+    from mpemda_ros.pipeline import plan
+    from mpemda_ros.problem import PlanningProblem
+    from mpemda_ros.scene import load_scene
+    scene = load_scene(common.PAPER_SCENE)
+    result = plan(PlanningProblem.from_scene(scene, variant='ES3'))
+    out = {'first_path_s': time.perf_counter() - t0, 'status': result.status.value}
+    mode = _load_compiled()         # then the compiled path: import, compile or cache load
+    if mode != 'none':
+        out['compiled_ready_s'] = time.perf_counter() - t0
+    return out
+
+
+def work_latency(updates: int) -> dict:
+    """Return the node's obstacle -> planned_path latency and plan() (bench_latency.run)."""
+    import bench_latency
+    data = bench_latency.run(updates)
+    obstacles = data['obstacles']
+    return {'latency_ms': obstacles['latency_ms']['median'],
+            'plan_ms': obstacles['plan_ms']['median'],
+            'startup_to_first_path_s': data['startup_to_first_path_s']}
+
+
+# ---------------------------------------------------------------------------------------
+# Driver
+# ---------------------------------------------------------------------------------------
+
+def _worker(tree: str, kind: str, *args, env=None) -> dict:
+    full = dict(os.environ, PYTHONPATH=tree, **(env or {}))
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, os.path.abspath(__file__), '--worker', tree, kind]
+                          + [str(a) for a in args], capture_output=True, text=True, env=full,
+                          timeout=1800)
+    if done.returncode:
+        raise RuntimeError('%s worker on %s failed:\n%s' % (kind, tree, done.stderr[-3000:]))
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    out['process_s'] = time.perf_counter() - start
+    return out
+
+
+def _clear_numba_cache(tree: str) -> None:
+    for path in glob.glob(os.path.join(tree, 'mpemda_ros', '**', '__pycache__', '*.nb[ic]'),
+                          recursive=True):
+        os.remove(path)
+
+
+def run(base: str, quick: bool, latency: bool) -> dict:
+    """Run every measurement for both trees, alternating; return the raw data and ratios."""
+    trees = {'base': os.path.abspath(base), 'this': common.ROOT}
+    rounds = 2 if quick else 3
+    raw = {name: {'timing': [], 'startup_cold': [], 'startup_warm': [], 'latency': []}
+           for name in trees}
+    for r in range(rounds):
+        for name, tree in (trees.items() if r % 2 == 0 else reversed(trees.items())):
+            print('round %d: %s timing' % (r + 1, name), flush=True)
+            raw[name]['timing'].append(_worker(tree, 'timing', int(quick)))
+            _clear_numba_cache(tree)
+            raw[name]['startup_cold'].append(_worker(tree, 'startup'))
+            raw[name]['startup_warm'].append(_worker(tree, 'startup'))
+    if latency:
+        for name, tree in trees.items():
+            print('%s latency over DDS' % name, flush=True)
+            raw[name]['latency'].append(_worker(tree, 'latency', 20 if quick else 40))
+    return {'trees': trees, 'raw': raw, 'summary': summarize(raw)}
+
+
+def summarize(raw: dict) -> dict:
+    """Return the best (or median) of each number per tree and the ratios."""
+    def best(name, *keys):
+        values = []
+        for sample in raw[name][keys[0]]:
+            for key in keys[1:]:
+                sample = sample[key]
+            values.append(sample)
+        return min(values) if values else float('nan')
+    out = {}
+    for m in SIZES:
+        out['distance %d points (us)' % m] = ('distance', str(m))
+    for variant in VARIANTS:
+        out['plan() %s (ms)' % variant] = ('plan', variant)
+    families = raw['this']['timing'][0]['families_ms']
+    for family in families:
+        out['time to feasible, %s family (ms)' % family] = ('family', family)
+    table = {}
+    for label, (kind, key) in out.items():
+        field = {'distance': 'distance_us', 'plan': 'plan_ms', 'family': 'families_ms'}[kind]
+        path = ('timing', field, key) + (('ms',) if kind == 'family' else ())
+        b, t = best('base', *path), best('this', *path)
+        table[label] = {'base': b, 'this': t, 'ratio': b / t}
+    for which in ('cold', 'warm'):
+        b = best('base', 'startup_' + which, 'first_path_s')
+        t = best('this', 'startup_' + which, 'first_path_s')
+        table['start-up to first path, %s cache (s)' % which] = {
+            'base': b, 'this': t, 'ratio': t / b, 'ratio_is': 'this / base'}
+    for which in ('cold', 'warm'):
+        t = best('this', 'startup_' + which, 'compiled_ready_s')
+        table['start-up to compiled path ready, %s cache (s)' % which] = {
+            'base': float('nan'), 'this': t, 'ratio': float('nan'), 'ratio_is': '-'}
+    if raw['this']['latency']:
+        for name in ('base', 'this'):
+            sample = raw[name]['latency'][0]
+            table['%s: obstacle -> path latency / plan()' % name] = {
+                'latency_ms': sample['latency_ms'], 'plan_ms': sample['plan_ms'],
+                'ratio': sample['latency_ms'] / sample['plan_ms']}
+        b, t = (raw[name]['latency'][0]['latency_ms'] for name in ('base', 'this'))
+        table['obstacle -> path latency over DDS (ms)'] = {
+            'base': b, 'this': t, 'ratio': b / t}
+    return table
+
+
+def markdown(summary: dict) -> str:
+    """Return the side-by-side table."""
+    rows = []
+    for label, row in summary.items():
+        if 'latency_ms' in row:
+            rows.append([label, common.fmt(row['latency_ms'], 1) + ' / '
+                         + common.fmt(row['plan_ms'], 1), '', common.fmt(row['ratio'], 2)])
+        else:
+            digits = 3 if '(s)' in label else 1
+            rows.append([label, common.fmt(row['base'], digits), common.fmt(row['this'], digits),
+                         common.fmt(row['ratio'], 2)
+                         + (' (this / base)' if row.get('ratio_is') else '')])
+    return common.table(['measure', 'base', 'this', 'ratio base / this'], rows)
+
+
+def main() -> None:
+    """Parse the arguments; run a worker or the whole comparison."""
+    if len(sys.argv) > 2 and sys.argv[1] == '--worker':
+        tree, kind, args = sys.argv[2], sys.argv[3], sys.argv[4:]
+        _use_tree(tree)
+        if kind == 'timing':
+            out = work_timing(bool(int(args[0])))
+        elif kind == 'startup':
+            out = work_startup()
+        else:
+            out = work_latency(int(args[0]))
+        print(json.dumps(out))
+        return
+    parser = common.base_parser(__doc__)
+    parser.add_argument('--base', required=True, help='source tree of the base commit')
+    parser.add_argument('--no-latency', action='store_true', help='skip the DDS latency')
+    args = parser.parse_args()
+    data = run(args.base, args.quick, not args.no_latency)
+    notes = ('base = %s, this = %s; each in fresh worker processes, alternating, best of '
+             'the rounds (latency: the median of one run each). this tree: compiled path '
+             'loaded before timing (start-up: the default background loading). Ratios base '
+             '/ this, start-up this / base.' % (data['trees']['base'], data['trees']['this']))
+    common.report('compiled', 'Compiled hot paths against the base commit',
+                  markdown(data['summary']), data, notes)
+
+
+if __name__ == '__main__':
+    main()
