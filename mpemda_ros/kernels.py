@@ -46,7 +46,7 @@ import numpy as np
 __all__ = ['MODE_ENV', 'compiled', 'load', 'status', 'numpy_path', 'python_functions',
            'vmax', 'vmin', 'select', 'sphere', 'cuboid', 'cylinder', 'cone',
            'incomplete_cylinder', 'chunk_distance', 'KIND_IDS', 'inside_ball', 'chord_root',
-           'follow_step']
+           'follow_step', 'cap_frame', 'cap_frames']
 
 #: Environment variable: ``auto`` (default, load in the background), ``wait``, ``off``.
 MODE_ENV = 'MPEMDA_COMPILED'
@@ -211,6 +211,47 @@ def chunk_distance(loc, index, params, out):
 
 
 # ---------------------------------------------------------------------------------------
+# Selection caps: the frame that turns +Z onto a cap's axis (mpemda_ros.selection).
+# ---------------------------------------------------------------------------------------
+
+def cap_frame(ax, ay, az):
+    """
+    Return the rotation whose third column is the unit axis: its 9 entries, by columns.
+
+    x = unit(helper x z) with the helper e_x (e_y when z is close to e_x), y = z x x: the
+    columns (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) of the frame of a non-zero axis.
+    """
+    norm = np.sqrt(ax * ax + ay * ay + az * az)
+    ax, ay, az = ax / norm, ay / norm, az / norm
+    helper_x = np.abs(ax) < 0.9
+    xx = select(helper_x, 0.0, az)
+    xy = select(helper_x, -az, 0.0)
+    xz = select(helper_x, ay, -ax)
+    xn = np.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = xx / xn, xy / xn, xz / xn
+    return xx, xy, xz, ay * xz - az * xy, az * xx - ax * xz, ax * xy - ay * xx, ax, ay, az
+
+
+def cap_frames(axes, out):
+    """
+    Write the frames (K, 3, 3) of the axes (K, 3) to out; return how many are invalid.
+
+    An axis is invalid when it is not finite or shorter than 1e-12 (its frame is garbage).
+    """
+    bad = 0
+    for k in range(axes.shape[0]):
+        ax, ay, az = axes[k, 0], axes[k, 1], axes[k, 2]
+        norm = np.sqrt(ax * ax + ay * ay + az * az)
+        if not (norm >= 1e-12 and norm < math.inf):
+            bad += 1
+        f = cap_frame(ax, ay, az)
+        out[k, 0, 0], out[k, 1, 0], out[k, 2, 0] = f[0], f[1], f[2]
+        out[k, 0, 1], out[k, 1, 1], out[k, 2, 1] = f[3], f[4], f[5]
+        out[k, 0, 2], out[k, 1, 2], out[k, 2, 2] = f[6], f[7], f[8]
+    return bad
+
+
+# ---------------------------------------------------------------------------------------
 # Follow-the-leader: the next joint on the path (the chord step of mpemda_ros.follow).
 # ---------------------------------------------------------------------------------------
 
@@ -264,8 +305,8 @@ def follow_step(m, x, y, z, verts, seg, l2, out):
 
 #: The element functions, in dependency order, and the compiled entry points.
 _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
-            'inside_ball', 'chord_root')
-_ENTRY = ('chunk_distance', 'follow_step')
+            'inside_ball', 'chord_root', 'cap_frame')
+_ENTRY = ('chunk_distance', 'follow_step', 'cap_frames')
 _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'select': _scalar_select}
 
 
@@ -276,6 +317,7 @@ def _warm_up(ns: Any) -> None:
                           np.ones((1, 4)), np.empty(2))
     ns.follow_step(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros(1),
                    np.ones((3, 1)), np.ones((8, 1)), 0.5, np.empty((4, 1)))
+    ns.cap_frames(np.ones((1, 3)), np.empty((1, 3, 3)))
 
 
 def _rebound(names, helpers: Dict[str, Any], wrap) -> types.SimpleNamespace:

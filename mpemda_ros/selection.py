@@ -24,6 +24,7 @@ import functools
 import math
 from typing import Union
 
+from mpemda_ros import kernels
 import numpy as np
 
 Number = Union[float, np.ndarray]
@@ -159,20 +160,7 @@ def _cap_local(half_angle: float, count: int) -> np.ndarray:
 
 def frame_from_axis(axis: np.ndarray) -> np.ndarray:
     """Return a rotation matrix whose third column is the unit ``axis``, shape (3, 3)."""
-    ax, ay, az = np.asarray(axis, dtype=float).reshape(3).tolist()
-    norm = math.sqrt(ax * ax + ay * ay + az * az)
-    if not math.isfinite(norm) or norm < 1e-12:
-        raise ValueError('axis must be a non-zero finite vector, got %r' % (axis,))
-    ax, ay, az = ax / norm, ay / norm, az / norm
-    # x = unit(helper x z) with helper e_x (or e_y when z is close to e_x); y = z x x.
-    if abs(ax) < 0.9:
-        xx, xy, xz = 0.0, -az, ay
-    else:
-        xx, xy, xz = az, 0.0, -ax
-    xn = math.sqrt(xx * xx + xy * xy + xz * xz)
-    xx, xy, xz = xx / xn, xy / xn, xz / xn
-    yx, yy, yz = ay * xz - az * xy, az * xx - ax * xz, ax * xy - ay * xx
-    return np.array([[xx, yx, ax], [xy, yy, ay], [xz, yz, az]])
+    return frames_from_axes(np.asarray(axis, dtype=float).reshape(1, 3))[0]
 
 
 def cap_local(half_angle: float, count: int) -> np.ndarray:
@@ -187,10 +175,10 @@ def cap_local(half_angle: float, count: int) -> np.ndarray:
 
 def frames_from_axes(axes: np.ndarray) -> np.ndarray:
     """
-    Return the rotations of :func:`frame_from_axis` for many axes, shape (K, 3, 3).
+    Return the rotations whose third columns are the unit axes, shape (K, 3, 3).
 
-    The same operations in the same order, elementwise over the axes, so each frame equals
-    ``frame_from_axis(axes[k])`` to the bit.
+    The frame of each axis is :func:`mpemda_ros.kernels.cap_frame`: compiled over the
+    axes, or as numpy on their columns (the same bits).
 
     Parameters
     ----------
@@ -198,26 +186,21 @@ def frames_from_axes(axes: np.ndarray) -> np.ndarray:
         Non-zero finite vectors (need not be unit).
 
     """
-    axes = np.asarray(axes, dtype=float).reshape(-1, 3)
-    if len(axes) <= 4:
-        # A few axes: the scalar construction is cheaper than the array operations.
-        return np.array([frame_from_axis(axis) for axis in axes]).reshape(-1, 3, 3)
+    axes = np.ascontiguousarray(axes, dtype=float).reshape(-1, 3)
+    frames = np.empty((len(axes), 3, 3))
+    impl = kernels.compiled()
+    if impl is not None:
+        if impl.cap_frames(axes, frames):
+            raise ValueError('axes must be non-zero finite vectors, got %r' % (axes,))
+        return frames
     ax, ay, az = axes[:, 0], axes[:, 1], axes[:, 2]
     norm = np.sqrt(ax * ax + ay * ay + az * az)
     if not np.isfinite(norm).all() or (norm < 1e-12).any():
-        raise ValueError('axes must be non-zero finite vectors')
-    ax, ay, az = ax / norm, ay / norm, az / norm
-    helper_x = np.abs(ax) < 0.9
-    xx = np.where(helper_x, 0.0, az)
-    xy = np.where(helper_x, -az, 0.0)
-    xz = np.where(helper_x, ay, -ax)
-    xn = np.sqrt(xx * xx + xy * xy + xz * xz)
-    xx, xy, xz = xx / xn, xy / xn, xz / xn
-    yx, yy, yz = ay * xz - az * xy, az * xx - ax * xz, ax * xy - ay * xx
-    frames = np.empty((len(axes), 3, 3))
-    frames[:, 0, 0], frames[:, 0, 1], frames[:, 0, 2] = xx, yx, ax
-    frames[:, 1, 0], frames[:, 1, 1], frames[:, 1, 2] = xy, yy, ay
-    frames[:, 2, 0], frames[:, 2, 1], frames[:, 2, 2] = xz, yz, az
+        raise ValueError('axes must be non-zero finite vectors, got %r' % (axes,))
+    f = kernels.cap_frame(ax, ay, az)
+    frames[:, 0, 0], frames[:, 1, 0], frames[:, 2, 0] = f[0], f[1], f[2]
+    frames[:, 0, 1], frames[:, 1, 1], frames[:, 2, 1] = f[3], f[4], f[5]
+    frames[:, 0, 2], frames[:, 1, 2], frames[:, 2, 2] = f[6], f[7], f[8]
     return frames
 
 

@@ -17,7 +17,7 @@ import os
 import subprocess
 import sys
 
-from mpemda_ros import evaluation, follow, kernels, scene_families
+from mpemda_ros import evaluation, follow, kernels, scene_families, selection
 from mpemda_ros.pipeline import plan
 from mpemda_ros.problem import PlanningProblem
 from mpemda_ros.scene import (Cone, Cuboid, Cylinder, HalfSpace, IncompleteCylinder, load_scene,
@@ -74,6 +74,29 @@ def test_chunk_distance_compiled_equals_its_python_run(impl):
         py.chunk_distance(loc, index, params, b)
         assert _bits(a) == _bits(b)
         assert np.all(a >= 0.0)
+
+
+def test_cap_frames_are_bit_identical_three_ways_and_rotations(impl):
+    """The cap frames: compiled, as Python, as numpy; each a rotation onto its axis."""
+    rng = np.random.default_rng(8)
+    axes = rng.normal(0.0, 1.0, (400, 3)) * rng.uniform(0.01, 10.0, (400, 1))
+    axes[:40, 1:] *= 1e-3                         # near e_x: the other helper
+    got, py = np.empty((400, 3, 3)), np.empty((400, 3, 3))
+    assert impl.cap_frames(axes, got) == 0
+    assert kernels.python_functions().cap_frames(axes, py) == 0
+    with kernels.numpy_path():
+        want = selection.frames_from_axes(axes)
+    assert _bits(got) == _bits(want) == _bits(py)
+    assert _bits(selection.frames_from_axes(axes)) == _bits(got)
+    np.testing.assert_allclose(np.einsum('kji,kjl->kil', got, got),
+                               np.broadcast_to(np.eye(3), got.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(got), 1.0, atol=1e-12)
+    np.testing.assert_allclose(got[:, :, 2], axes / np.linalg.norm(axes, axis=1)[:, None],
+                               atol=1e-15)
+    for bad in ([0.0, 0.0, 0.0], [np.nan, 1.0, 0.0], [np.inf, 0.0, 0.0]):
+        for path in (contextlib.nullcontext(), kernels.numpy_path()):
+            with path, pytest.raises(ValueError):
+                selection.frame_from_axis(np.array(bad))
 
 
 def test_scene_distance_is_bit_identical_both_ways(impl):
