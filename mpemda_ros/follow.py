@@ -133,8 +133,8 @@ class _ExtendedPath:
         self._segdata = np.hstack([verts[:-1], dirs, lens[:, None], cum[:-1, None]])
         # The vectorized chain works on contiguous 1-D coordinate arrays (a numpy call on
         # F values costs about as much as one on F x 3, and far less than a strided one).
-        self._verts = np.array(verts.T)                                       # (3, K+1)
-        self._segs = np.array(self._segdata.T)                                # (8, K)
+        self._verts = np.ascontiguousarray(verts.T)                           # (3, K+1)
+        self._segs = np.ascontiguousarray(self._segdata.T)                    # (8, K)
         self._vx, self._vy, self._vz = self._verts                            # (K+1,) each
         self._sx, self._sy, self._sz, self._ux, self._uy, self._uz, self._slen, \
             self._scum = self._segs                                           # (K,) each
@@ -167,8 +167,9 @@ class _ExtendedPath:
         impl = kernels.compiled()
         if impl is not None:
             out = np.empty((4, len(m)))
-            impl.follow_step(m, np.ascontiguousarray(x), np.ascontiguousarray(y),
-                             np.ascontiguousarray(z), self._verts, self._segs, l2, out)
+            # C-contiguous, writable float64: the one signature compiled ahead.
+            x, y, z = (np.require(v, np.float64, 'CW') for v in (x, y, z))
+            impl.follow_step(m, x, y, z, self._verts, self._segs, l2, out)
             return m - 1, out[0], out[1], out[2], out[3]
         vx, vy, vz = self._vx, self._vy, self._vz
         miss = kernels.inside_ball(vx[m], vy[m], vz[m], x, y, z, l2).nonzero()[0]

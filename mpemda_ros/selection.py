@@ -186,7 +186,8 @@ def frames_from_axes(axes: np.ndarray) -> np.ndarray:
         Non-zero finite vectors (need not be unit).
 
     """
-    axes = np.ascontiguousarray(axes, dtype=float).reshape(-1, 3)
+    # C-contiguous, writable float64: the one signature the compiled loop has.
+    axes = np.require(np.reshape(axes, (-1, 3)), np.float64, 'CW')
     frames = np.empty((len(axes), 3, 3))
     impl = kernels.compiled()
     if impl is not None:

@@ -179,6 +179,21 @@ def test_plans_are_bit_identical_both_ways(impl, variant):
         assert got == want
 
 
+def test_plans_compile_nothing_beyond_the_warm_up(impl, paper_scene):
+    """Every variant, the motion and the sweep call the one signature loaded ahead."""
+    for variant in ('ES1', 'ES3', 'VS1', 'VS3', 'AUTO', 'APF1'):
+        result = plan(PlanningProblem.from_scene(paper_scene, variant=variant))
+    arm = follow.ArmModel()
+    ext = follow._ExtendedPath(result.path, arm)
+    frozen = np.array(result.path[1:4])
+    frozen.setflags(write=False)
+    ext.next_joint(np.zeros(1), frozen[:1])
+    selection.frames_from_axes(frozen)
+    follow.compute_motion(result.path, arm, paper_scene.straight_length, paper_scene)
+    for name in ('chunk_distance', 'follow_step', 'cap_frames'):
+        assert len(getattr(impl, name).signatures) == 1, getattr(impl, name).signatures
+
+
 def _run(code, **env):
     full = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get('PYTHONPATH', ''),
                 **env)
