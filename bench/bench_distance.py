@@ -1,6 +1,9 @@
 """
 Benchmark d_obs throughput on the paper scene: fused Scene.distance vs per-obstacle numpy.
 
+The fused evaluator runs compiled (mpemda_ros.kernels, loaded first) and, in the same
+process on the same points, on its numpy path (``kernels.numpy_path()``).
+
 Run: ``python bench/bench_distance.py [--quick]`` (single core).  Prints a markdown table and
 writes it as JSON to ``bench/results/distance.json``.
 
@@ -24,6 +27,7 @@ os.environ['MKL_NUM_THREADS'] = '1'
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+from mpemda_ros import kernels  # noqa: E402
 from mpemda_ros.scene import (  # noqa: E402
     Cone, Cuboid, Cylinder, IncompleteCylinder, load_scene, Sphere,
 )
@@ -84,8 +88,16 @@ def _time(fn, points, repeats):
     return np.array(times)
 
 
+def _numpy_path(scene):
+    def distance(points):
+        with kernels.numpy_path():
+            return scene.distance(points)
+    return distance
+
+
 def run(sizes, budget):
-    """Time both versions for each M; return a list of result rows."""
+    """Time the three versions for each M; return a list of result rows."""
+    kernels.load()
     scene = load_scene(PAPER)
     rng = np.random.default_rng(0)
     rows = []
@@ -94,13 +106,14 @@ def run(sizes, budget):
         err = float(np.max(np.abs(scene.distance(pts) - baseline_distance(scene, pts))))
         repeats = int(min(500, max(5, budget / (m * 4e-7))))
         row = {'M': m, 'repeats': repeats, 'max_abs_diff': err}
-        for label, fn in (('fused', scene.distance),
+        for label, fn in (('fused', scene.distance), ('numpy_path', _numpy_path(scene)),
                           ('baseline', lambda p: baseline_distance(scene, p))):
             t = _time(fn, pts, repeats)
             med, p95 = float(np.median(t)), float(np.percentile(t, 95))
             row[label] = {'median_s': med, 'p95_s': p95, 'median_pts_per_s': m / med,
                           'p95_pts_per_s': m / p95}
         row['speedup'] = row['baseline']['median_s'] / row['fused']['median_s']
+        row['compiled_speedup'] = row['numpy_path']['median_s'] / row['fused']['median_s']
         rows.append(row)
     return rows
 
@@ -108,12 +121,14 @@ def run(sizes, budget):
 def table(rows):
     """Return the markdown table of the result rows."""
     out = ['| M | fused median (M pts/s) | fused p95 (M pts/s) | fused median us/call '
-           '| baseline median (M pts/s) | baseline p95 (M pts/s) | speedup | max diff |',
-           '|---:|---:|---:|---:|---:|---:|---:|---:|']
+           '| numpy path us/call | compiled / numpy path | baseline median (M pts/s) '
+           '| baseline p95 (M pts/s) | speedup | max diff |',
+           '|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|']
     for r in rows:
-        f, b = r['fused'], r['baseline']
+        f, n, b = r['fused'], r['numpy_path'], r['baseline']
         out.append(f"| {r['M']:,} | {f['median_pts_per_s'] / 1e6:.2f} | "
                    f"{f['p95_pts_per_s'] / 1e6:.2f} | {f['median_s'] * 1e6:.0f} | "
+                   f"{n['median_s'] * 1e6:.0f} | {r['compiled_speedup']:.2f}x | "
                    f"{b['median_pts_per_s'] / 1e6:.2f} | {b['p95_pts_per_s'] / 1e6:.2f} | "
                    f"{r['speedup']:.2f}x | {r['max_abs_diff']:.1e} |")
     return '\n'.join(out)
@@ -124,7 +139,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--quick', action='store_true', help='fewer repeats')
     ap.add_argument('--sizes', type=int, nargs='*',
-                    default=[500, 1000, 3000, 10000, 100000, 1000000])
+                    default=[50, 240, 500, 2000, 10000, 100000, 1000000])
     args = ap.parse_args()
     rows = run(args.sizes, budget=0.5 if args.quick else 3.0)
     text = table(rows)
@@ -133,6 +148,7 @@ def main():
     os.makedirs(os.path.dirname(RESULTS), exist_ok=True)
     with open(RESULTS, 'w') as fh:
         json.dump({'scene': 'config/paper_scene.yaml', 'numpy': np.__version__,
+                   'kernels': kernels.status(),
                    'python': platform.python_version(), 'machine': platform.machine(),
                    'threads': 1, 'rows': rows, 'markdown': text}, fh, indent=2)
     print(f'\nwritten {os.path.relpath(RESULTS, ROOT)}')

@@ -363,6 +363,10 @@ def _build() -> types.SimpleNamespace:
         _set_status('python', 'NUMBA_DISABLE_JIT is set: the compiled functions run as Python')
         return python_functions()
     cache = _cache_ready(numba)
+    if not cache:
+        _log.warning('no writable numba cache folder (beside the package, in the user '
+                     'cache, NUMBA_CACHE_DIR or the temp dir): the compiled kernels are '
+                     'compiled in every process')
     options = {'cache': cache, 'nogil': True, 'error_model': 'numpy'}
     # The helpers and element functions are inlined into the loops (numba IR inlining):
     # a call per element would cost as much as the arithmetic.

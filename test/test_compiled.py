@@ -276,6 +276,7 @@ def test_a_cache_that_cannot_be_written_leaves_the_compiled_path(paper_scene, tm
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out['status'][0] == 'compiled'
     assert ('no cache folder' not in out['status'][1]) == cached
+    assert done.stderr.count('no writable numba cache folder') == (0 if cached else 1)
     written = [name for _, _, files in os.walk(tmp_path) for name in files]
     assert bool([n for n in written if n.endswith('.nbi')]) == cached
     pts = np.random.default_rng(1).uniform(-5, 25, (300, 3))
