@@ -3,15 +3,16 @@ The compiled hot paths: one source, run by numba when it loads, as numpy when it
 
 A plan is dominated by the fixed cost of numpy calls, not by arithmetic: a step asks a few
 hundred points, and each numpy operation costs microseconds whatever its size.  The hot
-paths are therefore written once, as element functions (scalars in, a scalar out) built
-from arithmetic and the four helpers :func:`vmax`, :func:`vmin`, :func:`select` and
-``np.sqrt`` / ``np.abs``:
+paths are therefore written once, as element functions (scalars in, scalars out) built
+from arithmetic, ``np.sqrt``, ``np.abs`` and the three helpers :func:`vmax`, :func:`vmin`
+and :func:`select`:
 
 * run as numpy, an element function takes arrays and broadcasts (the helpers are
   ``np.maximum``, ``np.minimum``, ``np.where``): this is the path without numba;
 * compiled, the same source is taken by numba with scalar helpers of the same semantics,
-  and a loop driver (:func:`chunk_distance`) calls it point by point, with no array
-  temporaries and no Python in between.
+  and inlined into loops (:func:`chunk_distance`: the scene distance of a chunk of points;
+  :func:`follow_step`: the next joint of the follow-the-leader chain; :func:`cap_frames`:
+  the frames of the selection caps), with no array temporaries and no Python in between.
 
 Both give the same bits: the same operations in the same order on IEEE doubles (numba is
 run without fastmath, so nothing is reassociated or contracted into fused multiply-adds).
@@ -24,8 +25,8 @@ background thread that, :data:`LOAD_DELAY_S` later, imports numba and compiles (
 from the cache) every compiled function; the numpy path serves until it is ready.  So the
 first plans of a process do not share the interpreter with the import (start-up to the
 first path is not slower than without numba), a single CLI plan never imports numba, and
-results do not change when the switch happens.  ``wait``
-loads at the first call and blocks; ``off`` never loads.  The cache is numba's
+results do not change when the switch happens.  ``wait`` loads at the first call and
+blocks; ``off`` never loads.  The cache is numba's
 (``cache=True``): next to this file when its folder is writable, else the user cache
 folder, else ``NUMBA_CACHE_DIR`` or a folder in the temp dir; without any, compiling runs
 in every process.  If numba is missing or fails, the numpy path stays, said once in the log
@@ -345,7 +346,8 @@ def _cache_ready(numba: Any) -> bool:
         return True
     except RuntimeError:        # no writable folder beside the source or in the user cache
         pass
-    folder = os.path.join(tempfile.gettempdir(), 'mpemda_ros-numba-%d' % os.getuid())
+    user = os.getuid() if hasattr(os, 'getuid') else os.environ.get('USERNAME', 'user')
+    folder = os.path.join(tempfile.gettempdir(), 'mpemda_ros-numba-%s' % user)
     try:
         os.makedirs(folder, exist_ok=True)
         numba.config.CACHE_DIR = folder
