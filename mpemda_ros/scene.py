@@ -1168,6 +1168,10 @@ class _Evaluator:
             rows += [np.eye(4)[k] for k in range(3)] + [-np.eye(4)[k] for k in range(3)]
             self._plans: dict = {}
         self.wt = np.array(rows, dtype=np.float64).reshape(-1, 4)
+        # Rows of a chunk: CHUNK_ROWS, fewer when the product would go multi-threaded.
+        self.chunk_rows = min(CHUNK_ROWS,
+                              max(512, BLAS_SERIAL_WORK // (4 * max(1, self.wt.shape[0]))))
+        self.packed = self.groups.packed(self.wall_rows)
 
     def distance(self, p: np.ndarray) -> np.ndarray:
         m_all = p.shape[0]
@@ -1178,8 +1182,7 @@ class _Evaluator:
         if self.wt.shape[0] == 0:
             out.fill(np.inf)
         else:
-            serial = max(512, BLAS_SERIAL_WORK // (4 * self.wt.shape[0]))
-            rows = min(m_all, CHUNK_ROWS, serial)
+            rows = min(m_all, self.chunk_rows)
             ph = np.empty((rows, 4))
             ph[:, 3] = 1.0
             impl = kernels.compiled()
@@ -1189,6 +1192,9 @@ class _Evaluator:
                 hp[:, :3] = p[i:i + m]
                 if impl is None:
                     out[i:i + m] = self._chunk(hp, m)
+                elif self.bounds is None:
+                    # The plain scene, inline: this call's fixed cost is the planner's.
+                    impl.chunk_distance(np.dot(self.wt, hp.T), *self.packed, out[i:i + m])
                 else:
                     self._chunk_compiled(impl, hp, out[i:i + m])
         if impl is not None and not self.extras:
@@ -1245,7 +1251,9 @@ class _Evaluator:
         return out
 
     def _chunk(self, hp: np.ndarray, m: int) -> np.ndarray:
-        loc = self.wt @ hp.T                      # (R, m), C-contiguous rows
+        # (R, m), C-contiguous rows; np.dot calls the same BLAS product as matmul (the same
+        # bits), with less overhead.
+        loc = np.dot(self.wt, hp.T)
         sq = None
         direct = None
         if self.n_walls:
@@ -1273,15 +1281,11 @@ class _Evaluator:
 
     def _chunk_compiled(self, impl: Any, hp: np.ndarray, out: np.ndarray) -> None:
         """Write the chunk's d_obs (``_chunk``'s, clipped at 0) to ``out``, compiled."""
-        loc = self.wt @ hp.T
-        if self.bounds is None:
-            plan = self.groups
-        else:
-            walls = None
-            if self.n_walls:
-                walls = loc[self.wall_start:self.wall_start + self.n_walls].min(axis=0)
-            plan = self._kept_groups(loc, walls)
-        impl.chunk_distance(loc, *plan.packed(self.wall_rows), out)
+        loc = np.dot(self.wt, hp.T)
+        walls = None
+        if self.n_walls:
+            walls = loc[self.wall_start:self.wall_start + self.n_walls].min(axis=0)
+        impl.chunk_distance(loc, *self._kept_groups(loc, walls).packed(self.wall_rows), out)
 
 
 def _vec3(value: Any, what: str) -> np.ndarray:

@@ -33,6 +33,10 @@ fi
 # A regular (not editable) install: it installs the data_files (share/mpemda_ros, the ament
 # index marker and lib/mpemda_ros/planner) that an editable install leaves out.
 .venv/bin/python -m pip install "${pip_quiet[@]}" --no-deps --force-reinstall --no-build-isolation .
+# Compile the installed copy's kernels into numba's cache beside it, so that the first
+# node or CLI run of a fresh install does not compile them (a warning if numba is absent).
+(cd / && "$root/.venv/bin/python" -c 'from mpemda_ros import kernels; kernels.load()') ||
+  echo 'bootstrap.sh: the compiled kernels did not load; the numpy path will run' >&2
 # pip builds in the tree: drop its build/ copy of the sources, which ament_flake8 and
 # ament_pep257 (they scan the package root, as colcon test does) would lint as well.
 rm -rf build
