@@ -34,10 +34,8 @@ in every process.  If numba is missing or fails, the numpy path stays, said once
 """
 
 import contextlib
-import logging
 import math
 import os
-import tempfile
 import threading
 import types
 from typing import Any, Dict, Iterator, Optional, Tuple
@@ -52,7 +50,13 @@ __all__ = ['MODE_ENV', 'compiled', 'load', 'status', 'numpy_path', 'python_funct
 #: Environment variable: ``auto`` (default, load in the background), ``wait``, ``off``.
 MODE_ENV = 'MPEMDA_COMPILED'
 
-_log = logging.getLogger('mpemda_ros.kernels')
+
+def _warn(message: str, *args: Any) -> None:
+    """Log a warning on the logger ``mpemda_ros.kernels`` (the loader's, once each)."""
+    # Imported here for start-up time: only the background loader ever logs.
+    import logging
+    logging.getLogger('mpemda_ros.kernels').warning(message, *args)
+
 
 # ---------------------------------------------------------------------------------------
 # Helpers: numpy's semantics on arrays, the same on scalars once compiled.
@@ -346,6 +350,8 @@ def _cache_ready(numba: Any) -> bool:
         return True
     except RuntimeError:        # no writable folder beside the source or in the user cache
         pass
+    # Imported here for start-up time (tempfile pulls in shutil and random).
+    import tempfile
     user = os.getuid() if hasattr(os, 'getuid') else os.environ.get('USERNAME', 'user')
     folder = os.path.join(tempfile.gettempdir(), 'mpemda_ros-numba-%s' % user)
     try:
@@ -366,9 +372,9 @@ def _build() -> types.SimpleNamespace:
         return python_functions()
     cache = _cache_ready(numba)
     if not cache:
-        _log.warning('no writable numba cache folder (beside the package, in the user '
-                     'cache, NUMBA_CACHE_DIR or the temp dir): the compiled kernels are '
-                     'compiled in every process')
+        _warn('no writable numba cache folder (beside the package, in the user '
+              'cache, NUMBA_CACHE_DIR or the temp dir): the compiled kernels are '
+              'compiled in every process')
     options = {'cache': cache, 'nogil': True, 'error_model': 'numpy'}
     # The helpers and element functions are inlined into the loops (numba IR inlining):
     # a call per element would cost as much as the arithmetic.
@@ -401,8 +407,7 @@ def _load_now() -> None:
     except Exception as exc:    # noqa: B902  (any failure leaves the numpy path)
         impl = None
         _set_status('off', '%s: %s' % (type(exc).__name__, exc))
-        _log.warning('compiled kernels unavailable (%s): using the numpy path',
-                     _state['detail'])
+        _warn('compiled kernels unavailable (%s): using the numpy path', _state['detail'])
     with _lock:
         _state['impl'] = impl
         _state['done'] = True

@@ -44,7 +44,7 @@ FUNCTION_LEVEL_IMPORTS = {
     ('refine', 'matplotlib'), ('refine', 'matplotlib.pyplot'),
     ('resources', 'ament_index_python.packages'),
     ('cables', 'scipy.optimize'), ('refine', 'scipy.optimize'), ('scene', 'scipy.spatial'),
-    ('kernels', 'numba'),
+    ('kernels', 'numba'), ('kernels', 'logging'), ('kernels', 'tempfile'),
 }
 
 PACKAGE_NAME = 'mpemda_ros'
