@@ -1,0 +1,487 @@
+"""
+The compiled hot paths: one source, run by numba when it loads, as numpy when it does not.
+
+A plan is dominated by the fixed cost of numpy calls, not by arithmetic: a step asks a few
+hundred points, and each numpy operation costs microseconds whatever its size.  The hot
+paths are therefore written once, as element functions (scalars in, scalars out) built
+from arithmetic, ``np.sqrt``, ``np.abs`` and the three helpers :func:`vmax`, :func:`vmin`
+and :func:`select`:
+
+* run as numpy, an element function takes arrays and broadcasts (the helpers are
+  ``np.maximum``, ``np.minimum``, ``np.where``): this is the path without numba;
+* compiled, the same source is taken by numba with scalar helpers of the same semantics,
+  and inlined into loops (:func:`chunk_distance`: the scene distance of a chunk of points;
+  :func:`follow_step`: the next joint of the follow-the-leader chain; :func:`cap_frames`:
+  the frames of the selection caps), with no array temporaries and no Python in between.
+
+Both give the same bits: the same operations in the same order on IEEE doubles (numba is
+run without fastmath, so nothing is reassociated or contracted into fused multiply-adds).
+test/test_compiled.py holds the two equal, and the compiled functions equal to their
+Python run (:func:`python_functions`).
+
+Loading.  numba costs about 0.4 s to import and, on a cold cache, seconds to compile, so by
+default (:data:`MODE_ENV` unset or ``auto``) the first call of :func:`compiled` starts a
+background thread that, :data:`LOAD_DELAY_S` later, imports numba and compiles (or loads
+from the cache) every compiled function; the numpy path serves until it is ready.  So the
+first plans of a process do not share the interpreter with the import (start-up to the
+first path is not slower than without numba), a single CLI plan never imports numba, and
+results do not change when the switch happens.  ``wait`` loads at the first call and
+blocks; ``off`` never loads.  The cache is numba's
+(``cache=True``): next to this file when its folder is writable, else the user cache
+folder, else ``NUMBA_CACHE_DIR`` or a folder in the temp dir; without any, compiling runs
+in every process.  If numba is missing or fails, the numpy path stays, said once in the log
+(logger ``mpemda_ros.kernels``) and by :func:`status`.
+"""
+
+import contextlib
+import math
+import os
+import threading
+import types
+from typing import Any, Dict, Iterator, Optional, Tuple
+
+import numpy as np
+
+__all__ = ['MODE_ENV', 'compiled', 'load', 'status', 'numpy_path', 'python_functions',
+           'vmax', 'vmin', 'select', 'sphere', 'cuboid', 'cylinder', 'cone',
+           'incomplete_cylinder', 'chunk_distance', 'KIND_IDS', 'inside_ball', 'chord_root',
+           'follow_step', 'cap_frame', 'cap_frames']
+
+#: Environment variable: ``auto`` (default, load in the background), ``wait``, ``off``.
+MODE_ENV = 'MPEMDA_COMPILED'
+
+
+def _warn(message: str, *args: Any) -> None:
+    """Log a warning on the logger ``mpemda_ros.kernels`` (the loader's, once each)."""
+    # Imported here for start-up time: only the background loader ever logs.
+    import logging
+    logging.getLogger('mpemda_ros.kernels').warning(message, *args)
+
+
+# ---------------------------------------------------------------------------------------
+# Helpers: numpy's semantics on arrays, the same on scalars once compiled.
+# ---------------------------------------------------------------------------------------
+
+vmax = np.maximum
+vmin = np.minimum
+select = np.where
+
+
+def _scalar_max(a, b):
+    """Return np.maximum(a, b) of two floats: NaN propagates, a tie gives ``b``."""
+    if a != a:
+        return a
+    return a if a > b else b
+
+
+def _scalar_min(a, b):
+    """Return np.minimum(a, b) of two floats: NaN propagates, a tie gives ``b``."""
+    if a != a:
+        return a
+    return a if a < b else b
+
+
+def _scalar_select(condition, a, b):
+    """Return np.where(condition, a, b) of scalars."""
+    return a if condition else b
+
+
+# ---------------------------------------------------------------------------------------
+# Distance kernels of the primitives in their body frames (Eq. 3-6).  Each takes body
+# coordinates x, y, z (scalars, or (n, m) arrays with parameters of shape (n, 1)) and the
+# tuple p of its parameters.  ``sphere`` returns the signed distance (exact outside, <= 0
+# inside); the others the exact squared distance (0 inside).  The derivations are in the
+# docstrings of the classes in mpemda_ros.scene.
+# ---------------------------------------------------------------------------------------
+
+def radius(x, y):
+    """Return rho = sqrt(x^2 + y^2) (np.hypot is exact too, but several times slower)."""
+    return np.sqrt(x * x + y * y)
+
+
+def slab(z, hc):
+    """Return the squared distance to the slab 0 <= z <= 2 hc: max(|z - hc| - hc, 0)^2."""
+    dz = vmax(np.abs(z - hc) - hc, 0.0)
+    return dz * dz
+
+
+def sphere(x, y, z, p):
+    """Return the signed distance to the sphere of radius p[0] about the origin."""
+    return np.sqrt(x * x + y * y + z * z) - p[0]
+
+
+def cuboid(x, y, z, p):
+    """Return the squared distance to the box of half extents p[0:3] about the origin."""
+    dx = vmax(np.abs(x) - p[0], 0.0)
+    dy = vmax(np.abs(y) - p[1], 0.0)
+    dz = vmax(np.abs(z) - p[2], 0.0)
+    return dx * dx + dy * dy + dz * dz
+
+
+def cylinder(x, y, z, p):
+    """Return the squared distance to the cylinder of radius p[0], z in [0, 2 p[1]]."""
+    dr = vmax(radius(x, y) - p[0], 0.0)
+    return dr * dr + slab(z, p[1])
+
+
+def cone(x, y, z, p):
+    """
+    Return the squared distance to the cone: apex at the origin, axis +z, base r at z = h.
+
+    p = (r, h, 1 / (r^2 + h^2)).  In the meridian half-plane (rho, z) the cone is the
+    triangle (0, 0), (r, h), (0, h): the minimum of the squared distances to the slant
+    segment (apex to (r, h)) and to the base segment, 0 inside (z <= h, h rho <= r z).
+    """
+    r, h, inv_l2 = p[0], p[1], p[2]
+    rho = radius(x, y)
+    t = vmin(vmax((rho * r + z * h) * inv_l2, 0.0), 1.0)
+    ex = rho - t * r
+    ez = z - t * h
+    slant = ex * ex + ez * ez
+    dr = vmax(rho - r, 0.0)
+    zh = z - h
+    inside = (z * r >= rho * h) & (zh <= 0.0)
+    return select(inside, 0.0, vmin(dr * dr + zh * zh, slant))
+
+
+def incomplete_cylinder(x, y, z, p):
+    """
+    Return the squared distance to the incomplete cylinder (flat face at x = -a).
+
+    p = (r, a, s = sqrt(r^2 - a^2), h / 2).  Inside the wedge s x + a |y| < 0 the distance
+    is hypot(max(-a - x, 0), max(|y| - s, 0)) (the face and its edges), elsewhere
+    max(rho - r, 0) (the arc); the slab adds dz^2.  A cylinder is the cut a = r, s = 0.
+    """
+    r, a, s, hc = p[0], p[1], p[2], p[3]
+    ay = np.abs(y)
+    dx = vmax(-x - a, 0.0)
+    dy = vmax(ay - s, 0.0)
+    dr = vmax(radius(x, y) - r, 0.0)
+    return select(s * x + a * ay < 0.0, dx * dx + dy * dy, dr * dr) + slab(z, hc)
+
+
+#: Kind numbers of the primitive kernels in :func:`chunk_distance`.
+KIND_IDS = {'sphere': 0, 'cuboid': 1, 'cylinder': 2, 'cone': 3, 'incomplete_cylinder': 4,
+            'wall': 5}
+
+
+def chunk_distance(loc, index, params, out):
+    """
+    Write d_obs of a chunk of points to out: the loop form of the fused evaluator.
+
+    d_obs = max(min(sqrt(min squared distance), min signed and wall distance), 0), as the
+    numpy form in mpemda_ros.scene computes it from the same kernels on blocks of rows.
+
+    Parameters
+    ----------
+    loc : ndarray, shape (R, m)
+        The chunk's product: body coordinates and wall distances of m points.
+    index : ndarray of int64, shape (K, 4)
+        Per primitive or wall: its :data:`KIND_IDS` number and the rows of loc holding its
+        body x, y and z (a wall: its distance row, three times).
+    params : ndarray, shape (K, 4)
+        Each primitive's kernel parameters (zero-padded).
+    out : ndarray, shape (m,)
+        Receives the result (+inf where nothing is evaluated).
+
+    """
+    # Primitive by primitive over all points: each inner loop is one kernel, branch-free.
+    m = loc.shape[1]
+    sq = np.full(m, math.inf)
+    out[:] = math.inf
+    for k in range(index.shape[0]):
+        kind = index[k, 0]
+        x, y, z = loc[index[k, 1]], loc[index[k, 2]], loc[index[k, 3]]
+        p = (params[k, 0], params[k, 1], params[k, 2], params[k, 3])
+        if kind == 5:
+            for j in range(m):
+                out[j] = vmin(out[j], x[j])
+        elif kind == 0:
+            for j in range(m):
+                out[j] = vmin(out[j], sphere(x[j], y[j], z[j], p))
+        elif kind == 1:
+            for j in range(m):
+                sq[j] = vmin(sq[j], cuboid(x[j], y[j], z[j], p))
+        elif kind == 2:
+            for j in range(m):
+                sq[j] = vmin(sq[j], cylinder(x[j], y[j], z[j], p))
+        elif kind == 3:
+            for j in range(m):
+                sq[j] = vmin(sq[j], cone(x[j], y[j], z[j], p))
+        else:
+            for j in range(m):
+                sq[j] = vmin(sq[j], incomplete_cylinder(x[j], y[j], z[j], p))
+    for j in range(m):
+        out[j] = vmax(vmin(np.sqrt(sq[j]), out[j]), 0.0)
+
+
+# ---------------------------------------------------------------------------------------
+# Selection caps: the frame that turns +Z onto a cap's axis (mpemda_ros.selection).
+# ---------------------------------------------------------------------------------------
+
+def cap_frame(ax, ay, az):
+    """
+    Return the rotation whose third column is the unit axis: its 9 entries, by columns.
+
+    x = unit(helper x z) with the helper e_x (e_y when z is close to e_x), y = z x x: the
+    columns (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) of the frame of a non-zero axis.
+    """
+    norm = np.sqrt(ax * ax + ay * ay + az * az)
+    ax, ay, az = ax / norm, ay / norm, az / norm
+    helper_x = np.abs(ax) < 0.9
+    xx = select(helper_x, 0.0, az)
+    xy = select(helper_x, -az, 0.0)
+    xz = select(helper_x, ay, -ax)
+    xn = np.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = xx / xn, xy / xn, xz / xn
+    return xx, xy, xz, ay * xz - az * xy, az * xx - ax * xz, ax * xy - ay * xx, ax, ay, az
+
+
+def cap_frames(axes, out):
+    """
+    Write the frames (K, 3, 3) of the axes (K, 3) to out; return how many are invalid.
+
+    An axis is invalid when it is not finite or shorter than 1e-12 (its frame is garbage).
+    """
+    bad = 0
+    for k in range(axes.shape[0]):
+        ax, ay, az = axes[k, 0], axes[k, 1], axes[k, 2]
+        norm = np.sqrt(ax * ax + ay * ay + az * az)
+        if not (norm >= 1e-12 and norm < math.inf):
+            bad += 1
+        f = cap_frame(ax, ay, az)
+        out[k, 0, 0], out[k, 1, 0], out[k, 2, 0] = f[0], f[1], f[2]
+        out[k, 0, 1], out[k, 1, 1], out[k, 2, 1] = f[3], f[4], f[5]
+        out[k, 0, 2], out[k, 1, 2], out[k, 2, 2] = f[6], f[7], f[8]
+    return bad
+
+
+# ---------------------------------------------------------------------------------------
+# Follow-the-leader: the next joint on the path (the chord step of mpemda_ros.follow).
+# ---------------------------------------------------------------------------------------
+
+def inside_ball(vx, vy, vz, x, y, z, l2):
+    """Return whether the vertex v lies closer than L to the joint (x, y, z)."""
+    dx, dy, dz = vx - x, vy - y, vz - z
+    return dx * dx + dy * dy + dz * dz < l2
+
+
+def chord_root(ax, ay, az, ux, uy, uz, length, x, y, z, l2):
+    """
+    Return t of the next joint a + t u on a segment: the larger root of |a + t u - J| = L.
+
+    ``|a + t u - J|^2 = L^2`` with unit u and w = a - J is ``t^2 + 2 b t + c = 0``,
+    b = u.w, c = |w|^2 - L^2; the larger root -b + sqrt(b^2 - c), clipped to the segment
+    [0, length] (and the discriminant at 0 against rounding).
+    """
+    wx, wy, wz = ax - x, ay - y, az - z
+    b = ux * wx + uy * wy + uz * wz
+    c = (wx * wx + wy * wy + wz * wz) - l2
+    return vmin(vmax(np.sqrt(vmax(b * b - c, 0.0)) - b, 0.0), length)
+
+
+def follow_step(m, x, y, z, verts, seg, l2, out):
+    """
+    Advance the joints x, y, z (F,) by one link: the loop form of the path's chain step.
+
+    ``m`` (F,) is the first vertex that may end each next joint's segment; it is advanced
+    in place to the first vertex at distance >= L (the sentinel always is). ``verts``
+    (3, V) holds the vertex coordinates, ``seg`` (8, V - 1) the segments' start, unit
+    direction, length and arc length at the start. ``out`` (4, F) receives s_next and the
+    next joint's x, y, z; the next joint's segment is m - 1.
+    """
+    for j in range(m.shape[0]):
+        k = m[j]
+        while inside_ball(verts[0, k], verts[1, k], verts[2, k], x[j], y[j], z[j], l2):
+            k += 1
+        m[j] = k
+        k -= 1
+        t = chord_root(seg[0, k], seg[1, k], seg[2, k], seg[3, k], seg[4, k], seg[5, k],
+                       seg[6, k], x[j], y[j], z[j], l2)
+        out[0, j] = seg[7, k] + t
+        out[1, j] = seg[0, k] + t * seg[3, k]
+        out[2, j] = seg[1, k] + t * seg[4, k]
+        out[3, j] = seg[2, k] + t * seg[5, k]
+
+
+# ---------------------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------------------
+
+#: The element functions, in dependency order, and the compiled entry points.
+_ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
+            'inside_ball', 'chord_root', 'cap_frame')
+_ENTRY = ('chunk_distance', 'follow_step', 'cap_frames')
+_SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'select': _scalar_select}
+
+
+def _warm_up(ns: Any) -> None:
+    """Call every entry point once with the argument types of its callers (compile/load)."""
+    for kind in range(6):
+        ns.chunk_distance(np.zeros((3, 2)), np.array([[kind, 0, 1, 2]], np.int64),
+                          np.ones((1, 4)), np.empty(2))
+    ns.follow_step(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros(1),
+                   np.ones((3, 1)), np.ones((8, 1)), 0.5, np.empty((4, 1)))
+    ns.cap_frames(np.ones((1, 3)), np.empty((1, 3, 3)))
+
+
+def _rebound(names, helpers: Dict[str, Any], wrap) -> types.SimpleNamespace:
+    """Return the functions ``names`` of this module bound to ``helpers``, each wrapped."""
+    space = dict(globals())
+    space.update(helpers)
+    out = {}
+    for name in _ELEMENT + _ENTRY:
+        fn = globals()[name]
+        copy = types.FunctionType(fn.__code__, space, name, fn.__defaults__)
+        copy.__qualname__, copy.__module__, copy.__doc__ = fn.__qualname__, __name__, fn.__doc__
+        space[name] = out[name] = wrap(copy)
+    return types.SimpleNamespace(**{name: out[name] for name in names})
+
+
+def python_functions() -> types.SimpleNamespace:
+    """Return the compiled functions as plain Python (scalar helpers): the reference run."""
+    return _rebound(_ENTRY, dict(_SCALAR_HELPERS), lambda fn: fn)
+
+
+def _cache_ready(numba: Any) -> bool:
+    """Make numba's cache usable (see the module doc); return False when there is none."""
+    try:
+        numba.njit(cache=True)(_scalar_select)
+        return True
+    except RuntimeError:        # no writable folder beside the source or in the user cache
+        pass
+    # Imported here for start-up time (tempfile pulls in shutil and random).
+    import tempfile
+    user = os.getuid() if hasattr(os, 'getuid') else os.environ.get('USERNAME', 'user')
+    folder = os.path.join(tempfile.gettempdir(), 'mpemda_ros-numba-%s' % user)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        numba.config.CACHE_DIR = folder
+        numba.njit(cache=True)(_scalar_select)
+        return True
+    except (OSError, RuntimeError):
+        numba.config.CACHE_DIR = ''
+        return False
+
+
+def _build() -> types.SimpleNamespace:
+    # Imported here: numba is optional and costs ~0.4 s to import (start-up time).
+    import numba
+    if numba.config.DISABLE_JIT:
+        _set_status('python', 'NUMBA_DISABLE_JIT is set: the compiled functions run as Python')
+        return python_functions()
+    cache = _cache_ready(numba)
+    if not cache:
+        _warn('no writable numba cache folder (beside the package, in the user '
+              'cache, NUMBA_CACHE_DIR or the temp dir): the compiled kernels are '
+              'compiled in every process')
+    options = {'cache': cache, 'nogil': True, 'error_model': 'numpy'}
+    # The helpers and element functions are inlined into the loops (numba IR inlining):
+    # a call per element would cost as much as the arithmetic.
+    inline = dict(options, inline='always')
+    helpers = {name: numba.njit(**inline)(fn) for name, fn in _SCALAR_HELPERS.items()}
+    ns = _rebound(_ENTRY, helpers, lambda fn: numba.njit(
+        **(options if fn.__name__ in _ENTRY else inline))(fn))
+    _warm_up(ns)
+    _set_status('compiled', 'numba %s%s' % (numba.__version__,
+                                            '' if cache else ', no cache folder'))
+    return ns
+
+
+#: The background loading starts this long after the first call (module doc).
+LOAD_DELAY_S = 1.0
+
+_lock = threading.Lock()
+_wake = threading.Event()
+_state: Dict[str, Any] = {'impl': None, 'status': 'not loaded', 'detail': '',
+                          'thread': None, 'done': False, 'suspended': 0}
+
+
+def _set_status(status: str, detail: str) -> None:
+    _state['status'], _state['detail'] = status, detail
+
+
+def _load_now() -> None:
+    try:
+        impl: Optional[types.SimpleNamespace] = _build()
+    except Exception as exc:    # noqa: B902  (any failure leaves the numpy path)
+        impl = None
+        _set_status('off', '%s: %s' % (type(exc).__name__, exc))
+        _warn('compiled kernels unavailable (%s): using the numpy path', _state['detail'])
+    with _lock:
+        _state['impl'] = impl
+        _state['done'] = True
+
+
+def _mode() -> str:
+    mode = os.environ.get(MODE_ENV, 'auto').strip().lower()
+    return mode if mode in ('auto', 'wait', 'off') else 'auto'
+
+
+def compiled() -> Optional[types.SimpleNamespace]:
+    """
+    Return the compiled functions, or None while (or when) the numpy path serves.
+
+    The first call starts loading them (module doc); the calls are cheap after that.
+    """
+    if _state['suspended']:
+        return None
+    impl = _state['impl']
+    if impl is not None or _state['done']:
+        return impl
+    mode = _mode()
+    if mode == 'off':
+        with _lock:
+            if not _state['done']:
+                _set_status('off', '%s=off' % MODE_ENV)
+                _state['done'] = True
+        return None
+    if mode == 'wait':
+        return load()
+    with _lock:
+        if _state['thread'] is None:
+            _state['thread'] = threading.Thread(target=_load_later, name='mpemda-kernels',
+                                                daemon=True)
+            _state['thread'].start()
+    return _state['impl']
+
+
+def _load_later() -> None:
+    # Sleeping holds no GIL: the first plans run undisturbed, and a process that ends
+    # within the delay (one CLI plan) never imports numba.
+    _wake.wait(LOAD_DELAY_S)
+    _load_now()
+
+
+def load() -> Optional[types.SimpleNamespace]:
+    """Load the compiled functions now (or wait for the loading thread); return them."""
+    with _lock:
+        thread = _state['thread']
+        if thread is None and not _state['done']:
+            thread = _state['thread'] = threading.current_thread()
+            own = True
+        else:
+            own = False
+    if own:
+        _load_now()
+    elif thread is not None and thread is not threading.current_thread():
+        _wake.set()
+        thread.join()
+    return _state['impl']
+
+
+@contextlib.contextmanager
+def numpy_path() -> Iterator[None]:
+    """Run the numpy path inside the block, in every thread (comparisons, benchmarks)."""
+    with _lock:
+        _state['suspended'] += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _state['suspended'] -= 1
+
+
+def status() -> Tuple[str, str]:
+    """Return (state, detail): 'compiled', 'python', 'off' or 'not loaded', and why."""
+    return _state['status'], _state['detail']
