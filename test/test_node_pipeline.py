@@ -320,6 +320,9 @@ def test_worker_survives_an_exception_and_collects_garbage_when_idle(monkeypatch
             raise RuntimeError('injected planner fault')
         return real(problem, cancel)
     monkeypatch.setattr(core, 'plan', raises_once)
+    imported = []
+    monkeypatch.setattr(worker_mod.importlib, 'import_module',
+                        lambda name: imported.append((name, worker.gc_due)))
     worker = worker_mod.Worker(store, pipeline, name='test_worker')
     worker.start()
     try:
@@ -341,6 +344,10 @@ def test_worker_survives_an_exception_and_collects_garbage_when_idle(monkeypatch
         collections = worker.full_collections
         time.sleep(3 * worker_mod.IDLE_GC_AFTER)
         assert worker.full_collections == collections
+        # Idle after a plan, the lazily imported modules were imported once, after the
+        # collection: the cloud's KD-tree module, not the refinement's (refine is off).
+        assert imported == [('scipy.spatial', False)]
+        assert worker.preloaded == {'scipy.spatial'}
     finally:
         worker.stop(5.0)
     assert not worker.alive()

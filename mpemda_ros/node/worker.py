@@ -19,6 +19,7 @@ idle :data:`IDLE_GC_AFTER` after a plan, or between two plans at most every
 """
 
 import gc
+import importlib
 import threading
 import time
 
@@ -29,6 +30,13 @@ from mpemda_ros.node.planning import Pipeline
 IDLE_GC_AFTER = 0.2
 #: ... or between two plans when the inputs never left it idle for this long (s).
 FULL_GC_PERIOD = 10.0
+#: Modules the package imports lazily for start-up time (scipy.spatial: the KD-trees of
+#: clouds and meshes in mpemda_ros.scene; scipy.optimize: the refinement), imported by this
+#: thread when it is first idle after a plan, so that the first sensor cloud does not pay
+#: the import (~0.4 s) in the executor's stream guard, and the first refinement not within
+#: its time limit. The key is the setting that needs the module (None: always).
+PRELOAD = (('scipy.spatial', None), ('scipy.optimize', 'refine'))
+
 #: Third threshold of gc.set_threshold that keeps the interpreter from full collections
 #: (generation 2 would need this many generation-1 collections first).
 GC_NO_AUTOMATIC_FULL = 1 << 30
@@ -55,6 +63,7 @@ class Worker:
         self.gc_due = False               # a plan ran since the last full collection
         self.full_collections = 0         # run by this worker (tests and diagnostics)
         self._last_full_gc = time.monotonic()
+        self.preloaded: set = set()       # the modules of PRELOAD imported so far
         self.thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def start(self) -> None:
@@ -79,6 +88,8 @@ class Worker:
                 return
             if work is IDLE:
                 self.collect_garbage()   # outside the lock: callbacks need not wait
+                if len(self.preloaded) < len(PRELOAD):
+                    self.preload()
                 continue
             kinds, snap = work
             try:
@@ -93,6 +104,14 @@ class Worker:
                 self.gc_due = True
                 if time.monotonic() - self._last_full_gc > FULL_GC_PERIOD:
                     self.collect_garbage()   # never idle: between plans, at most every 10 s
+
+    def preload(self) -> None:
+        """Import the lazily imported modules of :data:`PRELOAD` the settings need."""
+        settings = self._store.settings
+        for module, setting in PRELOAD:
+            if module not in self.preloaded and (setting is None or settings.get(setting)):
+                importlib.import_module(module)
+                self.preloaded.add(module)
 
     def collect_garbage(self) -> None:
         """Run a full garbage collection (this thread; see the module docstring)."""
