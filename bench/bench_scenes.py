@@ -16,8 +16,9 @@ when that time is <= b (an anytime method, BIT*, reports the solution it had at 
 * ES3 n = 1.2 alone (no fallback) and AUTO as it was before the time budget
   (:data:`AUTO_BEFORE_CONFIG`: the MPE-MDA grid, no COMPLETE stage, no deadline):
   ``common.plan`` with the node's configuration (``common.NODE_CONFIG``).
-* The pipeline (:data:`PIPELINE_CONFIG`): the node's configured ES3 with its fallback to
-  the staged AUTO in a 1 s budget; its time is that to its first feasible path.
+* The pipeline (:data:`PIPELINE_CONFIG`): ES3 n = 1.2 with its fallback to the staged
+  AUTO, ``complete_improve`` and the refinement in a 1 s budget; its time is that to its
+  first feasible path, its J that of the path it returns.
 * OMPL RRTConnect (first solution, capped at :data:`RRT_CAP_S`) and BIT*
   (:data:`BIT_BUDGET_S`) at the clearance margins :data:`OMPL_CLEARANCES`, set up, checked
   (sphere tracing on the exact distance), simplified and evaluated as in bench_peers
@@ -26,6 +27,11 @@ when that time is <= b (an anytime method, BIT*, reports the solution it had at 
 Writes ``bench/results/scenes.json`` (summary), ``bench/results/scenes_rows.jsonl`` (every
 scene and method, one scene a line), ``bench/results/scenes.md`` and the plot of the share
 solved against the budget ``bench/results/scenes_budget.png``.
+
+Every path a method has feasible (each BIT* checkpoint's too) also goes through the node's
+last check before publication, :func:`mpemda_ros.invariants.check_plan`, with the motion the
+node would publish (:func:`mpemda_ros.node.planning.plan_motion`) and the bench's metrics as
+the claims; the table counts the paths it rejects, per method (the goal: none).
 """
 
 import dataclasses
@@ -40,6 +46,9 @@ import traceback
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
+from mpemda_ros import invariants  # noqa: E402,I100
+from mpemda_ros.node.planning import plan_motion  # noqa: E402
+from mpemda_ros.problem import PlanResult, PlanStatus  # noqa: E402
 import numpy as np  # noqa: E402
 import ompl_peers  # noqa: E402,I100
 
@@ -59,9 +68,11 @@ BIT_CHECKPOINTS_S = (0.1, 0.25, 1.0)
 SEED = 1
 #: A path ends at the goal when its last point is this close (m).
 GOAL_TOLERANCE = 1e-6
-#: The new pipeline: the node's configured variant (ES3 n = 1.2) with its fallback to the
-#: staged AUTO (MPE-MDA grid, then COMPLETE while nothing is feasible) in a 1 s budget.
-PIPELINE_CONFIG = {'variant': 'ES3', 'n': 1.2, 'fallback': True, 'time_budget': 1.0}
+#: The pipeline: ES3 n = 1.2 with its fallback to the staged AUTO (MPE-MDA grid, then
+#: COMPLETE while nothing is feasible) in a 1 s budget, going on after a feasible path for a
+#: higher J (``complete_improve``), with the J-optimal refinement and its share of the budget.
+PIPELINE_CONFIG = {'variant': 'ES3', 'n': 1.2, 'fallback': True, 'time_budget': 1.0,
+                   'complete_improve': True, 'refine': True}
 #: AUTO as it was before the time budget and the COMPLETE stage: the MPE-MDA grid alone,
 #: with no deadline.
 AUTO_BEFORE_CONFIG = {'variant': 'AUTO', 'complete_stage': False, 'time_budget': 3600.0}
@@ -166,19 +177,40 @@ def scene_of(family: str, seed: int):
                            source='%s seed %d' % (family, seed))
 
 
+def invariant_violations(problem, path, metrics) -> list:
+    """
+    Return what :func:`mpemda_ros.invariants.check_plan` finds wrong with a feasible path.
+
+    The motion is the one the node would publish (``plan_motion``), the claims checked are
+    the bench's own honest ``metrics`` of the path; an empty list: the node would publish it.
+    """
+    result = PlanResult(status=PlanStatus.SUCCEEDED, path=np.asarray(path, float),
+                        metrics=metrics)
+    motion, _ = plan_motion(problem, result)
+    return invariants.check_plan(problem, result, motion)
+
+
 def judge(problem, solutions) -> dict:
-    """Evaluate a method's solutions; return solved, time to first feasible, J and all."""
+    """
+    Evaluate a method's solutions; return solved, time to first feasible, J and all.
+
+    ``rejected`` counts the feasible solutions that the invariant check rejects
+    (:func:`invariant_violations`, whose messages each solution keeps).
+    """
     rows = []
     for path, seconds in solutions:
         reached = path is not None and float(np.linalg.norm(
             np.asarray(path, float)[-1] - problem.goal)) <= GOAL_TOLERANCE
         metrics = common.evaluate(problem, path) if reached else None
-        rows.append({'time_s': float(seconds), 'reached': bool(reached),
-                     'feasible': bool(metrics is not None and metrics.feasible),
+        feasible = bool(metrics is not None and metrics.feasible)
+        rows.append({'time_s': float(seconds), 'reached': bool(reached), 'feasible': feasible,
                      'metrics': None if metrics is None else {
-                         k: round(float(getattr(metrics, k)), 4) for k in METRIC_KEYS}})
+                         k: round(float(getattr(metrics, k)), 4) for k in METRIC_KEYS},
+                     'violations': invariant_violations(problem, path, metrics)
+                     if feasible else []})
     feasible = [r for r in rows if r['feasible']]
     return {'solved': bool(feasible),
+            'rejected': sum(1 for r in feasible if r['violations']),
             'time_s': feasible[0]['time_s'] if feasible else None,
             'J100': feasible[-1]['metrics']['J100'] if feasible else 0.0,
             'total_s': rows[-1]['time_s'] if rows else 0.0, 'solutions': rows}
@@ -273,6 +305,9 @@ def summarize(rows: list, labels: list) -> dict:
                 'J100_common': common.stats([cells[s]['J100'] for s in common_set]),
                 'wall_s': sum(c.get('wall_s', 0.0) for c in cells.values()),
                 'errors': sum(1 for c in cells.values() if 'error' in c),
+                'rejected': sum(c.get('rejected', 0) for c in cells.values()),
+                'checked': sum(sum(1 for sol in c.get('solutions', ()) if sol['feasible'])
+                               for c in cells.values()),
                 'by_budget': [sum(1 for c in cells.values() if c['solved'] and
                                   c['time_s'] <= b) / n for b in BUDGETS_S]}
         out[family] = {'scenes': n, 'union': len(union), 'common': len(common_set),
@@ -294,13 +329,14 @@ def markdown(summary: dict, labels: list) -> str:
     """Return the table: per family and method, solved, share of the union, times, J."""
     headers = ['family', 'method', 'solved', 'share of union', 'first feasible p50 (ms)',
                'p95 (ms)', 'J x 100 median, solved in common with the reference: method / '
-               'reference (scenes)', 'J x 100 median, solved in common by all']
+               'reference (scenes)', 'J x 100 median, solved in common by all',
+               'feasible paths rejected by check_plan']
     rows = []
     for family, fam in summary.items():
         for lab in labels:
             m = fam['methods'].get(lab)
             if m is None:
-                rows.append([family, lab, 'not run'] + ['-'] * 5)
+                rows.append([family, lab, 'not run'] + ['-'] * 6)
                 continue
             pair = '-' if not m['pair_n'] else '%s / %s (%d)' % (
                 common.fmt(m['J100_pair']['median']),
@@ -313,11 +349,12 @@ def markdown(summary: dict, labels: list) -> str:
                          '%.0f%%' % (100 * m['share_of_union']) if fam['union'] else '-',
                          common.fmt(m['time_s']['median'] * 1e3, 0),
                          common.fmt(m['time_s']['p95'] * 1e3, 0), pair,
-                         common.fmt(m['J100_common']['median'])])
+                         common.fmt(m['J100_common']['median']),
+                         '%d of %d' % (m['rejected'], m['checked'])])
         rows.append([family, '**union of all**', '%d / %d (%.0f%%)' % (
             fam['union'], fam['scenes'], 100 * fam['union'] / fam['scenes']), '100%', '-', '-',
-            '-', 'n = %d' % fam['common']])
-    first = common.table(headers, rows, align='llrrrrrr')
+            '-', 'n = %d' % fam['common'], '-'])
+    first = common.table(headers, rows, align='llrrrrrrr')
     headers = ['family', 'method'] + ['%g s' % b for b in BUDGETS_S]
     rows = []
     for family, fam in summary.items():
@@ -374,6 +411,10 @@ def notes_text(summary: dict, rows: list, scenes: int, jobs: int, elapsed: float
         share = 'not connected' if m is None else '%.0f%% of it' % (100 * m['share_of_union'])
         lines.append('- %s: the methods together solve %d of %d scenes; the pipeline: %s.' % (
             family, fam['union'], fam['scenes'], share))
+        rejected = ['%s %d of %d' % (lab, v['rejected'], v['checked'])
+                    for lab, v in fam['methods'].items() if v['rejected']]
+        lines.append('  Feasible paths that invariants.check_plan rejects: %s.' % (
+            ', '.join(rejected) or 'none, of any method'))
     cost = {}
     for r in rows:
         for lab, cell in r['methods'].items():
