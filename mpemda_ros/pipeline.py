@@ -14,8 +14,11 @@ both pick the winner with the same selection (feasible, highest J).
 A request has ``config.search.time_budget`` seconds. AUTO is staged within it: the MPE-MDA grid
 (stopped at the deadline, or at :data:`GRID_SHARE` of it while no candidate is feasible),
 then COMPLETE (:mod:`mpemda_ros.planners.complete`, resolution-complete) only while no
-candidate is feasible, then the refinement with the time left. A single variant with
-``config.search.fallback`` goes on with those stages when it finds no feasible path.
+candidate is feasible, then the refinement with the time left (with ``config.refine``, once
+a path is feasible the stages before it leave it :data:`REFINE_SHARE` of the budget). A
+single variant with ``config.search.fallback`` goes on with those stages when it finds no
+feasible path, and with ``config.search.complete_improve`` also after a feasible one (the
+higher J is kept).
 
 The table of planners is at the end of this module: one registration line per name, in
 the order of :func:`variants`. Adding a planner is its module under
@@ -67,7 +70,14 @@ PRUNE_SPACING = 0.1
 EVALUATION_RESERVE_S = 0.02
 #: The share of the budget left that AUTO's walks get while none of them is feasible (with
 #: the COMPLETE stage; without it, or once one is feasible, they have the whole budget).
-GRID_SHARE = 0.5
+#: On 25 scenes of each family (1 s, loaded machine) 0.2 instead of 0.5 halved the median
+#: time to the first feasible path where the walks fail (sensor: 280 against 614 ms), as
+#: many scenes solved: a grid without a feasible walk by then seldom finds one later.
+GRID_SHARE = 0.2
+#: With ``config.refine`` under a time budget, the search stages end this share of the
+#: budget before its deadline, so that the refinement (its J gain is the largest of the
+#: stages: x 10 to x 100 on the scene families, in 50-150 ms) always has that time.
+REFINE_SHARE = 0.2
 #: The refinement's optimisation stops this long before the deadline (s): its
 #: verification (one honest evaluation) comes on top.
 REFINE_RESERVE_S = 0.03
@@ -80,10 +90,14 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
     The request has ``config.search.time_budget`` seconds. AUTO is staged within it
     (:func:`plan_auto`): the MPE-MDA grid, then the COMPLETE planner while no candidate is
     feasible, then the refinement (``config.refine``) with the time left. COMPLETE searches
-    until the deadline. A single variant with ``config.search.fallback`` runs under the deadline
-    too, and when it finds no feasible path AUTO's staged search goes on with the time left
-    (``info['fallback']``, ``info['requested_variant']``); without the fallback it runs as
-    it is (its step caps bound it). ``info['stage']`` names the stage that found a
+    until the deadline. With the refinement, the stages end :data:`REFINE_SHARE` of the
+    budget early once a path is feasible (COMPLETE's anytime runs too, not its first search).
+    A single variant with ``config.search.fallback`` runs under the deadline too, and when it
+    finds no feasible path AUTO's staged search goes on with the time left
+    (``info['fallback']``, ``info['requested_variant']``); with
+    ``config.search.complete_improve`` it goes on after a feasible path as well and keeps
+    the staged search's path when its J is higher (``info['improved_from_J']``); without the
+    fallback it runs as it is (its step caps bound it). ``info['stage']`` names the stage that found a
     feasible path ('mpemda', 'apf', 'complete'; 'refine' when the refinement changed it,
     the stage of its input in ``info['found_by']``) and ``info['first_feasible_ms']`` when
     the first feasible path appeared, from the request (None when none did).
@@ -113,6 +127,8 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
     config = problem.config
     variant = config.variant
     clock = _Clock(started, started + config.search.time_budget, cancel)
+    if config.refine:
+        clock.reserve = REFINE_SHARE * config.search.time_budget
     staged = variant in variants(AUTO) + variants(COMPLETE)
     # A single variant without the fallback runs as it always did: no deadline.
     timed = staged or config.search.fallback
@@ -129,6 +145,9 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
             _budget_spent(result, clock)
             if not result.succeeded and result.status not in _FINAL:
                 result = _fall_back(problem, result, clock)
+            elif result.succeeded and config.search.complete_improve:
+                result = _go_on(problem, result, clock)
+    clock.reserve = 0.0             # the refinement has the rest of the budget
     _apply_refinement(problem, result, cancel, clock if timed else None)
     result.planning_ms = (time.perf_counter() - started) * 1e3
     return result
@@ -271,7 +290,8 @@ def _improve(problem: PlanningProblem, best: PlanResult, clock: '_Clock') -> Pla
 def _run_complete(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
     """Run COMPLETE until the request's deadline (the caller's cancel: CANCELLED)."""
     offset = (time.perf_counter() - clock.started) * 1e3
-    result = plan_complete(problem, clock.user, clock.deadline)
+    result = plan_complete(problem, clock.user, clock.deadline,
+                           improve_deadline=clock.end - clock.reserve)
     first = result.info.get('first_feasible_ms')
     result.info = dict(result.info, first_feasible_ms=None if first is None else
                        first + offset)
@@ -296,6 +316,28 @@ def _run_timed(problem: PlanningProblem, variant: str, clock: '_Clock') -> PlanR
     if variant == AUTO:
         return _staged(problem, clock)
     return _run_complete(problem, clock)
+
+
+def _go_on(problem: PlanningProblem, found: PlanResult, clock: '_Clock') -> PlanResult:
+    """
+    Go on with AUTO's staged search after a single variant's feasible path, for a higher J.
+
+    The variant's path stays the request's first feasible one (``first_feasible_ms``); the
+    staged search's is returned when its J is higher (with ``info['improved_from_J']``,
+    the variant's J; its ``info['stage']`` names the stage that found it).
+    """
+    if clock.left() <= 0.0:
+        return found
+    staged = _staged(problem, clock)
+    if staged.status is PlanStatus.CANCELLED:
+        return staged
+    if not (staged.succeeded and staged.metrics.feasible and
+            staged.metrics.J > found.metrics.J):
+        found.info = dict(found.info, staged_J=staged.metrics.J if staged.succeeded else None)
+        return found
+    staged.info = dict(staged.info, first_feasible_ms=found.info['first_feasible_ms'],
+                       requested_variant=found.variant, improved_from_J=found.metrics.J)
+    return staged
 
 
 def _fall_back(problem: PlanningProblem, failed: PlanResult, clock: '_Clock') -> PlanResult:
@@ -326,13 +368,18 @@ class _Clock:
     the pace seen so far (now + the longest interval between two checks); the limit is the
     deadline, or
     :attr:`grid_limit` while no candidate is feasible. :meth:`user` is the caller's
-    callback alone (COMPLETE keeps its own deadline).
+    callback alone (COMPLETE keeps its own deadline). The stages' :attr:`deadline` is the
+    request's :attr:`end`, less the refinement's :attr:`reserve` once a path is feasible
+    (before, the search for one has the whole budget).
     """
 
     def __init__(self, started: float, deadline: float,
                  cancel: Optional[CancelCallback]) -> None:
         self.started = started
-        self.deadline = deadline
+        #: The request's deadline (perf_counter s).
+        self.end = deadline
+        #: The time (s) the refinement keeps at the end of the budget once a path is feasible.
+        self.reserve = 0.0
         self.cancel = cancel
         self.cancelled = False
         self.expired = False
@@ -341,6 +388,11 @@ class _Clock:
         self.grid_limit: Optional[float] = None
         self._last: Optional[float] = None
         self._longest = 0.0
+
+    @property
+    def deadline(self) -> float:
+        """Return the stages' deadline: :attr:`end`, less :attr:`reserve` once feasible."""
+        return self.end - (self.reserve if self.first_feasible_ms is not None else 0.0)
 
     def user(self) -> bool:
         """Return whether the caller asked to stop."""

@@ -174,6 +174,47 @@ def test_no_refinement_without_time_left(paper_problem, monkeypatch):
     assert free.info['refine_reason'] != 'not refined: the time budget is spent'
 
 
+def test_the_refinement_keeps_its_share_after_complete():
+    """With refine, COMPLETE's anytime runs leave the refinement its share of the budget."""
+    problem = problem_of('behind', variant='ES3', refine=True, time_budget=SOLVE_BUDGET_S)
+    result = plan(problem)
+    assert_publishable(problem, result)
+    assert result.info['fallback'] is True
+    assert result.info['refine_reason'] != 'not refined: the time budget is spent'
+    assert result.info['refine_ms'] > 0.0
+    # The refinement keeps a path only when its J is not lower.
+    assert result.info['J_after'] >= result.info['J_before']
+    found_by = result.info['found_by'] if result.info['refined'] else result.info['stage']
+    assert found_by == 'complete'
+
+
+def test_the_stages_deadline_gives_the_refinement_its_reserve_once_feasible():
+    clock = pipeline._Clock(0.0, 10.0, None)
+    clock.reserve = 2.0
+    assert clock.deadline == 10.0           # the search for a first path has the budget
+    clock.first_feasible_ms = 1.0
+    assert clock.deadline == 8.0
+    clock.reserve = 0.0
+    assert clock.deadline == 10.0
+
+
+def test_complete_improve_goes_on_after_a_feasible_single_variant(paper_problem):
+    """With complete_improve a feasible ES3 path is followed by AUTO's stages; higher J kept."""
+    alone = plan(PlanningProblem.from_scene(paper_problem.scene, variant='ES3'))
+    assert alone.succeeded and 'fallback' not in alone.info
+    problem = PlanningProblem.from_scene(paper_problem.scene, variant='ES3',
+                                         complete_improve=True, time_budget=2.0)
+    result = plan(problem)
+    assert_publishable(problem, result)
+    assert result.metrics.J >= alone.metrics.J
+    if result.metrics.J > alone.metrics.J:
+        assert result.info['improved_from_J'] == pytest.approx(alone.metrics.J)
+        assert result.info['requested_variant'] == 'ES3'
+    else:
+        assert np.array_equal(result.path, alone.path)
+    assert result.info['stage'] in ('mpemda', 'complete')
+
+
 @pytest.mark.parametrize('budget', [0.0, -1.0, math.nan, math.inf, True, '1'])
 def test_an_invalid_budget_is_invalid_input(paper_problem, budget):
     problem = PlanningProblem.from_scene(paper_problem.scene, variant='AUTO',

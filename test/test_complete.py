@@ -162,6 +162,16 @@ def test_the_first_feasible_path_does_not_depend_on_time(constructed_results):
     assert again.info['expanded'] == result.info['expanded']
 
 
+def test_an_improve_deadline_now_leaves_only_the_first_path(constructed_results):
+    """An improve_deadline already past ends the anytime runs: the first path, as anytime=False."""
+    problem, result = constructed_results['gap']
+    late = plan_complete(problem, deadline=time.perf_counter() + 2 * BUDGET_S,
+                         improve_deadline=time.perf_counter())
+    assert np.array_equal(late.path, result.path)
+    assert len(late.info['runs']) == len(result.info['runs'])
+    assert_honest(problem, late)
+
+
 def test_the_pocket_path_goes_around_the_tube(constructed_results):
     _, result = constructed_results['pocket']
     middle = result.path[np.argmin(np.abs(result.path[:, 0] - 13.0))]

@@ -544,7 +544,8 @@ def _quick_reason(problem: PlanningProblem, clearance: float) -> Optional[str]:
 
 
 def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
-                  deadline: Optional[float] = None, *, anytime: bool = True) -> PlanResult:
+                  deadline: Optional[float] = None, *, anytime: bool = True,
+                  improve_deadline: Optional[float] = None) -> PlanResult:
     """
     Search the lattice of selection ranges for a feasible path, then improve J.
 
@@ -562,6 +563,10 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
         After the first feasible path, keep searching for a higher J until the deadline
         (default); False returns the first one, whose planned length is within
         :data:`FIRST_WEIGHT` times the shortest of the lattice.
+    improve_deadline : float, optional
+        The anytime runs end by this ``time.perf_counter()`` value (when earlier than
+        ``deadline``: the time after it is the caller's, for the refinement, say), the search
+        for the first feasible path by ``deadline``.
 
     Returns
     -------
@@ -635,6 +640,8 @@ def plan_complete(problem: PlanningProblem, cancel: Optional[CancelCallback] = N
         return _result(PlanStatus.NO_PATH, reason, started, search, info)
     info['first_feasible_P_long'] = best.metrics.P_long
     search.bound.best_J = best.metrics.J
+    if improve_deadline is not None:
+        search.stop = min(search.stop, improve_deadline - reserve)
     # Every path passes the knee and the goal and holds the straight feed.
     ends = np.vstack([problem.start, problem.knee, problem.goal])
     cap = min(float(np.min(problem.scene.distance(ends))),
