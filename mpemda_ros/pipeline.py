@@ -97,10 +97,11 @@ def plan(problem: PlanningProblem, cancel: Optional[CancelCallback] = None) -> P
     (``info['fallback']``, ``info['requested_variant']``); with
     ``config.search.complete_improve`` it goes on after a feasible path as well and keeps
     the staged search's path when its J is higher (``info['improved_from_J']``); without the
-    fallback it runs as it is (its step caps bound it). ``info['stage']`` names the stage that found a
-    feasible path ('mpemda', 'apf', 'complete'; 'refine' when the refinement changed it,
-    the stage of its input in ``info['found_by']``) and ``info['first_feasible_ms']`` when
-    the first feasible path appeared, from the request (None when none did).
+    fallback it runs as it is (its step caps bound it). ``info['stage']`` names the stage
+    that found a feasible path ('mpemda', 'apf', 'complete'; 'refine' when the refinement
+    changed it, the stage of its input in ``info['found_by']``) and
+    ``info['first_feasible_ms']`` when the first feasible path appeared, from the request
+    (None when none did).
 
     Parameters
     ----------
