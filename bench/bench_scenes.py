@@ -297,6 +297,8 @@ def summarize(rows: list, labels: list) -> dict:
             pair = sorted(solved[lab] & solved[ref]) if ref else []
             methods[lab] = {
                 'pair_n': len(pair),
+                'time_s_pair': common.stats([cells[s]['time_s'] for s in pair]),
+                'time_s_reference_pair': common.stats([by_seed[ref][s]['time_s'] for s in pair]),
                 'J100_pair': common.stats([cells[s]['J100'] for s in pair]),
                 'J100_reference_pair': common.stats([by_seed[ref][s]['J100'] for s in pair]),
                 'solved': len(solved[lab]), 'share': len(solved[lab]) / n,
@@ -364,6 +366,63 @@ def markdown(summary: dict, labels: list) -> str:
                 rows.append([family, lab] + ['%.0f%%' % (100 * v) for v in m['by_budget']])
     second = common.table(headers, rows, align='ll' + 'r' * len(BUDGETS_S))
     return first + '\n\nShare solved within a budget:\n\n' + second
+
+
+#: The issue's goals for the pipeline: its least share of the scenes any method solves, per
+#: family; its median time to the first feasible path below BIT*'s (aim: a fifth), its median
+#: J at least this many times BIT*'s, both on the scenes it and BIT* solve.
+GOAL_SHARE = {'paper': 0.98, 'sensor': 0.98, 'clutter': 0.90, 'narrow': 0.90}
+GOAL_TIME_RATIO = 1.0
+AIM_TIME_RATIO = 0.2
+GOAL_J_RATIO = 2.0
+
+
+def goals(summary: dict) -> str:
+    """
+    Return the table of the goals, each figure as measured and whether it is met.
+
+    Per family: the pipeline's share of the union (:data:`GOAL_SHARE`), the feasible paths
+    that ``check_plan`` rejects (every method, the goal: none) and, against BIT* at each
+    clearance margin on the scenes both solve, the median time to the first feasible path
+    and the median J, with their ratios pipeline / BIT*.
+    """
+    headers = ['family', 'pipeline share of union (goal)', 'rejected by check_plan (all)',
+               'vs', 'scenes both solve', 'first feasible p50 ms: pipeline / BIT* = ratio',
+               'J x 100 median: pipeline / BIT* = ratio']
+    rows = []
+
+    def met(ok: bool) -> str:
+        return 'met' if ok else 'NOT met'
+
+    for family, fam in summary.items():
+        pipe = fam['methods'].get(PIPELINE_LABEL)
+        if pipe is None:
+            continue
+        want = GOAL_SHARE.get(family, 1.0)
+        ratio = pipe['share_of_union']
+        share = '%.1f%% (>= %.0f%%: %s)' % (100 * ratio, 100 * want, met(ratio >= want))
+        rejected = sum(m['rejected'] for m in fam['methods'].values())
+        checked = sum(m['checked'] for m in fam['methods'].values())
+        reject = '%d of %d (%s)' % (rejected, checked, met(rejected == 0))
+        bits = [lab for lab in fam['methods'] if lab.startswith('BIT*')]
+        for lab in bits:
+            m = fam['methods'][lab]
+            if not m['pair_n']:
+                rows.append([family, share, reject, lab, '0', '-', '-'])
+                continue
+            t_pipe, t_bit = m['time_s_reference_pair']['median'], m['time_s_pair']['median']
+            j_pipe, j_bit = m['J100_reference_pair']['median'], m['J100_pair']['median']
+            t_ratio = t_pipe / t_bit if t_bit > 0 else float('nan')
+            j_ratio = j_pipe / j_bit if j_bit > 0 else float('inf')
+            time_goal = met(t_ratio < GOAL_TIME_RATIO) + (
+                ', aim 1/5 %s' % ('met' if t_ratio <= AIM_TIME_RATIO else 'not met'))
+            rows.append([family, share, reject, lab, str(m['pair_n']),
+                         '%.0f / %.0f = %.2f (%s)' % (1e3 * t_pipe, 1e3 * t_bit, t_ratio,
+                                                      time_goal),
+                         '%s / %s = %s (>= %g: %s)' % (
+                             common.fmt(j_pipe), common.fmt(j_bit), common.fmt(j_ratio),
+                             GOAL_J_RATIO, met(j_ratio >= GOAL_J_RATIO))])
+    return common.table(headers, rows, align='llllrll')
 
 
 def plot(summary: dict, labels: list, path: str) -> bool:
@@ -449,6 +508,37 @@ def notes_text(summary: dict, rows: list, scenes: int, jobs: int, elapsed: float
     return '\n'.join(lines)
 
 
+TITLE = '3. Scene families: share solved, time to first feasible, J'
+
+
+def write(rows: list, families: list, scenes: int, jobs: int, elapsed: float, note: str,
+          machine: dict, write_rows: bool = True) -> None:
+    """Summarize the rows; print and write the JSON, the rows, the table and the plot."""
+    labels = [lab for lab, _ in METHODS]
+    summary = summarize(rows, labels)
+    text = markdown(summary, labels) + '\n\nThe goals, measured:\n\n' + goals(summary)
+    notes = notes_text(summary, rows, scenes, jobs, elapsed)
+    if note:
+        notes = note.strip() + '\n\n' + notes
+    common.report('scenes', TITLE, text, {
+        'families': families, 'scenes': scenes, 'jobs': jobs, 'elapsed_s': elapsed,
+        'note': note, 'pipeline_config': PIPELINE_CONFIG,
+        'budgets_s': BUDGETS_S, 'ompl': ompl_peers.version(), 'ompl_clearances':
+        OMPL_CLEARANCES, 'rrt_cap_s': RRT_CAP_S, 'bit_budget_s': BIT_BUDGET_S,
+        'bit_checkpoints_s': BIT_CHECKPOINTS_S, 'sphere_eps': ompl_peers.SPHERE_EPS,
+        'seed': SEED, 'summary': summary,
+        'rows': 'bench/results/scenes_rows.jsonl (one scene a line)'}, notes, machine)
+    if write_rows:
+        with open(os.path.join(common.RESULTS_DIR, 'scenes_rows.jsonl'), 'w') as fh:
+            for row in rows:
+                fh.write(json.dumps(row, separators=(',', ':'),
+                                    default=common._json_default) + '\n')
+    with open(os.path.join(common.RESULTS_DIR, 'scenes.md'), 'w') as fh:
+        fh.write('# %s\n\nMachine: %s\n\n%s\n\n%s\n' % (
+            TITLE, common.machine_line(machine), text, notes))
+    plot(summary, labels, os.path.join(common.RESULTS_DIR, 'scenes_budget.png'))
+
+
 def main() -> None:
     """Run the scene families, print the tables, write the JSON, the table and the plot."""
     parser = common.base_parser(__doc__)
@@ -460,17 +550,28 @@ def main() -> None:
                         help='comma-separated families (default: all)')
     parser.add_argument('--note', default='',
                         help='a sentence the notes start with (e.g. where the scenes came from)')
+    parser.add_argument('--from-rows', action='store_true',
+                        help='run nothing: summarize bench/results/scenes_rows.jsonl again '
+                        '(the run and machine of bench/results/scenes.json kept)')
     args = parser.parse_args()
+    if args.from_rows:
+        with open(os.path.join(common.RESULTS_DIR, 'scenes.json')) as fh:
+            stored = json.load(fh)
+        with open(os.path.join(common.RESULTS_DIR, 'scenes_rows.jsonl')) as fh:
+            rows = [json.loads(line) for line in fh if line.strip()]
+        run = stored['data']
+        write(rows, run['families'], run['scenes'], run['jobs'], run['elapsed_s'],
+              args.note or run.get('note', ''), stored['machine'], write_rows=False)
+        return
     scenes = args.scenes or (QUICK_SCENES if args.quick else SCENES)
     families = [f for f in args.families.split(',') if f]
     tasks = [(f, s) for f in families for s in range(scenes)]
     labels = [lab for lab, _ in METHODS]
-    title = '3. Scene families: share solved, time to first feasible, J'
     if importlib.util.find_spec('mpemda_ros.scene_families') is None:
         text = ('mpemda_ros.scene_families is not in this tree: the scene-family benchmark '
                 'was skipped.')
         print(text)
-        common.report('scenes', title, text, {'skipped': text})
+        common.report('scenes', TITLE, text, {'skipped': text})
         return
     print('Machine: %s' % common.machine_line(common.machine_info()))
     print('%d scenes x %d methods, %d worker(s)' % (len(tasks), len(labels), args.jobs),
@@ -478,26 +579,7 @@ def main() -> None:
     started = time.perf_counter()
     rows = run_all(tasks, max(1, args.jobs))
     elapsed = time.perf_counter() - started
-    summary = summarize(rows, labels)
-    text = markdown(summary, labels)
-    notes = notes_text(summary, rows, scenes, args.jobs, elapsed)
-    if args.note:
-        notes = args.note.strip() + '\n\n' + notes
-    common.report('scenes', title, text, {
-        'families': families, 'scenes': scenes, 'jobs': args.jobs, 'elapsed_s': elapsed,
-        'budgets_s': BUDGETS_S, 'ompl': ompl_peers.version(), 'ompl_clearances':
-        OMPL_CLEARANCES, 'rrt_cap_s': RRT_CAP_S, 'bit_budget_s': BIT_BUDGET_S,
-        'bit_checkpoints_s': BIT_CHECKPOINTS_S, 'sphere_eps': ompl_peers.SPHERE_EPS,
-        'seed': SEED, 'summary': summary,
-        'rows': 'bench/results/scenes_rows.jsonl (one scene a line)'}, notes)
-    with open(os.path.join(common.RESULTS_DIR, 'scenes_rows.jsonl'), 'w') as fh:
-        for row in rows:
-            fh.write(json.dumps(row, separators=(',', ':'), default=common._json_default) +
-                     '\n')
-    with open(os.path.join(common.RESULTS_DIR, 'scenes.md'), 'w') as fh:
-        fh.write('# %s\n\nMachine: %s\n\n%s\n\n%s\n' % (
-            title, common.machine_line(common.machine_info()), text, notes))
-    plot(summary, labels, os.path.join(common.RESULTS_DIR, 'scenes_budget.png'))
+    write(rows, families, scenes, args.jobs, elapsed, args.note, common.machine_info())
     # OMPL's nanobind bindings report leaked instances at interpreter exit: leave without
     # the interpreter teardown (as bench_peers does).
     sys.stdout.flush()

@@ -22,6 +22,7 @@ import pstats
 import subprocess
 import sys
 import time
+from typing import Optional
 
 os.environ['OMP_NUM_THREADS'] = '1'
 os.environ['OPENBLAS_NUM_THREADS'] = '1'
@@ -337,11 +338,17 @@ def top_entries(st: pstats.Stats, count: int = 25, key: str = 'tottime') -> list
 # Output
 # ---------------------------------------------------------------------------------------
 
-def write_result(name: str, title: str, markdown: str, data: dict, notes: str = '') -> str:
-    """Write ``bench/results/<name>.json`` with the machine, the table and the raw data."""
+def write_result(name: str, title: str, markdown: str, data: dict, notes: str = '',
+                 machine: Optional[dict] = None) -> str:
+    """
+    Write ``bench/results/<name>.json`` with the machine, the table and the raw data.
+
+    ``machine``: the ``machine_info()`` of the run (default: now's).
+    """
     os.makedirs(RESULTS_DIR, exist_ok=True)
     path = os.path.join(RESULTS_DIR, name + '.json')
-    payload = {'name': name, 'title': title, 'machine': machine_info(), 'markdown': markdown,
+    payload = {'name': name, 'title': title, 'machine': machine or machine_info(),
+               'markdown': markdown,
                'notes': notes, 'data': data}
     with open(path, 'w') as fh:
         json.dump(payload, fh, indent=2, default=_json_default)
@@ -360,14 +367,16 @@ def _json_default(value):
     return str(value)
 
 
-def report(name: str, title: str, markdown: str, data: dict, notes: str = '') -> None:
-    """Print the table (with the machine line) and write the JSON."""
+def report(name: str, title: str, markdown: str, data: dict, notes: str = '',
+           machine: Optional[dict] = None) -> None:
+    """Print the table (with the machine line) and write the JSON (``machine``: the run's)."""
+    machine = machine or machine_info()
     print('\n## %s\n' % title)
-    print('Machine: %s\n' % machine_line(machine_info()))
+    print('Machine: %s\n' % machine_line(machine))
     print(markdown)
     if notes:
         print('\n' + notes)
-    write_result(name, title, markdown, data, notes)
+    write_result(name, title, markdown, data, notes, machine)
 
 
 def base_parser(doc: str) -> argparse.ArgumentParser:
