@@ -51,6 +51,9 @@ from mpemda_ros.node.planning import plan_motion  # noqa: E402
 from mpemda_ros.problem import PlanResult, PlanStatus  # noqa: E402
 import numpy as np  # noqa: E402
 import ompl_peers  # noqa: E402,I100
+# Imported once before the workers fork, as in a node that has refined before: the
+# refinement imports it on first use (0.7-2 s), which would count in one scene's budget.
+import scipy.optimize  # noqa: E402,F401,I100
 
 FAMILIES = ('paper', 'clutter', 'sensor', 'narrow')
 SCENES = 100

@@ -220,36 +220,34 @@ def plan_auto(problem: PlanningProblem, cancel: Optional[CancelCallback] = None,
 def _staged(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
     """Run AUTO's stages 'mpemda' and 'complete' on the request's clock (see plan_auto)."""
     started = time.perf_counter()
-    if problem.config.search.complete_stage:
+    search = problem.config.search
+    # After a single variant's walk (the fallback), whose end and evaluation would else count
+    # as one interval of the grid's pace and stop its walks at once.
+    clock.new_stage()
+    if search.complete_stage:
         # While no candidate is feasible the walks get a share of the time left: COMPLETE
         # the rest (its first feasible path takes 5-40 ms on most scenes of the paper's
         # kind, while a grid without one may run for seconds).
         clock.grid_limit = started + GRID_SHARE * clock.left()
-    results = _run_grid(problem, list(variants(MPE_MDA)), None, clock, prune=True,
-                        vs_values=sorted(set(problem.config.search.vs_n_set)), clock=clock)
-    if not clock.cancelled:
-        for raw in results:
-            _budget_spent(raw, clock)
-    feasible = _feasible(results)
-    best = _select(problem, results, started, evaluate_failure=False)
-    if best.variant:
-        best.info = dict(best.info, auto=True)
-    # Whether the deadline stopped walks of the grid (the winner may then differ).
-    best.info['deadline_reached'] = clock.expired
-    if feasible or clock.cancelled:
-        if feasible:
-            best.info['stage'] = 'mpemda'
-            best.info['first_feasible_ms'] = clock.first_feasible_ms
-            if problem.config.search.complete_improve and clock.left() > 0.0:
-                best = _improve(problem, best, clock)
-        return best
+    best, feasible = _grid_stage(problem, clock, started)
     complete = None
-    if problem.config.search.complete_stage and clock.left() > 0.0:
+    if not (feasible or clock.cancelled) and search.complete_stage and clock.left() > 0.0:
+        cut = clock.expired         # the walks stopped at their share, not at the deadline
         complete = _run_complete(problem, clock)
         if complete.succeeded or complete.status is PlanStatus.CANCELLED:
-            complete.sweep = tuple(results)
+            complete.sweep = best.sweep
             complete.info.update(auto=True, deadline_reached=clock.expired)
             return complete
+        if cut and clock.left() > EVALUATION_RESERVE_S:
+            # COMPLETE gave up before the deadline (its lattice exhausted: a path that must
+            # turn more than theta at the knee, say): the walks again, with the time left.
+            clock.resume()
+            best, feasible = _grid_stage(problem, clock, started)
+            best.info['grid_resumed'] = True
+    if feasible or clock.cancelled:
+        if feasible and complete is None and search.complete_improve and clock.left() > 0.0:
+            best = _improve(problem, best, clock)
+        return best
     # No feasible path: the least violating candidate, evaluated over its motion when there
     # is time for it and the motion exists (a path beyond the feed's reach has none).
     if clock.left() > EVALUATION_RESERVE_S and best.path is not None and \
@@ -264,6 +262,29 @@ def _staged(problem: PlanningProblem, clock: '_Clock') -> PlanResult:
     best.info = dict(best.info, first_feasible_ms=None)
     best.planning_ms = (time.perf_counter() - started) * 1e3
     return best
+
+
+def _grid_stage(problem: PlanningProblem, clock: '_Clock', started: float) -> tuple:
+    """
+    Run AUTO's MPE-MDA grid on the request's clock: (the selected result, whether feasible).
+
+    The pick is not evaluated when infeasible (see :func:`_select`).
+    """
+    results = _run_grid(problem, list(variants(MPE_MDA)), None, clock, prune=True,
+                        vs_values=sorted(set(problem.config.search.vs_n_set)), clock=clock)
+    if not clock.cancelled:
+        for raw in results:
+            _budget_spent(raw, clock)
+    feasible = bool(_feasible(results))
+    best = _select(problem, results, started, evaluate_failure=False)
+    if best.variant:
+        best.info = dict(best.info, auto=True)
+    # Whether the deadline stopped walks of the grid (the winner may then differ).
+    best.info['deadline_reached'] = clock.expired
+    if feasible:
+        best.info['stage'] = 'mpemda'
+        best.info['first_feasible_ms'] = clock.first_feasible_ms
+    return best, feasible
 
 
 def _improve(problem: PlanningProblem, best: PlanResult, clock: '_Clock') -> PlanResult:
@@ -415,6 +436,16 @@ class _Clock:
         if not self.expired and now + self._longest > limit:
             self.expired = True
         return self.expired
+
+    def new_stage(self) -> None:
+        """Forget the last check: the time between two stages is no interval of a walk."""
+        self._last = None
+
+    def resume(self) -> None:
+        """Let the walks run again, to the deadline (their share's stop forgotten)."""
+        self.grid_limit = None
+        self.expired = False
+        self.new_stage()
 
     def left(self) -> float:
         """Return the seconds left until the deadline (negative past it)."""

@@ -215,6 +215,28 @@ def test_complete_improve_goes_on_after_a_feasible_single_variant(paper_problem)
     assert result.info['stage'] in ('mpemda', 'complete')
 
 
+def test_the_walks_run_again_when_complete_gives_up_early(paper_problem, monkeypatch):
+    """Walks cut at their share, COMPLETE out of lattice at once: the grid's winner after all."""
+    grid = plan(PlanningProblem.from_scene(paper_problem.scene, variant='AUTO',
+                                           complete_stage=False, time_budget=30.0))
+    monkeypatch.setattr(pipeline, 'GRID_SHARE', 1e-9)
+    calls = []
+
+    def exhausted(problem, cancel=None, deadline=None, **kwargs):
+        calls.append(deadline)
+        return pipeline.PlanResult(status=PlanStatus.NO_PATH, reason='exhausted',
+                                   variant='COMPLETE', info={'first_feasible_ms': None})
+
+    monkeypatch.setattr(pipeline, 'plan_complete', exhausted)
+    problem = PlanningProblem.from_scene(paper_problem.scene, variant='AUTO', time_budget=30.0)
+    result = plan(problem)
+    assert len(calls) == 1 and result.info['grid_resumed'] is True
+    assert_publishable(problem, result)
+    assert result.info['stage'] == 'mpemda' and not result.info['deadline_reached']
+    assert (result.variant, result.n) == (grid.variant, grid.n)
+    assert np.array_equal(result.path, grid.path)
+
+
 @pytest.mark.parametrize('budget', [0.0, -1.0, math.nan, math.inf, True, '1'])
 def test_an_invalid_budget_is_invalid_input(paper_problem, budget):
     problem = PlanningProblem.from_scene(paper_problem.scene, variant='AUTO',
