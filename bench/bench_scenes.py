@@ -16,8 +16,9 @@ when that time is <= b (an anytime method, BIT*, reports the solution it had at 
 * ES3 n = 1.2 alone (no fallback) and AUTO as it was before the time budget
   (:data:`AUTO_BEFORE_CONFIG`: the MPE-MDA grid, no COMPLETE stage, no deadline):
   ``common.plan`` with the node's configuration (``common.NODE_CONFIG``).
-* The pipeline (:data:`PIPELINE_CONFIG`): the node's configured ES3 with its fallback to
-  the staged AUTO in a 1 s budget; its time is that to its first feasible path.
+* The pipeline (:data:`PIPELINE_CONFIG`): ES3 n = 1.2 with its fallback to the staged
+  AUTO, ``complete_improve`` and the refinement in a 1 s budget; its time is that to its
+  first feasible path, its J that of the path it returns.
 * OMPL RRTConnect (first solution, capped at :data:`RRT_CAP_S`) and BIT*
   (:data:`BIT_BUDGET_S`) at the clearance margins :data:`OMPL_CLEARANCES`, set up, checked
   (sphere tracing on the exact distance), simplified and evaluated as in bench_peers
@@ -26,6 +27,11 @@ when that time is <= b (an anytime method, BIT*, reports the solution it had at 
 Writes ``bench/results/scenes.json`` (summary), ``bench/results/scenes_rows.jsonl`` (every
 scene and method, one scene a line), ``bench/results/scenes.md`` and the plot of the share
 solved against the budget ``bench/results/scenes_budget.png``.
+
+Every path a method has feasible (each BIT* checkpoint's too) also goes through the node's
+last check before publication, :func:`mpemda_ros.invariants.check_plan`, with the motion the
+node would publish (:func:`mpemda_ros.node.planning.plan_motion`) and the bench's metrics as
+the claims; the table counts the paths it rejects, per method (the goal: none).
 """
 
 import dataclasses
@@ -40,8 +46,14 @@ import traceback
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402,I100  (first: pins BLAS threads before numpy)
+from mpemda_ros import invariants  # noqa: E402,I100
+from mpemda_ros.node.planning import plan_motion  # noqa: E402
+from mpemda_ros.problem import PlanResult, PlanStatus  # noqa: E402
 import numpy as np  # noqa: E402
 import ompl_peers  # noqa: E402,I100
+# Imported once before the workers fork, as in a node that has refined before: the
+# refinement imports it on first use (0.7-2 s), which would count in one scene's budget.
+import scipy.optimize  # noqa: E402,F401,I100
 
 FAMILIES = ('paper', 'clutter', 'sensor', 'narrow')
 SCENES = 100
@@ -59,9 +71,11 @@ BIT_CHECKPOINTS_S = (0.1, 0.25, 1.0)
 SEED = 1
 #: A path ends at the goal when its last point is this close (m).
 GOAL_TOLERANCE = 1e-6
-#: The new pipeline: the node's configured variant (ES3 n = 1.2) with its fallback to the
-#: staged AUTO (MPE-MDA grid, then COMPLETE while nothing is feasible) in a 1 s budget.
-PIPELINE_CONFIG = {'variant': 'ES3', 'n': 1.2, 'fallback': True, 'time_budget': 1.0}
+#: The pipeline: ES3 n = 1.2 with its fallback to the staged AUTO (MPE-MDA grid, then
+#: COMPLETE while nothing is feasible) in a 1 s budget, going on after a feasible path for a
+#: higher J (``complete_improve``), with the J-optimal refinement and its share of the budget.
+PIPELINE_CONFIG = {'variant': 'ES3', 'n': 1.2, 'fallback': True, 'time_budget': 1.0,
+                   'complete_improve': True, 'refine': True}
 #: AUTO as it was before the time budget and the COMPLETE stage: the MPE-MDA grid alone,
 #: with no deadline.
 AUTO_BEFORE_CONFIG = {'variant': 'AUTO', 'complete_stage': False, 'time_budget': 3600.0}
@@ -166,19 +180,40 @@ def scene_of(family: str, seed: int):
                            source='%s seed %d' % (family, seed))
 
 
+def invariant_violations(problem, path, metrics) -> list:
+    """
+    Return what :func:`mpemda_ros.invariants.check_plan` finds wrong with a feasible path.
+
+    The motion is the one the node would publish (``plan_motion``), the claims checked are
+    the bench's own honest ``metrics`` of the path; an empty list: the node would publish it.
+    """
+    result = PlanResult(status=PlanStatus.SUCCEEDED, path=np.asarray(path, float),
+                        metrics=metrics)
+    motion, _ = plan_motion(problem, result)
+    return invariants.check_plan(problem, result, motion)
+
+
 def judge(problem, solutions) -> dict:
-    """Evaluate a method's solutions; return solved, time to first feasible, J and all."""
+    """
+    Evaluate a method's solutions; return solved, time to first feasible, J and all.
+
+    ``rejected`` counts the feasible solutions that the invariant check rejects
+    (:func:`invariant_violations`, whose messages each solution keeps).
+    """
     rows = []
     for path, seconds in solutions:
         reached = path is not None and float(np.linalg.norm(
             np.asarray(path, float)[-1] - problem.goal)) <= GOAL_TOLERANCE
         metrics = common.evaluate(problem, path) if reached else None
-        rows.append({'time_s': float(seconds), 'reached': bool(reached),
-                     'feasible': bool(metrics is not None and metrics.feasible),
+        feasible = bool(metrics is not None and metrics.feasible)
+        rows.append({'time_s': float(seconds), 'reached': bool(reached), 'feasible': feasible,
                      'metrics': None if metrics is None else {
-                         k: round(float(getattr(metrics, k)), 4) for k in METRIC_KEYS}})
+                         k: round(float(getattr(metrics, k)), 4) for k in METRIC_KEYS},
+                     'violations': invariant_violations(problem, path, metrics)
+                     if feasible else []})
     feasible = [r for r in rows if r['feasible']]
     return {'solved': bool(feasible),
+            'rejected': sum(1 for r in feasible if r['violations']),
             'time_s': feasible[0]['time_s'] if feasible else None,
             'J100': feasible[-1]['metrics']['J100'] if feasible else 0.0,
             'total_s': rows[-1]['time_s'] if rows else 0.0, 'solutions': rows}
@@ -265,6 +300,8 @@ def summarize(rows: list, labels: list) -> dict:
             pair = sorted(solved[lab] & solved[ref]) if ref else []
             methods[lab] = {
                 'pair_n': len(pair),
+                'time_s_pair': common.stats([cells[s]['time_s'] for s in pair]),
+                'time_s_reference_pair': common.stats([by_seed[ref][s]['time_s'] for s in pair]),
                 'J100_pair': common.stats([cells[s]['J100'] for s in pair]),
                 'J100_reference_pair': common.stats([by_seed[ref][s]['J100'] for s in pair]),
                 'solved': len(solved[lab]), 'share': len(solved[lab]) / n,
@@ -273,6 +310,9 @@ def summarize(rows: list, labels: list) -> dict:
                 'J100_common': common.stats([cells[s]['J100'] for s in common_set]),
                 'wall_s': sum(c.get('wall_s', 0.0) for c in cells.values()),
                 'errors': sum(1 for c in cells.values() if 'error' in c),
+                'rejected': sum(c.get('rejected', 0) for c in cells.values()),
+                'checked': sum(sum(1 for sol in c.get('solutions', ()) if sol['feasible'])
+                               for c in cells.values()),
                 'by_budget': [sum(1 for c in cells.values() if c['solved'] and
                                   c['time_s'] <= b) / n for b in BUDGETS_S]}
         out[family] = {'scenes': n, 'union': len(union), 'common': len(common_set),
@@ -294,13 +334,14 @@ def markdown(summary: dict, labels: list) -> str:
     """Return the table: per family and method, solved, share of the union, times, J."""
     headers = ['family', 'method', 'solved', 'share of union', 'first feasible p50 (ms)',
                'p95 (ms)', 'J x 100 median, solved in common with the reference: method / '
-               'reference (scenes)', 'J x 100 median, solved in common by all']
+               'reference (scenes)', 'J x 100 median, solved in common by all',
+               'feasible paths rejected by check_plan']
     rows = []
     for family, fam in summary.items():
         for lab in labels:
             m = fam['methods'].get(lab)
             if m is None:
-                rows.append([family, lab, 'not run'] + ['-'] * 5)
+                rows.append([family, lab, 'not run'] + ['-'] * 6)
                 continue
             pair = '-' if not m['pair_n'] else '%s / %s (%d)' % (
                 common.fmt(m['J100_pair']['median']),
@@ -313,11 +354,12 @@ def markdown(summary: dict, labels: list) -> str:
                          '%.0f%%' % (100 * m['share_of_union']) if fam['union'] else '-',
                          common.fmt(m['time_s']['median'] * 1e3, 0),
                          common.fmt(m['time_s']['p95'] * 1e3, 0), pair,
-                         common.fmt(m['J100_common']['median'])])
+                         common.fmt(m['J100_common']['median']),
+                         '%d of %d' % (m['rejected'], m['checked'])])
         rows.append([family, '**union of all**', '%d / %d (%.0f%%)' % (
             fam['union'], fam['scenes'], 100 * fam['union'] / fam['scenes']), '100%', '-', '-',
-            '-', 'n = %d' % fam['common']])
-    first = common.table(headers, rows, align='llrrrrrr')
+            '-', 'n = %d' % fam['common'], '-'])
+    first = common.table(headers, rows, align='llrrrrrrr')
     headers = ['family', 'method'] + ['%g s' % b for b in BUDGETS_S]
     rows = []
     for family, fam in summary.items():
@@ -327,6 +369,63 @@ def markdown(summary: dict, labels: list) -> str:
                 rows.append([family, lab] + ['%.0f%%' % (100 * v) for v in m['by_budget']])
     second = common.table(headers, rows, align='ll' + 'r' * len(BUDGETS_S))
     return first + '\n\nShare solved within a budget:\n\n' + second
+
+
+#: The issue's goals for the pipeline: its least share of the scenes any method solves, per
+#: family; its median time to the first feasible path below BIT*'s (aim: a fifth), its median
+#: J at least this many times BIT*'s, both on the scenes it and BIT* solve.
+GOAL_SHARE = {'paper': 0.98, 'sensor': 0.98, 'clutter': 0.90, 'narrow': 0.90}
+GOAL_TIME_RATIO = 1.0
+AIM_TIME_RATIO = 0.2
+GOAL_J_RATIO = 2.0
+
+
+def goals(summary: dict) -> str:
+    """
+    Return the table of the goals, each figure as measured and whether it is met.
+
+    Per family: the pipeline's share of the union (:data:`GOAL_SHARE`), the feasible paths
+    that ``check_plan`` rejects (every method, the goal: none) and, against BIT* at each
+    clearance margin on the scenes both solve, the median time to the first feasible path
+    and the median J, with their ratios pipeline / BIT*.
+    """
+    headers = ['family', 'pipeline share of union (goal)', 'rejected by check_plan (all)',
+               'vs', 'scenes both solve', 'first feasible p50 ms: pipeline / BIT* = ratio',
+               'J x 100 median: pipeline / BIT* = ratio']
+    rows = []
+
+    def met(ok: bool) -> str:
+        return 'met' if ok else 'NOT met'
+
+    for family, fam in summary.items():
+        pipe = fam['methods'].get(PIPELINE_LABEL)
+        if pipe is None:
+            continue
+        want = GOAL_SHARE.get(family, 1.0)
+        ratio = pipe['share_of_union']
+        share = '%.1f%% (>= %.0f%%: %s)' % (100 * ratio, 100 * want, met(ratio >= want))
+        rejected = sum(m['rejected'] for m in fam['methods'].values())
+        checked = sum(m['checked'] for m in fam['methods'].values())
+        reject = '%d of %d (%s)' % (rejected, checked, met(rejected == 0))
+        bits = [lab for lab in fam['methods'] if lab.startswith('BIT*')]
+        for lab in bits:
+            m = fam['methods'][lab]
+            if not m['pair_n']:
+                rows.append([family, share, reject, lab, '0', '-', '-'])
+                continue
+            t_pipe, t_bit = m['time_s_reference_pair']['median'], m['time_s_pair']['median']
+            j_pipe, j_bit = m['J100_reference_pair']['median'], m['J100_pair']['median']
+            t_ratio = t_pipe / t_bit if t_bit > 0 else float('nan')
+            j_ratio = j_pipe / j_bit if j_bit > 0 else float('inf')
+            time_goal = met(t_ratio < GOAL_TIME_RATIO) + (
+                ', aim 1/5 %s' % ('met' if t_ratio <= AIM_TIME_RATIO else 'not met'))
+            rows.append([family, share, reject, lab, str(m['pair_n']),
+                         '%.0f / %.0f = %.2f (%s)' % (1e3 * t_pipe, 1e3 * t_bit, t_ratio,
+                                                      time_goal),
+                         '%s / %s = %s (>= %g: %s)' % (
+                             common.fmt(j_pipe), common.fmt(j_bit), common.fmt(j_ratio),
+                             GOAL_J_RATIO, met(j_ratio >= GOAL_J_RATIO))])
+    return common.table(headers, rows, align='llllrll')
 
 
 def plot(summary: dict, labels: list, path: str) -> bool:
@@ -374,6 +473,10 @@ def notes_text(summary: dict, rows: list, scenes: int, jobs: int, elapsed: float
         share = 'not connected' if m is None else '%.0f%% of it' % (100 * m['share_of_union'])
         lines.append('- %s: the methods together solve %d of %d scenes; the pipeline: %s.' % (
             family, fam['union'], fam['scenes'], share))
+        rejected = ['%s %d of %d' % (lab, v['rejected'], v['checked'])
+                    for lab, v in fam['methods'].items() if v['rejected']]
+        lines.append('  Feasible paths that invariants.check_plan rejects: %s.' % (
+            ', '.join(rejected) or 'none, of any method'))
     cost = {}
     for r in rows:
         for lab, cell in r['methods'].items():
@@ -408,6 +511,37 @@ def notes_text(summary: dict, rows: list, scenes: int, jobs: int, elapsed: float
     return '\n'.join(lines)
 
 
+TITLE = '3. Scene families: share solved, time to first feasible, J'
+
+
+def write(rows: list, families: list, scenes: int, jobs: int, elapsed: float, note: str,
+          machine: dict, write_rows: bool = True) -> None:
+    """Summarize the rows; print and write the JSON, the rows, the table and the plot."""
+    labels = [lab for lab, _ in METHODS]
+    summary = summarize(rows, labels)
+    text = markdown(summary, labels) + '\n\nThe goals, measured:\n\n' + goals(summary)
+    notes = notes_text(summary, rows, scenes, jobs, elapsed)
+    if note:
+        notes = note.strip() + '\n\n' + notes
+    common.report('scenes', TITLE, text, {
+        'families': families, 'scenes': scenes, 'jobs': jobs, 'elapsed_s': elapsed,
+        'note': note, 'pipeline_config': PIPELINE_CONFIG,
+        'budgets_s': BUDGETS_S, 'ompl': ompl_peers.version(), 'ompl_clearances':
+        OMPL_CLEARANCES, 'rrt_cap_s': RRT_CAP_S, 'bit_budget_s': BIT_BUDGET_S,
+        'bit_checkpoints_s': BIT_CHECKPOINTS_S, 'sphere_eps': ompl_peers.SPHERE_EPS,
+        'seed': SEED, 'summary': summary,
+        'rows': 'bench/results/scenes_rows.jsonl (one scene a line)'}, notes, machine)
+    if write_rows:
+        with open(os.path.join(common.RESULTS_DIR, 'scenes_rows.jsonl'), 'w') as fh:
+            for row in rows:
+                fh.write(json.dumps(row, separators=(',', ':'),
+                                    default=common._json_default) + '\n')
+    with open(os.path.join(common.RESULTS_DIR, 'scenes.md'), 'w') as fh:
+        fh.write('# %s\n\nMachine: %s\n\n%s\n\n%s\n' % (
+            TITLE, common.machine_line(machine), text, notes))
+    plot(summary, labels, os.path.join(common.RESULTS_DIR, 'scenes_budget.png'))
+
+
 def main() -> None:
     """Run the scene families, print the tables, write the JSON, the table and the plot."""
     parser = common.base_parser(__doc__)
@@ -419,17 +553,28 @@ def main() -> None:
                         help='comma-separated families (default: all)')
     parser.add_argument('--note', default='',
                         help='a sentence the notes start with (e.g. where the scenes came from)')
+    parser.add_argument('--from-rows', action='store_true',
+                        help='run nothing: summarize bench/results/scenes_rows.jsonl again '
+                        '(the run and machine of bench/results/scenes.json kept)')
     args = parser.parse_args()
+    if args.from_rows:
+        with open(os.path.join(common.RESULTS_DIR, 'scenes.json')) as fh:
+            stored = json.load(fh)
+        with open(os.path.join(common.RESULTS_DIR, 'scenes_rows.jsonl')) as fh:
+            rows = [json.loads(line) for line in fh if line.strip()]
+        run = stored['data']
+        write(rows, run['families'], run['scenes'], run['jobs'], run['elapsed_s'],
+              args.note or run.get('note', ''), stored['machine'], write_rows=False)
+        return
     scenes = args.scenes or (QUICK_SCENES if args.quick else SCENES)
     families = [f for f in args.families.split(',') if f]
     tasks = [(f, s) for f in families for s in range(scenes)]
     labels = [lab for lab, _ in METHODS]
-    title = '3. Scene families: share solved, time to first feasible, J'
     if importlib.util.find_spec('mpemda_ros.scene_families') is None:
         text = ('mpemda_ros.scene_families is not in this tree: the scene-family benchmark '
                 'was skipped.')
         print(text)
-        common.report('scenes', title, text, {'skipped': text})
+        common.report('scenes', TITLE, text, {'skipped': text})
         return
     print('Machine: %s' % common.machine_line(common.machine_info()))
     print('%d scenes x %d methods, %d worker(s)' % (len(tasks), len(labels), args.jobs),
@@ -437,26 +582,7 @@ def main() -> None:
     started = time.perf_counter()
     rows = run_all(tasks, max(1, args.jobs))
     elapsed = time.perf_counter() - started
-    summary = summarize(rows, labels)
-    text = markdown(summary, labels)
-    notes = notes_text(summary, rows, scenes, args.jobs, elapsed)
-    if args.note:
-        notes = args.note.strip() + '\n\n' + notes
-    common.report('scenes', title, text, {
-        'families': families, 'scenes': scenes, 'jobs': args.jobs, 'elapsed_s': elapsed,
-        'budgets_s': BUDGETS_S, 'ompl': ompl_peers.version(), 'ompl_clearances':
-        OMPL_CLEARANCES, 'rrt_cap_s': RRT_CAP_S, 'bit_budget_s': BIT_BUDGET_S,
-        'bit_checkpoints_s': BIT_CHECKPOINTS_S, 'sphere_eps': ompl_peers.SPHERE_EPS,
-        'seed': SEED, 'summary': summary,
-        'rows': 'bench/results/scenes_rows.jsonl (one scene a line)'}, notes)
-    with open(os.path.join(common.RESULTS_DIR, 'scenes_rows.jsonl'), 'w') as fh:
-        for row in rows:
-            fh.write(json.dumps(row, separators=(',', ':'), default=common._json_default) +
-                     '\n')
-    with open(os.path.join(common.RESULTS_DIR, 'scenes.md'), 'w') as fh:
-        fh.write('# %s\n\nMachine: %s\n\n%s\n\n%s\n' % (
-            title, common.machine_line(common.machine_info()), text, notes))
-    plot(summary, labels, os.path.join(common.RESULTS_DIR, 'scenes_budget.png'))
+    write(rows, families, scenes, args.jobs, elapsed, args.note, common.machine_info())
     # OMPL's nanobind bindings report leaked instances at interpreter exit: leave without
     # the interpreter teardown (as bench_peers does).
     sys.stdout.flush()
