@@ -225,10 +225,17 @@ def evaluate_path(problem: PlanningProblem, path: np.ndarray,
     J, psi_ok, clearance_ok, length_ok = objective_J(
         P_long, max_psi, min_d, problem.length_bounds, cfg.robot.psi_limit_deg,
         cfg.robot.clearance)
+    # A motion whose tip jumps over the goal (a hairpin of the chord construction) never
+    # ends there: not feasible, whatever the three constraints say (max psi is kept).
+    if motion is not None and not motion.tip_error <= follow.TIP_TOLERANCE:
+        J, length_ok_and_reached = 0.0, False
+    else:
+        length_ok_and_reached = length_ok
     body_clearance = float(motion.min_body_clearance) if body and motion is not None \
         else float('nan')
     return PathMetrics(P_long=P_long, max_psi_deg=max_psi, min_d_obs=min_d, J=J,
                        J100=100.0 * J, psi_ok=psi_ok, clearance_ok=clearance_ok,
-                       length_ok=length_ok, feasible=psi_ok and clearance_ok and length_ok,
+                       length_ok=length_ok,
+                       feasible=psi_ok and clearance_ok and length_ok_and_reached,
                        min_body_clearance=body_clearance,
                        platform_ok=motion is not None and bool(motion.platform_ok))

@@ -591,7 +591,7 @@ class Motion:
     continuous : bool
         False when the follow-the-leader motion jumps: where the path comes back to within
         L of a joint (a hairpin), the first meeting of the sphere can leap forward along
-        the path. Detected as ``tip_error > 1e-9`` or a joint travelling more than
+        the path. Detected as ``tip_error >`` :data:`TIP_TOLERANCE` or a joint travelling more than
         ``5 * feed_step`` along the path between two consecutive samples.
 
     """
@@ -731,6 +731,11 @@ def _peak_key(joints: np.ndarray) -> np.ndarray:
     return -cos.min(axis=1)
 
 
+#: A motion ends on the goal when its tip is within this of it (m) at ``feed_end``; more
+#: means the chord construction jumped over the goal (a hairpin): no motion ends there.
+TIP_TOLERANCE = 1e-9
+
+
 def _feed_end(ext: _ExtendedPath, lo: float, hi: float, f_lo: float, f_hi: float) -> float:
     """
     Return the feed in [lo, hi] at which the tip parameter reaches the goal.
@@ -867,7 +872,8 @@ def compute_motion(path: Any, arm: ArmModel = ArmModel(), straight_length: float
     platform_ok = bool(travel <= min(straight_length, ext.straight_run) + 1e-9)
     tip_error = float(np.linalg.norm(joints[-1, -1] - ext.goal))
     steps = np.diff(params[:, 1:], axis=0)
-    continuous = bool(tip_error <= 1e-9 and (steps.size == 0 or steps.max() <= 5 * feed_step))
+    continuous = bool(tip_error <= TIP_TOLERANCE and
+                      (steps.size == 0 or steps.max() <= 5 * feed_step))
     clearance = math.nan
     if scene is not None:
         clearance = _clearance(scene, joints, _travel_coord(feeds, params), spacing,

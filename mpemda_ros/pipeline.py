@@ -530,6 +530,10 @@ def _mark_violation(problem: PlanningProblem, result: PlanResult) -> None:
     if not metrics.length_ok:
         low, high = problem.length_bounds
         failed.append('P_long %.3f outside (%.3f, %.3f)' % (metrics.P_long, low, high))
+    if not failed:
+        # evaluate_path: all three constraints hold, but the motion never ends on the goal.
+        failed.append('no follow-the-leader motion ends on the goal: the tip jumps past it '
+                      '(the path comes back within a link length of a joint)')
     note = result.reason
     result.status = PlanStatus.COLLISION if metrics.min_d_obs <= 0.0 else \
         PlanStatus.LIMIT_VIOLATED

@@ -88,6 +88,11 @@ class Sweep:
         :func:`mpemda_ros.follow.compute_motion`.
     samples : int
         Chords evaluated for max psi (grid, events and peak fill).
+    tip_error : float
+        How far the tip is from the goal at ``feed_end`` (along the path; the distance for
+        the sampled fallback): ~1e-13 when the motion ends on the goal, more than
+        :data:`mpemda_ros.follow.TIP_TOLERANCE` where the chord construction jumps over it
+        (the path comes back within L of a joint): then no motion ends on the goal.
 
     """
 
@@ -99,6 +104,7 @@ class Sweep:
     platform_travel: float
     exact: bool
     samples: int
+    tip_error: float = 0.0
 
 
 class _Chords:
@@ -324,8 +330,9 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
                      min_body_clearance=motion.min_body_clearance,
                      platform_ok=motion.platform_ok, feed_end=motion.feed_end,
                      platform_travel=motion.platform_travel, exact=False,
-                     samples=int(motion.psi.size))
+                     samples=int(motion.psi.size), tip_error=motion.tip_error)
     end = ext.params_at(feed_end)                                    # s_i(feed_end), N+1
+    tip_error = abs(float(end[-1]) - ext.total)
     link_parts = _union([(i * length, max(i * length, float(end[i]))) for i in range(n)])
     psi_parts = _union([(j * length, max(j * length, float(end[j])))
                         for j in range(n - 1)])
@@ -350,7 +357,7 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
                      max_psi_joint=(tails if at_h[best] else heads)[:, best].copy(),
                      min_body_clearance=math.nan,
                      platform_ok=True, feed_end=float(feed_end), platform_travel=float(travel),
-                     exact=True, samples=int(len(s)))
+                     exact=True, samples=int(len(s)), tip_error=tip_error)
     # Kinks of g and h: s, n(s) or n(n(s)) on a vertex (the preimages of the vertices).
     vertex = ext.cum[1:-1]
     once = chords.preimages(vertex)
@@ -388,4 +395,5 @@ def sweep_limits(path: Any, arm: ArmModel = ArmModel(), straight_length: float =
     return Sweep(max_psi_deg=float(np.degrees(key[best])),
                  max_psi_joint=(tails if at_h[best] else heads)[:, best].copy(),
                  min_body_clearance=clearance, platform_ok=True, feed_end=float(feed_end),
-                 platform_travel=float(travel), exact=True, samples=int(len(s)))
+                 platform_travel=float(travel), exact=True, samples=int(len(s)),
+                 tip_error=tip_error)

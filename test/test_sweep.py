@@ -2,10 +2,10 @@
 
 import math
 
-from mpemda_ros import follow, sweep
+from mpemda_ros import follow, invariants, scene_families, sweep
 from mpemda_ros.pipeline import plan
 from mpemda_ros.problem import PlannerConfig, PlanningProblem
-from mpemda_ros.scene import Scene, Sphere
+from mpemda_ros.scene import Scene, scene_from_dict, Sphere
 import numpy as np
 import pytest
 
@@ -245,3 +245,37 @@ def test_straight_run_samples_do_not_change_max_psi(paper_scene):
         if full.max_psi_deg > 0.0:      # (a straight path has its 0 everywhere)
             assert np.array_equal(lean.max_psi_joint, full.max_psi_joint)
         assert lean.samples < full.samples or not lean.exact
+
+
+def test_a_motion_whose_tip_jumps_over_the_goal_is_not_feasible():
+    # Found by bench_scenes: on paper-family seed 53 ES3 n = 1.2 reaches the goal and meets
+    # the three constraints of Eq. 8, but its motion jumps over the goal (the tip parameter
+    # leaps from before to beyond it within one feed step), so no motion ends on it and
+    # invariants.check_plan rejected the path. The independent truth: the sampled motion
+    # of follow.compute_motion ends 0.1 m from the goal.
+    scene = scene_from_dict(scene_families.generate('paper', 53))
+    config = PlannerConfig.from_flat(variant='ES3', n=1.2, fallback=False)
+    problem = PlanningProblem.from_scene(scene, config)
+    result = plan(problem)
+    motion = follow.compute_motion(result.path, ARM, problem.straight_length)
+    assert motion.tip_error > 0.05 and not motion.continuous
+    chords = sweep.sweep_limits(result.path, ARM, problem.straight_length)
+    assert chords.tip_error > 0.05
+    assert result.status.value == 'LIMIT_VIOLATED'
+    assert 'the tip jumps past it' in result.reason
+    assert not result.metrics.feasible and result.metrics.J == 0.0
+    # The node's fallback finds a path whose motion does end on the goal.
+    rescued = plan(PlanningProblem.from_scene(scene, config.replace(fallback=True,
+                                                                    time_budget=600.0)))
+    assert rescued.succeeded
+    motion = follow.compute_motion(rescued.path, ARM, problem.straight_length)
+    assert invariants.check_plan(problem, rescued, motion) == []
+    assert sweep.sweep_limits(rescued.path, ARM, 7.0).tip_error <= follow.TIP_TOLERANCE
+
+
+def test_tip_error_of_the_sweep_is_zero_where_the_motion_ends_on_the_goal(paper_scene):
+    for path in _planner_paths(paper_scene):
+        chords = sweep.sweep_limits(path, ARM, 7.0)
+        motion = follow.compute_motion(path, ARM, 7.0)
+        assert motion.tip_error <= follow.TIP_TOLERANCE
+        assert chords.tip_error <= follow.TIP_TOLERANCE
