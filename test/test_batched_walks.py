@@ -159,11 +159,17 @@ def test_cancel_before_the_first_step():
     assert [r.steps for r in results] == [0, 0]
 
 
-def test_batched_frames_equal_the_single_frame():
+def test_batched_frames_are_rotations_onto_their_axes():
+    # frame_from_axis is frames_from_axes of one axis (one rule): the truth is the property,
+    # a proper rotation whose third column is the unit axis.
     rng = np.random.default_rng(3)
     axes = np.vstack([rng.normal(size=(200, 3)), np.eye(3), -np.eye(3), [[0.95, 0.2, 0.0]]])
     frames = selection.frames_from_axes(axes)
-    for axis, frame in zip(axes, frames):
+    unit = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    assert np.allclose(frames[:, :, 2], unit, atol=1e-15)
+    assert np.allclose(np.einsum('kji,kjl->kil', frames, frames), np.eye(3), atol=1e-14)
+    assert np.allclose(np.linalg.det(frames), 1.0, atol=1e-14)
+    for axis, frame in zip(axes[::20], frames[::20]):
         assert np.array_equal(frame, selection.frame_from_axis(axis))
     local = np.broadcast_to(selection.cap_local(0.4, 50), (len(axes), 51, 3))
     rotated = selection.rotate_local(local, axes)
