@@ -271,7 +271,12 @@ def test_get_plan_does_not_block_the_topics(monkeypatch):
             entered.set()
             assert release.wait(3 * TIMEOUT)
         return real(problem, cancel)
-    with planner_in_process(executor_class=MultiThreadedExecutor) as (planner, client):
+    # The arm does not move (execution.auto_start false): the goal is planned from the start
+    # pose, whatever the load makes of the time before it arrives (on a moving arm it would
+    # be a continuation of a prefix that depends on that time).
+    with planner_in_process(executor_class=MultiThreadedExecutor,
+                            parameter_overrides={'execution.auto_start': False}) \
+            as (planner, client):
         monkeypatch.setattr(core, 'plan', held)
         assert client.plan_client.wait_for_service(timeout_sec=TIMEOUT)
         default_goal = [20.0, 0.0, 0.0]
