@@ -36,7 +36,8 @@ if ROOT not in sys.path:
 RESULTS_DIR = os.path.join(ROOT, 'bench', 'results')
 PAPER_SCENE = os.path.join(ROOT, 'config', 'paper_scene.yaml')
 #: The order of the sections in the combined README.
-ORDER = ('planning', 'peers', 'scenes', 'latency', 'cloud', 'scaling', 'profile', 'distance')
+ORDER = ('planning', 'peers', 'scenes', 'latency', 'motion', 'cloud', 'scaling', 'profile',
+         'distance')
 
 
 # ---------------------------------------------------------------------------------------

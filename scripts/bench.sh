@@ -26,7 +26,7 @@ done
 echo "ROS_DOMAIN_ID=$ROS_DOMAIN_ID; load average: $(cut -d' ' -f1-3 /proc/loadavg)"
 status=0
 started=$(date +%s)
-for name in distance planning peers scenes latency cloud scaling profile; do
+for name in distance planning peers scenes latency cloud scaling profile motion; do
   echo
   echo "=== bench/bench_$name.py ${args[*]:-} ==="
   t0=$(date +%s)

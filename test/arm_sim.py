@@ -145,6 +145,37 @@ def load_log(filename: str) -> dict:
     return log
 
 
+def blocked_status(log: dict, t: float) -> Optional[dict]:
+    """Return the first planner status at or after ``t`` that says holding or retracting."""
+    for d in log['diagnostics']:
+        if d['t'] >= t and d['message'].startswith(('holding: ', 'retracting: ')):
+            return d
+    return None
+
+
+def goal_reached(log: dict, t: float) -> Optional[float]:
+    """Return the time of the first setpoint after ``t`` with the tip on the goal, or None."""
+    goal = log['paths'][-1]['points'][-1]
+    for sp in log['setpoints']:
+        if sp['t'] >= t and np.linalg.norm(sp['joints'][-1] - goal) <= GOAL_TOLERANCE:
+            return sp['t']
+    return None
+
+
+def event_outcome(log: dict, event: dict) -> Tuple[str, Optional[dict]]:
+    """
+    Return how an event ended: ('goal' | 'holding' | 'retracting' | 'open', status).
+
+    The first of the tip reaching the goal and a status that says holding or retracting
+    after the event (that status, or None); 'open' when neither came before the log ends.
+    """
+    blocked = blocked_status(log, event['t'])
+    reached = goal_reached(log, event['t'])
+    if blocked is not None and (reached is None or blocked['t'] < reached):
+        return blocked['message'].split(':')[0], blocked
+    return ('goal' if reached is not None else 'open'), None
+
+
 def _jsonable(value):
     if isinstance(value, np.ndarray):
         return value.tolist()
@@ -302,9 +333,10 @@ class ArmSim:
         with self.cond:
             played = [sp for sp in self.log['setpoints'][-200:]
                       if sp['t'] <= t - self.opts.feedback_lag]
-            if not played:
-                return
-            feed = float(played[-1]['positions'][0])
+            # Before the first setpoint the arm is in its initial pose, straight behind
+            # the start point (base_feed = start_x - N L).
+            feed = float(played[-1]['positions'][0]) if played else \
+                self.opts.start[0] - self.opts.num_links * self.opts.link_length
             self.log['feedback'].append({'t': t, 'feed': feed})
         msg = JointState(name=['base_feed'], position=[feed])
         msg.header.stamp = self.node.get_clock().now().to_msg()

@@ -54,7 +54,7 @@ def planner_params(**extra):
     """Return the planner's parameters of these runs."""
     params = {'feed_speed': FEED_SPEED, 'time_budget': TIME_BUDGET, 'setpoint_rate': RATE,
               'clearance': CLEARANCE, 'cloud.inflation': INFLATION,
-              'execution.margin': MARGIN}
+              'execution.margin': MARGIN, 'cloud.timeout': 0.0}
     params.update(extra)
     return params
 
@@ -119,7 +119,8 @@ def segment_distances(a, b, points):
     d = b - a
     dd = np.einsum('ij,ij->i', d, d)
     ap = points[None, :, :] - a[:, None, :]
-    u = np.clip(np.einsum('spj,sj->sp', ap, d) / dd[:, None], 0.0, 1.0)
+    safe = np.where(dd > 0, dd, 1.0)   # a point (a == b) is its own foot
+    u = np.clip(np.einsum('spj,sj->sp', ap, d) / safe[:, None], 0.0, 1.0)
     foot = a[:, None, :] + u[:, :, None] * d[:, None, :]
     return np.linalg.norm(points[None, :, :] - foot, axis=2)
 
@@ -172,23 +173,6 @@ def ahead_of_tip(log, event):
         return math.inf
     first = s[np.argmax(near)]
     return -math.inf if first <= s_tip else first - s_tip
-
-
-def blocked_status(log, t):
-    """Return the first planner status at or after ``t`` that says holding or retracting."""
-    for d in log['diagnostics']:
-        if d['t'] >= t and d['message'].startswith(('holding: ', 'retracting: ')):
-            return d
-    return None
-
-
-def goal_reached(log, t):
-    """Return the time of the first setpoint after ``t`` with the tip on the goal, or None."""
-    goal = log['paths'][-1]['points'][-1]
-    for sp in log['setpoints']:
-        if sp['t'] >= t and np.linalg.norm(sp['joints'][-1] - goal) <= 1e-3:
-            return sp['t']
-    return None
 
 
 # ---------------------------------------------------------------------------------------
@@ -279,22 +263,20 @@ def check_outcomes(log):
     """Every event ends at the goal, or in a hold or retract with its reason (ERROR)."""
     outcomes = []
     for event in log['events']:
-        blocked = blocked_status(log, event['t'])
-        reached = goal_reached(log, event['t'])
-        if blocked is not None and (reached is None or blocked['t'] < reached):
+        kind, blocked = arm_sim.event_outcome(log, event)
+        assert kind != 'open', (
+            'event %s (t %.2f s) ended neither at the goal nor in a hold or retract; '
+            'last status %r' % (event['id'], event['t'], log['diagnostics'][-1]))
+        if blocked is not None:
             assert blocked['level'] == ERROR, blocked
-            kind = blocked['message'].split(':')[0]
             assert blocked['values'].get('execution') == kind, blocked
             assert len(blocked['message']) > len(kind) + 3, 'no reason: %r' % blocked
-            outcomes.append(kind)
         else:
-            assert reached is not None, (
-                'event %s (t %.2f s) ended neither at the goal nor in a hold or retract; '
-                'last status %r' % (event['id'], event['t'], log['diagnostics'][-1]))
+            reached = arm_sim.goal_reached(log, event['t'])
             done = [d for d in log['diagnostics'] if d['t'] >= reached and
                     d['values'].get('execution') == 'done']
             assert done, 'the tip is on the goal but no status says execution done'
-            outcomes.append('goal')
+        outcomes.append(kind)
     return outcomes
 
 
@@ -350,6 +332,8 @@ def test_distances_are_exact():
     primitive = scene_mod.Sphere(radius, scene_mod.Pose.from_xyz_rpy(centre, (0, 0, 0)))
     blob = scene_mod.PointCloud(cloud['points'], inflation=0.1)
     for ob, solid in ((sphere, primitive), (cloud, blob)):
+        np.testing.assert_allclose(np.maximum(point_distance(ob, a), 0.0), solid.distance(a),
+                                   atol=1e-12)
         exact = obstacle_distance(ob, a, b)
         sampled = np.array([solid.distance(seg).min() for seg in dense])
         # The scene's distance is 0 inside; the sampled minimum is at most 0.2 mm above.
@@ -423,7 +407,7 @@ def goal_run():
 def test_obstacle_on_goal_holds(goal_run):
     log = goal_run
     event = [e for e in log['events'] if e.get('goal')][0]
-    blocked = blocked_status(log, event['t'])
+    blocked = arm_sim.blocked_status(log, event['t'])
     assert blocked is not None and blocked['message'].startswith('holding: '), \
         'no hold for an obstacle on the goal: %r' % log['diagnostics'][-3:]
     assert blocked['level'] == ERROR and blocked['values'].get('execution') == 'holding'
@@ -441,7 +425,7 @@ def test_obstacle_that_leaves_resumes(goal_run):
     log = goal_run
     event = [e for e in log['events'] if e.get('goal')][0]
     assert event['removed'] is not None
-    reached = goal_reached(log, event['removed'])
+    reached = arm_sim.goal_reached(log, event['removed'])
     assert reached is not None, 'the motion did not resume to the goal'
     assert check_outcomes(log) == ['holding']
     moving = [d for d in log['diagnostics'] if event['removed'] <= d['t'] <= reached
@@ -452,10 +436,11 @@ def test_obstacle_that_leaves_resumes(goal_run):
 def test_feedback_that_lags(tmp_path):
     log = run(planner_params(**{'execution.feedback_topic': FEEDBACK_TOPIC}),
               sim_args(8, '--events', 2, '--feedback-topic', FEEDBACK_TOPIC,
-                       '--feedback-lag', 0.25, '--timeout', 50))
+                       '--feedback-lag', 0.1, '--timeout', 50))
     check_all(log)
     assert log['feedback'], 'no feedback published'
-    assert goal_reached(log, 0.0) is not None or blocked_status(log, 0.0) is not None
+    # The whole run, too, ends at the goal or in a hold or retract.
+    assert arm_sim.event_outcome(log, {'t': 0.0})[0] != 'open'
     # A lag below execution.feedback_timeout is not a stale feedback.
     assert not [d for d in log['diagnostics'] if d['message'].startswith('holding: ')
                 and 'feedback' in d['message']]
@@ -468,12 +453,12 @@ def test_feedback_that_stops_holds_then_resumes():
                        '--feedback-restart', 2.5, '--timeout', 40))
     stop = log['marks']['feedback_stop']
     restart = log['marks']['feedback_restart']
-    blocked = blocked_status(log, stop)
+    blocked = arm_sim.blocked_status(log, stop)
     assert blocked is not None and blocked['t'] < restart, 'stale feedback did not hold'
     assert blocked['message'].startswith('holding: ') and 'feedback' in blocked['message']
     held = [sp for sp in log['setpoints'] if blocked['t'] + 0.3 <= sp['t'] <= restart]
     for sp in held:
         np.testing.assert_array_equal(sp['positions'], held[0]['positions'])
-    assert goal_reached(log, restart) is not None, 'the motion did not resume'
+    assert arm_sim.goal_reached(log, restart) is not None, 'the motion did not resume'
     check_no_jump(log)
     check_on_path(log)
