@@ -166,14 +166,24 @@ def event_outcome(log: dict, event: dict) -> Tuple[str, Optional[dict]]:
     """
     Return how an event ended: ('goal' | 'holding' | 'retracting' | 'open', status).
 
-    The first of the tip reaching the goal and a status that says holding or retracting
-    after the event (that status, or None); 'open' when neither came before the log ends.
+    The first, after the event, of the tip reaching the goal and a hold or retract that
+    persisted: the planner's last status before the sim removed the obstacles (or before
+    the log ends) says holding or retracting; that status (its message has the reason) is
+    returned with it. A hold that the planner ends by itself with a new path is not an end.
+    'open' when neither came before the log ends.
     """
-    blocked = blocked_status(log, event['t'])
-    reached = goal_reached(log, event['t'])
-    if blocked is not None and (reached is None or blocked['t'] < reached):
-        return blocked['message'].split(':')[0], blocked
-    return ('goal' if reached is not None else 'open'), None
+    t = event['t']
+    reached = goal_reached(log, t)
+    removals = sorted({e['removed'] for e in log['events']
+                       if e.get('removed') is not None and e['removed'] >= t})
+    for until in removals + [math.inf]:
+        if reached is not None and reached < until:
+            return 'goal', None
+        states = [d for d in log['diagnostics'] if t <= d['t'] <= until and
+                  'execution' in d['values']]
+        if states and states[-1]['message'].startswith(('holding: ', 'retracting: ')):
+            return states[-1]['message'].split(':')[0], states[-1]
+    return 'open', None
 
 
 def _jsonable(value):
@@ -549,9 +559,13 @@ class ArmSim:
         if blocked is not None:
             event['blocked'] = blocked['t']
 
-    def after_block(self) -> None:
+    def after_block(self, event: dict) -> None:
         """Watch a hold for ``--hold-time`` s, then remove the obstacles and wait to resume."""
         time.sleep(self.opts.hold_time)
+        before = event['paths_before']
+        if event['new_path'] is None and len(self.log['paths']) > before:
+            # The planner found a continuation while the arm held.
+            event['new_path'] = self.log['paths'][before]['t']
         if self.opts.keep_blocking:
             return
         self.clear_obstacles()
@@ -579,7 +593,7 @@ class ArmSim:
             done += 1
             self.resolve(event, 8.0)
             if event['blocked'] is not None:
-                self.after_block()
+                self.after_block(event)
 
     def goal_obstacle(self) -> None:
         """Put a sphere on the goal mid-motion; after the hold is watched, take it away."""
@@ -596,7 +610,7 @@ class ArmSim:
         self.add_obstacle(event)
         self.resolve(event, 8.0)
         if event['blocked'] is not None:
-            self.after_block()
+            self.after_block(event)
 
     def run(self) -> int:
         """Run the scenario; return the exit code (0, or 2 when the planner never came)."""

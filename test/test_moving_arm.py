@@ -195,10 +195,20 @@ def check_no_jump(log):
 
 
 def check_on_path(log):
-    """Every played joint lies on the path being executed (the newest or the one before)."""
+    """
+    Check that every played joint lies on the path being executed.
+
+    That is the newest path, the one before (a retract along the old motion, setpoints of
+    the old plan in flight) or the next one within 0.5 s (the path and the setpoints are
+    two topics: their messages may arrive in either order).
+    """
+    paths = log['paths']
     for sp in log['setpoints']:
         k = path_at(log, sp['t'])
-        candidates = [extended(log['paths'][i]['points']) for i in {k, max(k - 1, 0)}]
+        near = {max(k - 1, 0), k}
+        if k + 1 < len(paths) and paths[k + 1]['t'] <= sp['t'] + 0.5:
+            near.add(k + 1)
+        candidates = [extended(paths[i]['points']) for i in near]
         off = min(max(arm_sim.project_to_path(path, j)[1] for j in sp['joints'])
                   for path in candidates)
         assert off <= ON_PATH, 'a played joint is %.3g m off its path at t %.2f s' % (
@@ -268,6 +278,7 @@ def check_outcomes(log):
             'event %s (t %.2f s) ended neither at the goal nor in a hold or retract; '
             'last status %r' % (event['id'], event['t'], log['diagnostics'][-1]))
         if blocked is not None:
+            # The status of a persisting hold or retract: ERROR, the state, and why.
             assert blocked['level'] == ERROR, blocked
             assert blocked['values'].get('execution') == kind, blocked
             assert len(blocked['message']) > len(kind) + 3, 'no reason: %r' % blocked
