@@ -38,12 +38,9 @@ RATE = 20.0
 #: The stopping distance feed_speed * (time_budget + margin) of the contract.
 STOP = FEED_SPEED * (TIME_BUDGET + MARGIN)
 MIN_EVENTS = 30
-#: Joint speed over feed speed: at most 1.46 on the paper path (follow.compute_motion at
-#: 1 cm of feed); a jump (a stream restarted at the initial pose) is metres.
-JUMP_FACTOR = 2.0
-#: The motion's own sampling: a setpoint is a frame of the sampled motion, not the exact
-#: pose at its time.
-SAMPLING = 0.05
+#: The trajectory's feed sampling (one point per 0.02 m of feed): a setpoint is a frame of
+#: the sampled motion, not the exact pose at its time.
+FEED_SAMPLING = 0.02
 #: The played joints are on their path (the chord model is exact on a polyline).
 ON_PATH = 1e-5
 FEEDBACK_TOPIC = 'arm_feedback'
@@ -179,40 +176,80 @@ def ahead_of_tip(log, event):
 # The checks, on one log
 # ---------------------------------------------------------------------------------------
 
-def check_no_jump(log):
-    """Between successive setpoints no joint moves more than the feed allows."""
-    sps = log['setpoints']
-    assert len(sps) > 10, 'no stream'
-    worst = 0.0
-    for prev, cur in zip(sps, sps[1:]):
-        dt = max((cur['stamp'] - prev['stamp']) * 1e-9, 1.0 / RATE)
-        step = float(np.linalg.norm(cur['joints'] - prev['joints'], axis=1).max())
-        bound = JUMP_FACTOR * FEED_SPEED * dt + SAMPLING
-        assert step <= bound, 'setpoint jump of %.3f m (bound %.3f m) at t %.2f s' % (
-            step, bound, cur['t'])
-        worst = max(worst, step / bound)
-    return worst
+def newest_path(log, t):
+    """
+    Return the index of the newest path a setpoint received at ``t`` may belong to.
+
+    The newest path received, or the next one if it came within 0.5 s (the path and the
+    setpoints are two topics: their messages may arrive in either order).
+    """
+    k = path_at(log, t)
+    if k + 1 < len(log['paths']) and log['paths'][k + 1]['t'] <= t + 0.5:
+        k += 1
+    return k
+
+
+def on_path(joints, path):
+    """Return whether every joint lies on the (extended) path, in path order."""
+    arcs, offs = zip(*(arm_sim.project_to_path(path, j) for j in joints))
+    return max(offs) <= ON_PATH and bool(np.all(np.diff(arcs) > 0))
+
+
+def executed_paths(log):
+    """
+    Return the path each setpoint was played on: the newest one its pose lies on.
+
+    The arm may stay on an older path after a newer one came (a retract along the old
+    motion back to the junction of the new one, setpoints of the old plan in flight), but
+    it never goes back to a path older than the one it was on: the candidates of a setpoint
+    run from the previous setpoint's path to :func:`newest_path`. Asserts that each pose
+    lies on one of them (every joint on the path, in path order).
+    """
+    paths = [extended(p['points']) for p in log['paths']]
+    executed = []
+    current = 0
+    for sp in log['setpoints']:
+        on = [k for k in range(current, newest_path(log, sp['t']) + 1)
+              if on_path(sp['joints'], paths[k])]
+        assert on, 'the played arm at t %.2f s is on none of paths %d-%d' % (
+            sp['t'], current, newest_path(log, sp['t']))
+        current = on[-1]
+        executed.append(on)
+    return executed
 
 
 def check_on_path(log):
-    """
-    Check that every played joint lies on the path being executed.
+    """Check that every played pose lies on a path being executed (:func:`executed_paths`)."""
+    return executed_paths(log)
 
-    That is the newest path, the one before (a retract along the old motion, setpoints of
-    the old plan in flight) or the next one within 0.5 s (the path and the setpoints are
-    two topics: their messages may arrive in either order).
+
+def check_no_jump(log):
     """
-    paths = log['paths']
-    for sp in log['setpoints']:
-        k = path_at(log, sp['t'])
-        near = {max(k - 1, 0), k}
-        if k + 1 < len(paths) and paths[k + 1]['t'] <= sp['t'] + 0.5:
-            near.add(k + 1)
-        candidates = [extended(paths[i]['points']) for i in near]
-        off = min(max(arm_sim.project_to_path(path, j)[1] for j in sp['joints'])
-                  for path in candidates)
-        assert off <= ON_PATH, 'a played joint is %.3g m off its path at t %.2f s' % (
-            off, sp['t'])
+    Check that successive setpoints are one step of one follow-the-leader motion apart.
+
+    The platform moves at most ``feed_speed`` times the time between the two setpoints
+    (plus the motion's feed sampling), and both poses lie on one path (every joint on it,
+    in order). Follow-the-leader puts the joints where the path and the feed say, so the
+    whole arm then moves continuously; a joint may still move faster than the platform
+    where the path turns (up to 3 times on the detours of these runs), so the largest joint
+    step is returned, not bounded.
+    """
+    sps = log['setpoints']
+    assert len(sps) > 10, 'no stream'
+    executed = executed_paths(log)
+    worst = 0.0
+    for i in range(1, len(sps)):
+        prev, cur = sps[i - 1], sps[i]
+        dt = max((cur['stamp'] - prev['stamp']) * 1e-9, 1.0 / RATE)
+        feed_step = abs(cur['positions'][0] - prev['positions'][0])
+        bound = FEED_SPEED * dt + FEED_SAMPLING + 1e-9
+        assert feed_step <= bound, 'the platform jumped %.3f m (bound %.3f m) at t %.2f s' % (
+            feed_step, bound, cur['t'])
+        assert set(executed[i - 1]) & set(executed[i]), (
+            'successive setpoints at t %.2f and %.2f s lie on no common path' % (
+                prev['t'], cur['t']))
+        worst = max(worst, float(np.linalg.norm(cur['joints'] - prev['joints'], axis=1).max()))
+    return worst
 
 
 def check_clear(log):
@@ -241,30 +278,29 @@ def check_clear(log):
 
 
 def check_prefix(log):
-    """Check that a new path received while moving equals the old one up to the arm."""
-    motion = log['marks'].get('motion', 0.0)
+    """
+    Check that each new path the arm moves onto equals the old one along the prefix kept.
+
+    Where the arm first lies on the new path (:func:`executed_paths`), the old and the new
+    path must be the same from the start point to the played tip on the old path, which
+    is the committed prefix: the tip when the continuation starts ahead of it, the
+    junction the arm retracted to otherwise. Returns how many switches were compared.
+    """
+    executed = executed_paths(log)
     compared = 0
-    for k in range(1, len(log['paths'])):
-        old, new = log['paths'][k - 1], log['paths'][k]
-        if new['t'] < motion:
+    for i in range(1, len(executed)):
+        old, new = max(executed[i - 1]), max(executed[i])
+        if new == old:
             continue
-        old_pts = extended(old['points'])
-        new_pts = extended(new['points'])
-        until = log['paths'][k + 1]['t'] if k + 1 < len(log['paths']) else math.inf
-        # The arm's tip on the old path when the new one came, and as far back as it
-        # retracted along the old path before it went on along the new one.
-        s_req = arm_sim.project_to_path(old_pts, setpoint_at(log, new['t'])['joints'][-1])[0]
-        for sp in log['setpoints']:
-            if new['t'] <= sp['t'] < until:
-                s, off = arm_sim.project_to_path(old_pts, sp['joints'][-1])
-                if off <= ON_PATH:
-                    s_req = min(s_req, s)
-        for s in np.arange(0.0, s_req, 0.05):
+        old_pts = extended(log['paths'][old]['points'])
+        new_pts = extended(log['paths'][new]['points'])
+        s_tip = arm_sim.project_to_path(old_pts, log['setpoints'][i]['joints'][-1])[0]
+        for s in np.append(np.arange(0.0, s_tip, 0.05), s_tip):
             p = arm_sim.point_at_arc(old_pts, s)
             s_new, off = arm_sim.project_to_path(new_pts, p)
             assert off <= 1e-6 and abs(s_new - s) <= 1e-6, (
                 'path %d differs from path %d at arc %.2f m of the committed %.2f m '
-                '(off by %.3g m)' % (k, k - 1, s, s_req, off))
+                '(off by %.3g m)' % (new, old, s, s_tip, off))
         compared += 1
     return compared
 
