@@ -18,7 +18,7 @@ leaves again (resume), and closed-loop feedback that lags or stops.
 import math
 
 import arm_sim
-from mpemda_ros import follow
+from mpemda_ros import follow, pipeline
 from mpemda_ros import scene as scene_mod
 import numpy as np
 import pytest
@@ -312,7 +312,7 @@ def check_outcomes(log):
         kind, blocked = arm_sim.event_outcome(log, event)
         assert kind != 'open', (
             'event %s (t %.2f s) ended neither at the goal nor in a hold or retract; '
-            'last status %r' % (event['id'], event['t'], log['diagnostics'][-1]))
+            'last status %r' % (event['id'], event['t'], log['diagnostics'][-1:]))
         if blocked is not None:
             # The status of a persisting hold or retract: ERROR, the state, and why.
             assert blocked['level'] == ERROR, blocked
@@ -389,6 +389,94 @@ def test_distances_are_exact():
                                arm_sim.sphere_blob(np.zeros(3), 0.6, 50))
     assert np.allclose(np.linalg.norm(arm_sim.sphere_blob(centre, 0.6, 50) - centre, axis=1),
                        0.6)
+
+
+# ---------------------------------------------------------------------------------------
+# The checks fail on the faults they are for (synthetic logs, no DDS)
+# ---------------------------------------------------------------------------------------
+
+def _synthetic_log(path, feeds, t0=0.0):
+    """Return a log of the motion of ``path`` played at ``feeds`` (20 Hz from ``t0``)."""
+    motion = follow.compute_motion(path, feed_step=0.02)
+    log = {'paths': [{'t': t0 - 0.5, 'stamp': 0, 'points': path}], 'setpoints': [],
+           'events': [], 'diagnostics': [], 'marks': {'motion': t0}, 'idle': []}
+    append_played(log, motion, feeds, t0)
+    return log, motion
+
+
+def append_played(log, motion, feeds, t0):
+    """Append setpoints of ``motion`` at ``feeds`` (its frames at or below), 20 Hz from t0."""
+    for k, feed in enumerate(feeds):
+        i = max(int(np.searchsorted(motion.feeds, feed, side='right')) - 1, 0)
+        t = t0 + k / RATE
+        log['setpoints'].append({'t': t, 'stamp': int(t * 1e9),
+                                 'positions': motion.positions[i],
+                                 'joints': motion.joints[i]})
+
+
+@pytest.fixture(scope='module')
+def planned(paper_problem):
+    """Return the paper plan's path (the pipeline's) and a detour that leaves it at 12 m."""
+    path = pipeline.plan(paper_problem).path
+    arcs = arm_sim.arc_lengths(path)
+    k = int(np.searchsorted(arcs, 12.0))
+    detour = path.copy()
+    detour[k + 1:-1] += [0.0, 0.0, 0.3]
+    return path, detour, arcs[k]
+
+
+def test_checks_pass_a_clean_motion(planned):
+    path, detour, _ = planned
+    log, _ = _synthetic_log(path, np.arange(0.0, 12.0, FEED_SPEED / RATE))
+    assert check_no_jump(log) > 0
+    assert check_prefix(log) == 0
+    # Onto the detour while the tip is still before where it leaves the path.
+    log['paths'].append({'t': log['setpoints'][-1]['t'], 'stamp': 0, 'points': detour})
+    append_played(log, follow.compute_motion(detour, feed_step=0.02),
+                  np.arange(12.0, 14.0, FEED_SPEED / RATE), log['setpoints'][-1]['t'] + 0.05)
+    check_no_jump(log)
+    assert check_prefix(log) == 1
+
+
+def test_checks_catch_a_restarted_stream(planned):
+    path, _, _ = planned
+    feeds = np.arange(0.0, 12.0, FEED_SPEED / RATE)
+    log, _ = _synthetic_log(path, np.concatenate([feeds, feeds]))
+    with pytest.raises(AssertionError, match='platform jumped'):
+        check_no_jump(log)
+
+
+def test_checks_catch_a_changed_prefix(planned):
+    path, detour, leave = planned
+    feed = leave + 4.0          # the tip 4 m past where the detour leaves the path
+    log, _ = _synthetic_log(path, np.arange(0.0, feed, FEED_SPEED / RATE))
+    log['paths'].append({'t': log['setpoints'][-1]['t'], 'stamp': 0, 'points': detour})
+    append_played(log, follow.compute_motion(detour, feed_step=0.02),
+                  np.arange(feed, feed + 1.0, FEED_SPEED / RATE),
+                  log['setpoints'][-1]['t'] + 0.05)
+    with pytest.raises(AssertionError, match='no common path'):
+        check_no_jump(log)
+    with pytest.raises(AssertionError, match='differs'):
+        check_prefix(log)
+
+
+def test_checks_catch_an_obstacle_reached(planned):
+    path, _, _ = planned
+    log, _ = _synthetic_log(path, np.arange(0.0, 15.0, FEED_SPEED / RATE))
+    centre = arm_sim.point_at_arc(path, 14.0)
+    obstacle = {'type': 'sphere', 'center': centre, 'radius': 0.2, 'points': None,
+                'inflation': 0.0}
+    log['events'].append({'id': 0, 'kind': 'marker', 't': 0.0, 'obstacle': obstacle,
+                          'removed': None})
+    assert ahead_of_tip(log, log['events'][0]) > STOP
+    with pytest.raises(AssertionError, match='the tip came within'):
+        check_clear(log)
+    # Ends neither at the goal nor in a hold.
+    with pytest.raises(AssertionError, match='ended neither'):
+        check_outcomes(log)
+    log['diagnostics'].append({'t': 1.0, 'level': ERROR, 'message': 'holding: blocked',
+                               'values': {'execution': 'holding'}})
+    assert check_outcomes(log) == ['holding']
 
 
 # ---------------------------------------------------------------------------------------
