@@ -213,14 +213,16 @@ def executed_paths(log):
               if on_path(sp['joints'], paths[k])]
         assert on, 'the played arm at t %.2f s is on none of paths %d-%d' % (
             sp['t'], current, newest_path(log, sp['t']))
-        current = on[-1]
-        executed.append(on)
+        # A path that had not arrived yet when the pose came does not bind the next poses.
+        received = [k for k in on if k <= path_at(log, sp['t'])]
+        current = received[-1] if received else on[0]
+        executed.append((on, current))
     return executed
 
 
 def check_on_path(log):
     """Check that every played pose lies on a path being executed (:func:`executed_paths`)."""
-    return executed_paths(log)
+    executed_paths(log)
 
 
 def check_no_jump(log):
@@ -245,7 +247,7 @@ def check_no_jump(log):
         bound = FEED_SPEED * dt + FEED_SAMPLING + 1e-9
         assert feed_step <= bound, 'the platform jumped %.3f m (bound %.3f m) at t %.2f s' % (
             feed_step, bound, cur['t'])
-        assert set(executed[i - 1]) & set(executed[i]), (
+        assert set(executed[i - 1][0]) & set(executed[i][0]), (
             'successive setpoints at t %.2f and %.2f s lie on no common path' % (
                 prev['t'], cur['t']))
         worst = max(worst, float(np.linalg.norm(cur['joints'] - prev['joints'], axis=1).max()))
@@ -281,20 +283,24 @@ def check_prefix(log):
     """
     Check that each new path the arm moves onto equals the old one along the prefix kept.
 
-    Where the arm first lies on the new path (:func:`executed_paths`), the old and the new
-    path must be the same from the start point to the played tip on the old path, which
-    is the committed prefix: the tip when the continuation starts ahead of it, the
-    junction the arm retracted to otherwise. Returns how many switches were compared.
+    Where the arm goes over to the new path (:func:`executed_paths`), the old and the new
+    path must be the same from the start point to the tip of the pose that goes over (on
+    both paths), which is the committed prefix: the tip when the continuation starts ahead
+    of it, the junction the arm retracted to otherwise. Returns how many switches were
+    compared.
     """
     executed = executed_paths(log)
     compared = 0
     for i in range(1, len(executed)):
-        old, new = max(executed[i - 1]), max(executed[i])
+        old, new = executed[i - 1][1], executed[i][1]
         if new == old:
             continue
         old_pts = extended(log['paths'][old]['points'])
         new_pts = extended(log['paths'][new]['points'])
-        s_tip = arm_sim.project_to_path(old_pts, log['setpoints'][i]['joints'][-1])[0]
+        # The first pose on the new path if it is on the old one too (the arm retracted
+        # to the junction or is still behind it), else the last pose on the old path.
+        pose = i if old in executed[i][0] else i - 1
+        s_tip = arm_sim.project_to_path(old_pts, log['setpoints'][pose]['joints'][-1])[0]
         for s in np.append(np.arange(0.0, s_tip, 0.05), s_tip):
             p = arm_sim.point_at_arc(old_pts, s)
             s_new, off = arm_sim.project_to_path(new_pts, p)
