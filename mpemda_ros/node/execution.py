@@ -322,7 +322,8 @@ class Execution:
         with self.lock:
             if not self.blocked():
                 return 'OK', ''
-            return 'ERROR', '%s: %s' % (self.state, self.reason())
+            doing = RETRACTING if self.state == RETRACTING else HOLDING
+            return 'ERROR', '%s: %s' % (doing, self.reason())
 
     def values(self) -> Dict[str, object]:
         """Return the diagnostics values ``execution``, ``feed`` and the reason."""
@@ -489,7 +490,9 @@ class Execution:
 
         The feed moves toward where the clock (open loop) or the measured feed (closed
         loop) puts it, by at most ``feed_speed / setpoint_rate``; with a ``scene`` (the
-        latest, identified by ``scene_key``) the guard may hold the arm first.
+        latest, identified by ``scene_key``) the guard may hold the arm first. Closed loop,
+        nothing is commanded before the first feedback (None), and stale feedback holds
+        the last setpoint.
         :attr:`changed` tells whether the state or its reason changed.
         """
         with self.lock:
@@ -497,6 +500,9 @@ class Execution:
                 return None
             before = (self.state, self.reason())
             self._check_feedback(now)
+            if self.config.closed_loop and self._measured is None:
+                self.changed = (self.state, self.reason()) != before
+                return None     # nothing to command before the arm says where it is
             target = self._target(now)
             if scene is not None and self._started:
                 target = self._guard(scene, scene_key, target)
@@ -596,17 +602,21 @@ class Execution:
     def _guard_retract(self, scene: Any, target: float) -> float:
         """Return the next feed of a retraction, or the current one where it must stop."""
         motion, feed = self.motion, self.feed
+        first, last = frame_index(motion.feeds, target), frame_index(motion.feeds, feed)
         if self._pending is None:
-            here = nearest_obstacle(scene, motion.joints[frame_index(motion.feeds, feed)])[3]
+            # Away from an obstacle that reaches the body: until the body is clear, and
+            # never into a pose nearer to an obstacle than the one it leaves.
+            here = nearest_obstacle(scene, motion.joints[last])[3]
             if here >= self.limit:                  # the arm is clear: hold there
                 self._direction, self._inside = 1, False
                 self._checked = self._refused = None
                 return feed
-            limit = min(self.limit, here) - GUARD_SPACING
-        else:
-            limit = self.limit
-        if window_clearance(scene, motion, target, feed) >= limit:
-            return target
+            if nearest_obstacle(scene, motion.joints[first])[3] >= \
+                    min(self.limit, here) - GUARD_SPACING:
+                return target
+        elif follow.body_clearance(scene, motion.joints[first:last + 1],
+                                   spacing=GUARD_SPACING) >= self.limit:
+            return target                           # back to where a new plan continues
         self._block = 'cannot retract: the motion behind comes within the clearance ' \
             'of an obstacle'
         self._direction = 1

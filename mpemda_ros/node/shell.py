@@ -589,13 +589,13 @@ class PlannerShell:
         the setpoint goes out; when it blocks the motion the worker plans a continuation.
         After the end of the motion the final setpoint is held (re-sent).
         """
+        if not self.planning_enabled():
+            return      # an inactive managed node streams nothing: the arm is not moved
         store = self.store
         arm = store.execution
         scene, serial = self.pipeline.latest_scene()
         setpoint = arm.tick(time.monotonic(), scene, serial)
-        if setpoint is None:
-            return
-        if bool(store.settings['stream_setpoints']):
+        if setpoint is not None and bool(store.settings['stream_setpoints']):
             self._output.publish_setpoint(setpoint)
         if arm.changed:
             self._output.report_execution()
