@@ -267,6 +267,7 @@ class ArmSim:
         self.pub_goal = n.create_publisher(PoseStamped, 'goal_pose', 1)
         self.hold_client = n.create_client(Trigger, PLANNER + '/hold')
         self.resume_client = n.create_client(Trigger, PLANNER + '/resume')
+        self.replan_client = n.create_client(Trigger, PLANNER + '/replan')
         if opts.feedback_topic:
             self.pub_feedback = n.create_publisher(JointState, opts.feedback_topic, STREAM_QOS)
             n.create_timer(0.02, self._on_feedback_timer)
@@ -499,12 +500,22 @@ class ArmSim:
         return future.result() if done.wait(timeout) else None
 
     def wait_startup(self) -> bool:
-        """Wait until the planner listens and its first path is here."""
+        """
+        Wait until the planner listens and its first path is here.
+
+        A first plan that fails within a short ``time_budget`` (a cold process on a loaded
+        machine) is asked for again through ``~/replan`` every 5 s.
+        """
         deadline = time.monotonic() + self.opts.startup_timeout
+        retry = time.monotonic() + 5.0
         while time.monotonic() < deadline:
             if self.pub_obstacles.get_subscription_count() and \
                     self.pub_cloud.get_subscription_count() and self.log['paths']:
                 return True
+            if time.monotonic() > retry:
+                self.log.setdefault('replans', []).append(self.now())
+                self.call(self.replan_client, 1.0)
+                retry = time.monotonic() + 5.0
             time.sleep(0.05)
         return False
 
