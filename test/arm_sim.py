@@ -253,6 +253,7 @@ class ArmSim:
         self.markers: Dict[int, dict] = {}    # active marker obstacles by id
         self.blobs: Dict[int, dict] = {}      # active cloud obstacles by event id
         self.feedback_on = bool(opts.feedback_topic)
+        self.cloud_sent = False
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         n = self.node = rclpy.create_node('mpemda_arm_sim', context=self.context)
@@ -422,9 +423,12 @@ class ArmSim:
             markers.append(m)
         self.pub_obstacles.publish(MarkerArray(markers=markers))
         points = [ob['points'] for _, ob in sorted(self.blobs.items())]
+        if not points and not self.cloud_sent:
+            return          # no cloud yet: a marker-only run sends none
         cloud = np.concatenate(points) if points else np.array([FAR_POINT])
         self.pub_cloud.publish(conversions.xyz_to_pointcloud2(cloud, self.opts.frame,
                                                               header_stamp))
+        self.cloud_sent = True
 
     def add_obstacle(self, event: dict) -> None:
         """Make an event's obstacle active and publish the new set."""
