@@ -27,6 +27,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -708,7 +709,8 @@ def run_scenario(planner: str, params: Dict[str, object], sim_args: Sequence[str
     Run the sim, then the ``planner`` executable with ``params``; return (log, planner output).
 
     The sim starts first so that it hears the very first setpoint. The planner is stopped
-    with SIGINT once the sim has written its log.
+    with SIGINT once the sim has written its log. The run's directory (the JSON log and the
+    planner's output) is removed afterwards unless ARM_SIM_KEEP is set.
     """
     tmp = tempfile.mkdtemp(prefix='arm_sim_')
     log_file = os.path.join(tmp, 'log.json')
@@ -737,7 +739,10 @@ def run_scenario(planner: str, params: Dict[str, object], sim_args: Sequence[str
     out_file.close()
     if not os.path.exists(log_file):
         raise RuntimeError('the sim wrote no log (exit %s):\n%s' % (sim.returncode, output))
-    return load_log(log_file), output
+    log = load_log(log_file)
+    if not os.environ.get('ARM_SIM_KEEP'):
+        shutil.rmtree(tmp, ignore_errors=True)
+    return log, output
 
 
 if __name__ == '__main__':

@@ -24,8 +24,6 @@ import numpy as np
 import pytest
 from ros_helpers import NO_EXECUTABLE, planner_executable
 
-pytestmark = pytest.mark.slow
-
 N, L = 8, 2.0
 START = np.zeros(3)
 STRAIGHT = 7.0
@@ -505,30 +503,36 @@ def random_runs():
     return logs
 
 
+@pytest.mark.slow
 def test_at_least_min_events(random_runs):
     assert sum(len(log['events']) for log in random_runs) >= MIN_EVENTS
 
 
+@pytest.mark.slow
 def test_no_setpoint_jump(random_runs):
     for log in random_runs:
         check_no_jump(log)
 
 
+@pytest.mark.slow
 def test_played_arm_stays_on_its_path(random_runs):
     for log in random_runs:
         check_on_path(log)
 
 
+@pytest.mark.slow
 def test_obstacles_ahead_of_the_stop_distance_are_never_reached(random_runs):
     checked = sum(len(check_clear(log)) for log in random_runs)
     # The sim places most obstacles beyond the stopping distance: the check is not empty.
     assert checked >= MIN_EVENTS // 2
 
 
+@pytest.mark.slow
 def test_new_path_keeps_the_committed_prefix(random_runs):
     assert sum(check_prefix(log) for log in random_runs) > 0
 
 
+@pytest.mark.slow
 def test_every_event_ends_at_goal_hold_or_retract(random_runs):
     for log in random_runs:
         check_outcomes(log)
@@ -545,6 +549,7 @@ def goal_run():
                                           '--timeout', 40))
 
 
+@pytest.mark.slow
 def test_obstacle_on_goal_holds(goal_run):
     log = goal_run
     event = [e for e in log['events'] if e.get('goal')][0]
@@ -562,6 +567,7 @@ def test_obstacle_on_goal_holds(goal_run):
     check_on_path(log)
 
 
+@pytest.mark.slow
 def test_obstacle_that_leaves_resumes(goal_run):
     log = goal_run
     event = [e for e in log['events'] if e.get('goal')][0]
@@ -574,7 +580,8 @@ def test_obstacle_that_leaves_resumes(goal_run):
     assert moving, 'no status said moving again after the obstacle left'
 
 
-def test_feedback_that_lags(tmp_path):
+@pytest.mark.slow
+def test_feedback_that_lags():
     log = run(planner_params(**{'execution.feedback_topic': FEEDBACK_TOPIC}),
               sim_args(8, '--events', 2, '--feedback-topic', FEEDBACK_TOPIC,
                        '--feedback-lag', 0.1, '--timeout', 50))
@@ -587,6 +594,7 @@ def test_feedback_that_lags(tmp_path):
                 and 'feedback' in d['message']]
 
 
+@pytest.mark.slow
 def test_feedback_that_stops_holds_then_resumes():
     log = run(planner_params(**{'execution.feedback_topic': FEEDBACK_TOPIC,
                                 'execution.feedback_timeout': 0.5}),
