@@ -223,8 +223,6 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--goal-obstacle', action='store_true', help='a sphere on the goal')
     p.add_argument('--hold-time', type=float, default=1.5,
                    help='seconds a hold is watched before the obstacles are removed')
-    p.add_argument('--keep-blocking', action='store_true',
-                   help='leave the obstacles in place after a hold (the run ends holding)')
     p.add_argument('--idle-probes', type=int, default=0)
     p.add_argument('--resume', action='store_true', help='call ~/resume before the motion')
     p.add_argument('--feedback-topic', default='')
@@ -582,8 +580,6 @@ class ArmSim:
         if event['new_path'] is None and len(self.log['paths']) > before:
             # The planner found a continuation while the arm held.
             event['new_path'] = self.log['paths'][before]['t']
-        if self.opts.keep_blocking:
-            return
         self.clear_obstacles()
         self.wait(self.moving, 5.0)
 
@@ -650,9 +646,10 @@ class ArmSim:
             # Somewhere in the first half of what is left of the motion.
             time.sleep(float(self.rng.uniform(0.5, 1.5)))
             self.goal_obstacle()
-        self.wait(self.at_goal, max(0.0, deadline - time.monotonic()) if not (
-            opts.keep_blocking or opts.feedback_stop >= 0 and opts.feedback_restart < 0)
-            else 3.0)
+        # Then to the goal; a feedback that stops for good holds the arm where it is.
+        stopped_for_good = opts.feedback_stop >= 0 and opts.feedback_restart < 0
+        self.wait(self.at_goal, 3.0 if stopped_for_good else max(
+            0.0, deadline - time.monotonic()))
         self.mark('end')
         time.sleep(0.5)   # the last statuses
         return 0
