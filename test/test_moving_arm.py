@@ -580,18 +580,30 @@ def test_obstacle_that_leaves_resumes(goal_run):
     assert moving, 'no status said moving again after the obstacle left'
 
 
+@pytest.fixture(scope='module')
+def lag_run():
+    """Return a closed-loop run whose feedback lags 0.1 s (timeout 0.5 s), with 2 events."""
+    return run(planner_params(**{'execution.feedback_topic': FEEDBACK_TOPIC}),
+               sim_args(8, '--events', 2, '--feedback-topic', FEEDBACK_TOPIC,
+                        '--feedback-lag', 0.1, '--timeout', 50))
+
+
 @pytest.mark.slow
-def test_feedback_that_lags():
-    log = run(planner_params(**{'execution.feedback_topic': FEEDBACK_TOPIC}),
-              sim_args(8, '--events', 2, '--feedback-topic', FEEDBACK_TOPIC,
-                       '--feedback-lag', 0.1, '--timeout', 50))
-    check_all(log)
+def test_feedback_that_lags(lag_run):
+    log = lag_run
     assert log['feedback'], 'no feedback published'
+    check_all(log)
     # The whole run, too, ends at the goal or in a hold or retract.
     assert arm_sim.event_outcome(log, {'t': 0.0})[0] != 'open'
-    # A lag below execution.feedback_timeout is not a stale feedback.
-    assert not [d for d in log['diagnostics'] if d['message'].startswith('holding: ')
-                and 'feedback' in d['message']]
+
+
+@pytest.mark.slow
+def test_feedback_that_lags_is_not_stale(lag_run):
+    # The sim publishes at 50 Hz: a lag below execution.feedback_timeout is not stale.
+    gaps = np.diff([f['t'] for f in lag_run['feedback']])
+    assert gaps.max() < 0.5
+    stale = [d for d in lag_run['diagnostics'] if 'feedback stale' in d['message']]
+    assert not stale, stale[0]
 
 
 @pytest.mark.slow
