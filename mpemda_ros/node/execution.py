@@ -141,10 +141,16 @@ def window(motion: follow.Motion, low: float, high: float) -> np.ndarray:
     return np.asarray(motion.joints[first:last + 1])
 
 
-def window_clearance(scene: Any, motion: follow.Motion, low: float, high: float) -> float:
-    """Return the guaranteed body clearance over the feeds [low, high] of ``motion``."""
+def window_clearance(scene: Any, motion: follow.Motion, low: float, high: float,
+                     threshold: Optional[float] = None) -> float:
+    """
+    Return the guaranteed body clearance over the feeds [low, high] of ``motion``.
+
+    With ``threshold``, the bound stops being refined once it is certain to be at least
+    that (follow.body_clearance): the guard only asks whether the limit is kept.
+    """
     return float(follow.body_clearance(scene, window(motion, low, high),
-                                       spacing=GUARD_SPACING))
+                                       spacing=GUARD_SPACING, threshold=threshold))
 
 
 def nearest_obstacle(scene: Any, joints: np.ndarray) -> Tuple[str, int, np.ndarray, float]:
@@ -271,6 +277,7 @@ class Execution:
         self._checked: Optional[tuple] = None  # (scene key, motion, low, high) found clear
         self._refused: Optional[tuple] = None  # (scene key, motion, feed) found blocked
         self.changed = False                   # the state or its reason changed at a tick
+        self._last_tick: Optional[float] = None
 
     # ------------------------------------------------------------------ reads
     @property
@@ -508,7 +515,13 @@ class Execution:
             if self.motion is None:
                 return None
             before = (self.state, self.reason())
-            self._check_feedback(now)
+            # A tick two periods late: the executor was starved, and feedback that arrived
+            # meanwhile may still wait behind this callback; it does not make the feedback
+            # stale now.
+            late = self._last_tick is not None and \
+                now - self._last_tick > 2.0 / self.config.setpoint_rate
+            self._last_tick = now
+            self._check_feedback(now, late)
             if self.config.closed_loop and self._measured is None:
                 self.changed = (self.state, self.reason()) != before
                 return None     # nothing to command before the arm says where it is
@@ -520,13 +533,15 @@ class Execution:
             return Setpoint(self.motion, frame_index(self.motion.feeds, self.feed),
                             self.feed, self.plan)
 
-    def _check_feedback(self, now: float) -> None:
+    def _check_feedback(self, now: float, late: bool = False) -> None:
         config = self.config
         if not config.closed_loop:
             self._stale = ''
             return
         if self._measured is None:
             self._stale = 'no feedback yet (execution.feedback_topic)'
+        elif now - self._measured[1] > config.feedback_timeout and late and not self._stale:
+            return      # judged at the next tick on time
         elif now - self._measured[1] > config.feedback_timeout:
             self._stale = 'feedback stale: no base_feed for %.2f s (execution.' \
                 'feedback_timeout %g s)' % (now - self._measured[1], config.feedback_timeout)
@@ -582,11 +597,12 @@ class Execution:
                 refused[2] == feed:
             return feed                         # still blocked in the same scene
         span = min(max(feed + GUARD_LOOKAHEAD * config.stopping, high), motion.feed_end)
-        if window_clearance(scene, motion, feed, span) >= self.limit:
+        if window_clearance(scene, motion, feed, span, self.limit) >= self.limit:
             self._checked, self._refused = (key, motion, feed, span), None
             self._block, self._inside = '', False
             return target
-        if span > high and window_clearance(scene, motion, feed, high) >= self.limit:
+        if span > high and window_clearance(scene, motion, feed, high,
+                                            self.limit) >= self.limit:
             self._checked, self._refused = (key, motion, feed, high), None
             self._block, self._inside = '', False
             return target
@@ -626,7 +642,7 @@ class Execution:
                     min(self.limit, here) - GUARD_SPACING:
                 return target
         elif follow.body_clearance(scene, motion.joints[first:last + 1],
-                                   spacing=GUARD_SPACING) >= self.limit:
+                                   spacing=GUARD_SPACING, threshold=self.limit) >= self.limit:
             return target                           # back to where a new plan continues
         self._block = 'cannot retract: the motion behind comes within the clearance ' \
             'of an obstacle'
