@@ -302,7 +302,9 @@ def check_prefix(log):
         for s in np.append(np.arange(0.0, s_tip, 0.05), s_tip):
             p = arm_sim.point_at_arc(old_pts, s)
             s_new, off = arm_sim.project_to_path(new_pts, p)
-            assert off <= 1e-6 and abs(s_new - s) <= 1e-6, (
+            # To the precision of a pose on its path: the pose that goes over may have its
+            # tip a hair past the junction.
+            assert off <= ON_PATH and abs(s_new - s) <= ON_PATH, (
                 'path %d differs from path %d at arc %.2f m of the committed %.2f m '
                 '(off by %.3g m)' % (new, old, s, s_tip, off))
         compared += 1
