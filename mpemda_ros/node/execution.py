@@ -357,9 +357,10 @@ class Execution:
         """
         Return what a new plan must keep, or None when it may start afresh (no motion yet).
 
-        The earliest arc is the tip's arc length at the feed the arm reaches within the
-        stopping distance when it moves (the tip never moves slower along the path than
-        the platform: arc >= chord), or its arc now when it does not move.
+        The earliest arc is the tip's arc length at the feed the arm reaches after the
+        stopping distance when it moves (not the arc now plus that distance: along a bend
+        the tip can move along the path faster than the platform feeds), or its arc now
+        when it does not move.
         """
         with self.lock:
             if self.motion is None or self.path is None:
@@ -619,7 +620,9 @@ class Execution:
                 self._refused = None
         else:
             self._inside = False
-            worst = min(range(len(frames)), key=lambda i: nearest_obstacle(scene, frames[i])[3])
+            # For the message: the frame whose joints come nearest (one distance query).
+            near = scene.distance(frames.reshape(-1, 3)).reshape(frames.shape[:2])
+            worst = int(np.argmin(near.min(axis=1)))
             name, link, point, distance = nearest_obstacle(scene, frames[worst])
             self._block = 'the motion ahead brings link %d within %.3f of %s at %s ' \
                 '(clearance %.3f)' % (link, distance, name or 'an obstacle',
