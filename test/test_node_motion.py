@@ -17,6 +17,7 @@ from mpemda_ros import follow, resources
 from mpemda_ros import scene as scene_mod
 from mpemda_ros.node import execution as ex, parameters, planning
 from mpemda_ros.node.inputs import IDLE, InputStore
+import node_output
 import numpy as np
 import pytest
 from ros_helpers import (path_of, planner_in_process, sphere_marker, status_values, TIMEOUT,
@@ -29,27 +30,11 @@ ARM = follow.ArmModel(num_links=8, link_length=2.0)
 RATE = 20.0
 
 
-class Recorder(planning.Output):
-    """Records the pipeline's output: ('path', path), ('plan', Plan), ('status', ...)."""
-
-    def __init__(self, store):
-        super().__init__(store)
-        self.calls = []
-
-    def log(self, level, text):
-        self.calls.append(('log', level, text))
-
-    def diagnostics(self, level, message, values):
-        self.calls.append(('status', level, message, values))
-
-    def publish_path(self, path, frame_id, stamp_ns):
-        self.calls.append(('path', np.array(path)))
+class Recorder(node_output.Recorder):
+    """The recorder whose ('plan', Plan, trajectory) calls carry the stream's trajectory."""
 
     def publish_plan(self, plan, frame_id):
         self.calls.append(('plan', plan, self.store.execution.trajectory()))
-
-    def statuses(self):
-        return [c[1:] for c in self.calls if c[0] == 'status']
 
 
 class Node:

@@ -15,31 +15,9 @@ from mpemda_ros import scene as scene_mod
 from mpemda_ros.node import core, parameters, planning, worker as worker_mod
 from mpemda_ros.node.inputs import IDLE, InputStore
 from mpemda_ros.problem import PlanningProblem, PlanResult, PlanStatus
+from node_output import Recorder
 import numpy as np
 import pytest
-
-
-class Recorder(planning.Output):
-    """Records every call: ('path', path, frame, stamp), ('plan', Plan), ('status', ...)."""
-
-    def __init__(self, store):
-        super().__init__(store)
-        self.calls = []
-
-    def log(self, level, text):
-        self.calls.append(('log', level, text))
-
-    def diagnostics(self, level, message, values):
-        self.calls.append(('status', level, message, values))
-
-    def publish_path(self, path, frame_id, stamp_ns):
-        self.calls.append(('path', np.array(path), frame_id, stamp_ns))
-
-    def publish_plan(self, plan, frame_id):
-        self.calls.append(('plan', plan, frame_id))
-
-    def of(self, kind):
-        return [c for c in self.calls if c[0] == kind]
 
 
 def paper_scene():
