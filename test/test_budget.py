@@ -137,14 +137,15 @@ def test_a_cancel_is_not_the_budget_running_out(paper_problem):
 
 def test_auto_on_the_paper_scene_is_the_mpemda_winner(paper_problem):
     """Where a walk is feasible COMPLETE does not run: the winner is the grid's own."""
+    # A budget no machine exhausts: the claim is about the stages, not the clock (with the
+    # default 1 s a loaded machine could cut the grid, and the winner would differ).
     problem = PlanningProblem.from_scene(paper_problem.scene, variant='AUTO',
-                                         body_clearance=False)
+                                         body_clearance=False, time_budget=3600.0)
     staged = plan(problem)
     grid = plan(PlanningProblem.from_scene(paper_problem.scene, variant='AUTO',
                                            body_clearance=False, complete_stage=False,
                                            time_budget=3600.0))
-    if staged.info['deadline_reached']:
-        pytest.skip('the budget ran out on this machine')
+    assert not staged.info['deadline_reached']
     assert staged.info['stage'] == 'mpemda' and staged.variant == grid.variant
     assert np.array_equal(staged.path, grid.path) and staged.n == grid.n
     assert_publishable(problem, staged)
