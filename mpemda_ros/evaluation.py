@@ -227,15 +227,14 @@ def evaluate_path(problem: PlanningProblem, path: np.ndarray,
         cfg.robot.clearance)
     # A motion whose tip jumps over the goal (a hairpin of the chord construction) never
     # ends there: not feasible, whatever the three constraints say (max psi is kept).
-    if motion is not None and not motion.tip_error <= follow.TIP_TOLERANCE:
-        J, length_ok_and_reached = 0.0, False
-    else:
-        length_ok_and_reached = length_ok
+    reaches_goal = motion is None or motion.tip_error <= follow.TIP_TOLERANCE
+    if not reaches_goal:
+        J = 0.0
     body_clearance = float(motion.min_body_clearance) if body and motion is not None \
         else float('nan')
     return PathMetrics(P_long=P_long, max_psi_deg=max_psi, min_d_obs=min_d, J=J,
                        J100=100.0 * J, psi_ok=psi_ok, clearance_ok=clearance_ok,
                        length_ok=length_ok,
-                       feasible=psi_ok and clearance_ok and length_ok_and_reached,
+                       feasible=psi_ok and clearance_ok and length_ok and reaches_goal,
                        min_body_clearance=body_clearance,
                        platform_ok=motion is not None and bool(motion.platform_ok))
