@@ -358,7 +358,15 @@ def test_over_dds_an_obstacle_ahead_holds_the_arm_clear_of_it_until_it_leaves(mo
                                              straight_length=7.0, goal=np.zeros(3)),
                              arm_pose(m)) for m in stream) >= 0.6 - 1e-6
     held = stream[-1].position[0]
+    # joint_trajectory holds too: the current frame alone, for a controller that runs it.
+    hold_trajectory = client.wait('trajectory', 0, lambda m: len(m.points) == 1)
+    assert hold_trajectory is not None
+    assert hold_trajectory.points[0].positions[0] == pytest.approx(held, abs=1e-9)
+    trajectories = client.count('trajectory')
     client.obstacles_pub.publish(MarkerArray(markers=[Marker(action=Marker.DELETEALL)]))
+    # Resumed: the motion from the current state to its end again.
+    assert client.wait('trajectory', trajectories, lambda m: len(m.points) > 1,
+                       timeout=2 * TIMEOUT) is not None
     assert client.wait('setpoints', len(stream) + after,
                        lambda m: m.position[0] > held + 0.5, timeout=2 * TIMEOUT)
     assert wait_until(lambda: planner.store.execution.state == ex.DONE, 3 * TIMEOUT)

@@ -197,12 +197,24 @@ class _NodeOutput(planning.Output):
         The trajectory starts where the arm is (time 0 = now): the execution has taken
         the plan.
         """
-        positions, times = self.store.execution.trajectory()
-        self.publish(self.pub_trajectory, conversions.joint_trajectory_msg(
-            plan.motion.joint_names, positions, times, frame_id))
+        self.publish_trajectory(plan, frame_id)
         self.publish(self.pub_markers, conversions.planner_markers_msg(
             plan.problem.scene.obstacles, plan.result.path, plan.motion.joints[-1], frame_id,
             self.now()))
+
+    def publish_trajectory(self, plan: planning.Plan, frame_id: str) -> None:
+        """
+        Publish ``joint_trajectory`` from the arm's current state (time 0 = now).
+
+        While the arm holds, it is the current frame alone: a trajectory controller that
+        executes this topic instead of the setpoints stops with the stream, and never runs
+        on into the obstacles that made the guard hold (or past ``~/hold``).
+        """
+        positions, times = self.store.execution.trajectory()
+        if self.store.execution.state == execution.HOLDING:
+            positions, times = positions[:1], times[:1] * 0.0
+        self.publish(self.pub_trajectory, conversions.joint_trajectory_msg(
+            plan.motion.joint_names, positions, times, frame_id))
 
     def publish_robot_description(self, settings: Dict[str, object]) -> None:
         """Publish the URDF of the arm of ``settings`` when it differs from the last one."""
@@ -583,13 +595,21 @@ class PlannerShell:
                  ) -> Trigger.Response:
         response.success, response.message = self.store.execution.hold(time.monotonic())
         self._output.report_execution()
+        self._republish_trajectory()
         return response
 
     def _on_resume(self, request: Trigger.Request, response: Trigger.Response
                    ) -> Trigger.Response:
         response.success, response.message = self.store.execution.resume(time.monotonic())
         self._output.report_execution()
+        self._republish_trajectory()
         return response
+
+    def _republish_trajectory(self) -> None:
+        """Publish joint_trajectory again after the execution's state changed (held: one frame)."""
+        plan = self.store.plan
+        if plan is not None:
+            self._output.publish_trajectory(plan, str(self.store.settings['frame_id']))
 
     def _on_stream_timer(self) -> None:
         """
@@ -609,6 +629,7 @@ class PlannerShell:
             self._output.publish_setpoint(setpoint)
         if arm.changed:
             self._output.report_execution()
+            self._republish_trajectory()
             if arm.guard_blocked():
                 store.request('blocked')
 
