@@ -15,8 +15,10 @@ Families:
 - ``clutter``: the same with 10-20 primitives.
 - ``sensor``: ``paper`` plus 1-3 point-cloud blobs (inline points, 100-2000 each) near the
   planned corridor K -> goal.
-- ``narrow``: two large cuboids on either side of the line K -> goal whose parallel faces
-  leave a gap of ``2 * clearance + 0.4 .. 1.5`` that the path must thread.
+- ``narrow``: two large plates (cuboids) across the line K -> goal, side by side, that fill
+  the walls' cross-section but for the slot between their parallel faces, ``2 * clearance
+  + 0.4 .. 1.5`` wide; the slot lies off the line (the line runs 0.5-1.5 inside one plate),
+  so that every path must turn aside and thread it.
 
 Constructed scenes (``constructed(name)``, :data:`CONSTRUCTED`; no walls, the same start and
 feed, the goal at (19, 0, 0) unless said): scenes where every MPE-MDA walk fails, greedy as
@@ -42,7 +44,8 @@ from mpemda_ros.scene import Pose, Scene, scene_from_dict
 import numpy as np
 
 __all__ = ['CONSTRUCTED', 'FAMILIES', 'constructed', 'generate', 'EXCLUSION', 'GOAL_BOX',
-           'PAPER_WALLS', 'PAPER_SIZES', 'PRIMITIVE_TYPES', 'NARROW_CLEARANCE', 'NARROW_EXTRA']
+           'PAPER_WALLS', 'PAPER_SIZES', 'PRIMITIVE_TYPES', 'NARROW_CLEARANCE', 'NARROW_EXTRA',
+           'NARROW_DEPTH']
 
 #: The paper's start, straight feed length and knee K = start + straight_length * X.
 START = (0.0, 0.0, 0.0)
@@ -97,14 +100,18 @@ BLOB_INFLATION = 0.1
 
 #: ``narrow``: the clearance the gap is made for (PlannerConfig's default clearance, the
 #: paper's 0.6; the tests check they agree), the extra width of the gap beyond twice it,
-#: where the gap lies along K -> goal and the cuboids' sizes: thickness across the gap,
-#: length along the line, and extent along the third axis.
+#: where the gap lies along K -> goal, how deep the line K -> goal runs inside the plate it
+#: crosses (from the gap's edge), and the plates' sizes: length along the line, width from
+#: the gap outward and extent along the gap. Width and extent reach past the walls from any
+#: point of the goal box's corridor (the walls' cross-section is 10 x 7, its diagonal 12.2),
+#: so that the gap is the only way through (test_scene_families checks it).
 NARROW_CLEARANCE = 0.6
 NARROW_EXTRA = (0.4, 1.5)
 NARROW_ALONG = (0.35, 0.65)
-NARROW_THICKNESS = (2.0, 3.0)
+NARROW_DEPTH = (0.5, 1.5)
 NARROW_LENGTH = (1.5, 3.0)
-NARROW_EXTENT = (6.0, 10.0)
+NARROW_WIDTH = 16.0
+NARROW_EXTENT = 30.0
 
 #: Sampling spacing of the lower bound of the distance along the straight run.
 SEGMENT_SPACING = 0.02
@@ -265,11 +272,12 @@ def _blobs(rng: np.random.Generator, goal: np.ndarray) -> List[Dict[str, Any]]:
 
 def _narrow(rng: np.random.Generator, goal: np.ndarray) -> List[Dict[str, Any]]:
     """
-    Draw the two cuboids of ``narrow``: parallel inner faces ``gap`` apart across the line.
+    Draw the two plates of ``narrow``: parallel inner faces ``gap`` apart, off the line.
 
-    Each cuboid's body axes are (along the line, across the gap, the third axis), so its
-    inner face is the plane at ``gap / 2`` from the line on its side: the distance between
-    the two cuboids is exactly the gap, and the line K -> goal runs through its middle.
+    Each plate's body axes are (along the line, across the gap, along the gap), so its inner
+    face is the plane at ``gap / 2`` from the gap's middle on its side: the distance between
+    the plates is exactly the gap. The gap's middle is ``gap / 2 + depth`` from the line
+    K -> goal across it, so the line runs ``depth`` inside one plate.
     """
     knee = np.array(KNEE)
     line = goal - knee
@@ -280,9 +288,9 @@ def _narrow(rng: np.random.Generator, goal: np.ndarray) -> List[Dict[str, Any]]:
         turn = float(rng.uniform(-math.pi, math.pi))
         u = math.cos(turn) * u0 + math.sin(turn) * v0
         w = np.cross(d, u)
-        middle = knee + _uniform(rng, NARROW_ALONG) * line
-        size = [_uniform(rng, NARROW_LENGTH), _uniform(rng, NARROW_THICKNESS),
-                _uniform(rng, NARROW_EXTENT)]
+        middle = knee + _uniform(rng, NARROW_ALONG) * line + \
+            (0.5 * gap + _uniform(rng, NARROW_DEPTH)) * u
+        size = [_uniform(rng, NARROW_LENGTH), NARROW_WIDTH, NARROW_EXTENT]
         rotation = np.eye(4)
         rotation[:3, :3] = np.stack([d, u, w], axis=1)
         rpy = [float(a) for a in Pose(rotation).to_rpy()]

@@ -173,11 +173,16 @@ def test_sensor_family(generated):
             assert np.linalg.norm(mean - (KNEE + t * (goal - KNEE))) < 5.0
 
 
+#: The paper's walls alone: the free space the narrow family's plates must close.
+WALLS = scene_from_dict({'start': [0.0, 0.0, 0.0], 'straight_length': 7.0,
+                         'goal': list(KNEE), 'walls': list(scene_families.PAPER_WALLS)})
+
+
 @pytest.mark.slow
 def test_narrow_family(generated):
-    """Two cuboids whose distance is the gap, 2 clearance + 0.4..1.5, the line in between."""
+    """Two plates the gap apart (2 clearance + 0.4..1.5): the only way through, off the line."""
     clearance = PlannerConfig().robot.clearance
-    gaps = []
+    gaps, depths = [], []
     for data in generated['narrow']:
         scene = _load(data)
         assert len(scene.obstacles) == 2
@@ -187,11 +192,32 @@ def test_narrow_family(generated):
         gap = min(second.distance(_cuboid_surface(first)).min(),
                   first.distance(_cuboid_surface(second)).min())
         assert 2 * clearance + 0.4 - 1e-9 <= gap <= 2 * clearance + 1.5 + 1e-9
-        line = np.linspace(KNEE, scene.goal, 2001)
-        for cuboid in scene.obstacles:
-            assert cuboid.distance(line).min() == pytest.approx(gap / 2, abs=1e-9)
+        # The plates' common frame: centres, the thin axis d and the gap's axes u, w.
+        centres = [o.pose.to_world(np.zeros((1, 3)))[0] for o in scene.obstacles]
+        axes = first.pose.to_world(np.eye(3)) - centres[0]
+        middle = 0.5 * (centres[0] + centres[1])
+        d, w = axes[0], axes[2]
+        u = (centres[1] - centres[0]) / np.linalg.norm(centres[1] - centres[0])
+        assert abs(np.dot(u, axes[1])) == pytest.approx(1.0, abs=1e-12)
+        # The mid-plane inside the walls is closed but for the gap: every sample there is in
+        # a plate or within gap / 2 of the gap's middle across it.
+        a, b = np.meshgrid(np.arange(-15.0, 15.0, 0.1), np.arange(-15.0, 15.0, 0.1))
+        plane = middle + a.reshape(-1, 1) * u + b.reshape(-1, 1) * w
+        plane = plane[WALLS.distance(plane) > 0.0]
+        blocked = np.minimum(first.distance(plane), second.distance(plane)) <= 0.0
+        open_ = np.abs((plane - middle) @ u) < gap / 2
+        assert plane.shape[0] > 5000 and np.all(blocked | open_)
+        assert np.any(open_ & ~blocked)
+        # The line K -> goal runs 0.5-1.5 inside a plate where it crosses the mid-plane.
+        t = np.dot(middle - KNEE, d) / np.dot(scene.goal - KNEE, d)
+        assert 0.0 < t < 1.0
+        cross = KNEE + t * (scene.goal - KNEE)
+        depth = abs(np.dot(cross - middle, u)) - gap / 2
+        assert 0.5 - 1e-9 <= depth <= 1.5 + 1e-9
+        assert min(first.distance(cross[None])[0], second.distance(cross[None])[0]) <= 0.0
         gaps.append(gap)
-    assert max(gaps) - min(gaps) > 0.5
+        depths.append(depth)
+    assert max(gaps) - min(gaps) > 0.5 and max(depths) - min(depths) > 0.5
 
 
 def _assert_same_scene(data, again):
