@@ -167,13 +167,14 @@ def test_trajectory_names_and_timing(fresh):
 
 
 def test_stream_setpoints_off_and_on_and_a_new_rate(fresh):
-    # stream_setpoints: false stops the stream (and its timer); true restarts it, also at a
-    # rate changed meanwhile.
+    # stream_setpoints: false stops the stream, and its timer while the arm is not in a
+    # motion (here it never starts; in a motion the guard keeps it: test_node_motion);
+    # true restarts it, also at a rate changed meanwhile.
     planner, client = fresh
     try:
         assert client.set_parameters(stream_setpoints=False)[0].successful
         time.sleep(0.2)
-        assert planner._stream_timer.is_canceled()
+        assert not planner.store.execution.active() and planner._stream_timer.is_canceled()
         before = client.count('setpoints')
         time.sleep(0.4)
         assert client.count('setpoints') == before

@@ -413,3 +413,38 @@ def test_over_dds_closed_loop_follows_the_feedback_and_holds_when_it_stops():
         held = client.count('setpoints')
         assert wait_until(lambda: client.count('setpoints') - held >= 5)
         assert len({m.position[0] for m in setpoints(client, held)}) == 1
+
+
+def trajectory_pose(point):
+    """Return the joints (N+1, 3) of a joint_trajectory point (the setpoints' layout)."""
+    return arm_pose(JointState(position=list(point.positions)))
+
+
+def test_over_dds_without_setpoints_the_guard_holds_joint_trajectory():
+    # stream_setpoints: false, no feedback: a controller executes joint_trajectory. The
+    # guard still runs while the arm is in its motion, and an obstacle on the way makes the
+    # trajectory the current frame alone; the stream timer stops once the motion is done.
+    overrides = {'feed_speed': SPEED, 'execution.margin': 1.0, 'stream_setpoints': False}
+    with planner_in_process(parameter_overrides=overrides) as (planner, client):
+        arm = planner.store.execution
+        assert client.wait('path') is not None
+        # Until the tip has left the straight feed (base_feed -7 m), as the arm runs it.
+        assert wait_until(lambda: arm.config.base_feed(arm.current_feed()) > -7.0,
+                          3 * TIMEOUT)
+        assert not planner._stream_timer.is_canceled() and arm.state == ex.MOVING
+        trajectories = client.count('trajectory')
+        client.obstacles_pub.publish(MarkerArray(markers=[sphere_marker(1, (14.5, 0.5, -1.2),
+                                                                        3.0)]))
+        held = client.wait('trajectory', trajectories, lambda m: len(m.points) == 1,
+                           timeout=2 * TIMEOUT)
+        assert held is not None and arm.state == ex.HOLDING
+        blob = scene_mod.Scene(obstacles=(sphere([14.5, 0.5, -1.2], 3.0),), walls=(),
+                               start=np.zeros(3), straight_length=7.0, goal=np.zeros(3))
+        assert body_distance(blob, trajectory_pose(held.points[0])) >= 0.6 - 1e-6
+        trajectories = client.count('trajectory')
+        client.obstacles_pub.publish(MarkerArray(markers=[Marker(action=Marker.DELETEALL)]))
+        assert client.wait('trajectory', trajectories, lambda m: len(m.points) > 1,
+                           timeout=2 * TIMEOUT) is not None
+        assert wait_until(lambda: arm.state == ex.DONE, 3 * TIMEOUT)
+        assert wait_until(planner._stream_timer.is_canceled)
+        assert client.count('setpoints') == 0

@@ -311,6 +311,15 @@ class Execution:
                 return 'held by ~/hold'
             return ''
 
+    def active(self) -> bool:
+        """
+        Return whether the arm is in a motion (moving, holding or retracting).
+
+        The motion then needs the stream's ticks, for the guard and the feed, whether or
+        not setpoints are streamed: a controller may run ``joint_trajectory`` instead.
+        """
+        return self.state in (MOVING, HOLDING, RETRACTING)
+
     def blocked(self) -> bool:
         """Return whether the latest scene or stale feedback stops the motion."""
         with self.lock:

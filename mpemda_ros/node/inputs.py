@@ -264,11 +264,15 @@ class InputStore:
         return running
 
     def timers_wanted(self) -> Tuple[bool, bool]:
-        """Return (stream setpoints, watch the cloud): which timers should run."""
+        """Return (run the stream timer, watch the cloud): which timers should run."""
+        # Read before the store's lock: the execution has its own.
+        moving = self.execution.active()
         with self.lock:
-            # The stream timer also runs the guard and follows the feedback.
+            # The stream timer also runs the guard and follows the feedback: it runs while
+            # the arm is in a motion even when no setpoint is streamed, so that the guard
+            # holds joint_trajectory for a controller that executes it instead.
             streaming = bool(self._settings['stream_setpoints']) or \
-                bool(self._settings['execution.feedback_topic'])
+                bool(self._settings['execution.feedback_topic']) or moving
             watching = float(self._settings['cloud.timeout']) > 0.0 and \
                 self._cloud_received is not None and not self._cloud_stale
         return streaming, watching

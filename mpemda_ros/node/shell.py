@@ -201,6 +201,7 @@ class _NodeOutput(planning.Output):
         self.publish(self.pub_markers, conversions.planner_markers_msg(
             plan.problem.scene.obstacles, plan.result.path, plan.motion.joints[-1], frame_id,
             self.now()))
+        self._node.wake_timers()        # a motion may have started: the stream timer runs
 
     def publish_trajectory(self, plan: planning.Plan, frame_id: str) -> None:
         """
@@ -337,6 +338,8 @@ class PlannerShell:
                                                self._on_stream_timer)
         self._diagnostics_timer = self.create_timer(1.0, self._on_diagnostics_timer)
         self._watchdog_timer = self.create_timer(0.1, self._on_cloud_watchdog)
+        # The worker starts motions; timers are the executor's: it wakes the executor here.
+        self._timers_guard = self.create_guard_condition(self._update_timers)
         self._update_timers()
 
     def start_worker(self, kind: str) -> None:
@@ -354,6 +357,7 @@ class PlannerShell:
             return
         for timer in (self._stream_timer, self._diagnostics_timer, self._watchdog_timer):
             self.destroy_timer(timer)
+        self.destroy_guard_condition(self._timers_guard)
         self._subscribe_feedback('')
         for subscription in self._subscriptions_made:
             self.destroy_subscription(subscription)
@@ -440,13 +444,18 @@ class PlannerShell:
                 1.0 / float(change.settings['setpoint_rate']), self._on_stream_timer)
         self._update_timers()
 
+    def wake_timers(self) -> None:
+        """Have the executor update its timers soon (any thread: the worker starts motions)."""
+        self._timers_guard.trigger()
+
     def _update_timers(self) -> None:
         """
-        Run the stream timer only while streaming, the cloud watchdog only while watching.
+        Run the stream timer only while streaming or in a motion, the watchdog only while watching.
 
         Every executor wake-up holds the GIL for ~0.7 ms (rclpy's Python executor), time
         the worker loses while planning: an idle node wakes once a second, not 31 times.
-        Executor thread only (construction, parameter and cloud callbacks, the watchdog).
+        Executor thread only (construction, parameter, cloud, service and stream callbacks,
+        the watchdog, and the guard condition the worker triggers when it starts a motion).
         """
         streaming, watching = self.store.timers_wanted()
         for timer, wanted in ((self._stream_timer, streaming),
@@ -596,6 +605,7 @@ class PlannerShell:
         response.success, response.message = self.store.execution.hold(time.monotonic())
         self._output.report_execution()
         self._republish_trajectory()
+        self._update_timers()
         return response
 
     def _on_resume(self, request: Trigger.Request, response: Trigger.Response
@@ -603,6 +613,7 @@ class PlannerShell:
         response.success, response.message = self.store.execution.resume(time.monotonic())
         self._output.report_execution()
         self._republish_trajectory()
+        self._update_timers()
         return response
 
     def _republish_trajectory(self) -> None:
@@ -632,6 +643,7 @@ class PlannerShell:
             self._republish_trajectory()
             if arm.guard_blocked():
                 store.request('blocked')
+            self._update_timers()       # stops when the motion ended and nothing streams
 
     def _on_diagnostics_timer(self) -> None:
         if self._output.last_diagnostics is not None:
