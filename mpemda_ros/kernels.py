@@ -12,7 +12,9 @@ and :func:`select`:
 * compiled, the same source is taken by numba with scalar helpers of the same semantics,
   and inlined into loops (:func:`chunk_distance`: the scene distance of a chunk of points;
   :func:`follow_step`: the next joint of the follow-the-leader chain; :func:`cap_frames`:
-  the frames of the selection caps), with no array temporaries and no Python in between.
+  the frames of the selection caps; :func:`field_energy`: the fused field, d_obs and E of
+  Eq. 7 of a chunk of candidates in one call, and :func:`energies`: E where d_obs is
+  known), with no array temporaries and no Python in between.
 
 Both give the same bits: the same operations in the same order on IEEE doubles (numba is
 run without fastmath, so nothing is reassociated or contracted into fused multiply-adds).
@@ -45,7 +47,8 @@ import numpy as np
 __all__ = ['MODE_ENV', 'compiled', 'load', 'status', 'numpy_path', 'python_functions',
            'vmax', 'vmin', 'select', 'sphere', 'cuboid', 'cylinder', 'cone',
            'incomplete_cylinder', 'chunk_distance', 'KIND_IDS', 'inside_ball', 'chord_root',
-           'follow_step', 'cap_frame', 'cap_frames']
+           'follow_step', 'cap_frame', 'cap_frames', 'D_MIN', 'D_CUBIC', 'D_EXP', 'F_FLOOR',
+           'JUMP', 'potential', 'aim', 'energy', 'energies', 'field_energy']
 
 #: Environment variable: ``auto`` (default, load in the background), ``wait``, ``off``.
 MODE_ENV = 'MPEMDA_COMPILED'
@@ -216,6 +219,79 @@ def chunk_distance(loc, index, params, out):
 
 
 # ---------------------------------------------------------------------------------------
+# The potential field E = f(d_aim) - f(d_obs) (Eq. 5-8; the sections in mpemda_ros.potential)
+# ---------------------------------------------------------------------------------------
+
+#: Breakpoints and floor of Eq. 7.
+D_MIN, D_CUBIC, D_EXP, F_FLOOR = 0.1, 0.8, 2.5, -100.0
+#: The jump of the printed Eq. 7 at D_CUBIC (exponential minus cubic section), which
+#: ``join='continuous'`` spreads linearly over (D_MIN, D_CUBIC].
+JUMP = float((-18811.0 * np.exp(-9.0 * D_CUBIC) + D_CUBIC) - (
+    -276.0 * D_CUBIC ** 3 + 456.0 * D_CUBIC ** 2 - 83.0 * D_CUBIC - 96.0))
+
+
+def potential(d, continuous):
+    """
+    Return f(d) of Eq. 7: d above D_EXP, the exponential, the cubic, F_FLOOR at D_MIN.
+
+    Every section is computed and the applying one selected (no section leaks: each
+    select tests the same bounds as the printed ranges; NaN stays NaN). ``continuous`` adds
+    the linear correction JUMP (d - D_MIN) / (D_CUBIC - D_MIN) to the cubic.
+    """
+    cubic = ((-276.0 * d + 456.0) * d - 83.0) * d - 96.0
+    if continuous:
+        cubic = cubic + JUMP * (d - D_MIN) / (D_CUBIC - D_MIN)
+    low = select(d <= D_MIN, F_FLOOR, cubic)
+    return select(d <= D_EXP, select(d <= D_CUBIC, low, -18811.0 * np.exp(d * -9.0) + d), d)
+
+
+def aim(px, py, pz, tx, ty, tz, squared):
+    """
+    Return d_aim of Section II.C: |p - t|^2 (``squared``, as printed) or |p - t|.
+
+    The sum is (dx^2 + dz^2) + dy^2: the order of the reference's ``np.einsum`` over the
+    three coordinates, kept so that E keeps its bits.
+    """
+    dx, dy, dz = px - tx, py - ty, pz - tz
+    s = (dx * dx + dz * dz) + dy * dy
+    if squared:
+        return s
+    return np.sqrt(s)
+
+
+def energy(px, py, pz, tx, ty, tz, d_obs, squared, continuous, cap):
+    """Return E = f(d_aim) - f(min(d_obs, cap)) of Eq. 7 of the point p, target t."""
+    return potential(aim(px, py, pz, tx, ty, tz, squared), continuous) - \
+        potential(vmin(d_obs, cap), continuous)
+
+
+def energies(points, targets, d_obs, squared, continuous, cap, out):
+    """
+    Write E (Eq. 7) of points (M, 3) whose d_obs (M,) are known to out (M,).
+
+    ``targets`` is (1, 3), one target for all, or (M, 3), one per point; ``cap`` bounds
+    d_obs in the potential (an empty scene gives inf).
+    """
+    step = 1 if targets.shape[0] > 1 else 0
+    for j in range(points.shape[0]):
+        t = j * step
+        out[j] = energy(points[j, 0], points[j, 1], points[j, 2], targets[t, 0],
+                        targets[t, 1], targets[t, 2], d_obs[j], squared, continuous, cap)
+
+
+def field_energy(loc, index, params, points, targets, squared, continuous, cap, out,
+                 d_obs):
+    """
+    Write E (Eq. 7) to out and d_obs to d_obs of a chunk of points: the fused field.
+
+    :func:`chunk_distance` of the chunk's product ``loc`` (its arguments) and then
+    :func:`energies` of the points (M, 3), in one call.
+    """
+    chunk_distance(loc, index, params, d_obs)
+    energies(points, targets, d_obs, squared, continuous, cap, out)
+
+
+# ---------------------------------------------------------------------------------------
 # Selection caps: the frame that turns +Z onto a cap's axis (mpemda_ros.selection).
 # ---------------------------------------------------------------------------------------
 
@@ -310,8 +386,8 @@ def follow_step(m, x, y, z, verts, seg, l2, out):
 
 #: The element functions, in dependency order, and the compiled entry points.
 _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
-            'inside_ball', 'chord_root', 'cap_frame')
-_ENTRY = ('chunk_distance', 'follow_step', 'cap_frames')
+            'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim', 'energy')
+_ENTRY = ('chunk_distance', 'follow_step', 'cap_frames', 'energies', 'field_energy')
 _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'select': _scalar_select}
 
 
@@ -323,6 +399,13 @@ def _warm_up(ns: Any) -> None:
     ns.follow_step(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros(1),
                    np.ones((3, 1)), np.ones((8, 1)), 0.5, np.empty((4, 1)))
     ns.cap_frames(np.ones((1, 3)), np.empty((1, 3, 3)))
+    for squared in (False, True):
+        for continuous in (False, True):
+            ns.field_energy(np.zeros((3, 2)), np.array([[0, 0, 1, 2]], np.int64),
+                            np.ones((1, 4)), np.zeros((2, 3)), np.zeros((1, 3)), squared,
+                            continuous, 1e3, np.empty(2), np.empty(2))
+            ns.energies(np.zeros((2, 3)), np.zeros((1, 3)), np.zeros(2), squared,
+                        continuous, 1e3, np.empty(2))
 
 
 def _rebound(names, helpers: Dict[str, Any], wrap) -> types.SimpleNamespace:

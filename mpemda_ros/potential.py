@@ -23,20 +23,35 @@ Two facts about the printed equations (paper_notes.md, points 1 and 3), both opt
   reproduces Table 4 better (measured in test_potential / the README) and is the default.
 """
 
+from mpemda_ros import kernels
+#: Breakpoints and floor of Eq. 7 (kept with the sections in mpemda_ros.kernels).
+from mpemda_ros.kernels import D_CUBIC, D_EXP, D_MIN, F_FLOOR  # noqa: F401
 import numpy as np
 
-#: Breakpoints of Eq. 7.
-D_MIN, D_CUBIC, D_EXP = 0.1, 0.8, 2.5
-F_FLOOR = -100.0
 JOINS = ('paper', 'continuous')
+FORMS = ('squared', 'euclidean')
 
-_JUMP = (-18811.0 * np.exp(-9.0 * D_CUBIC) + D_CUBIC) - (
-    -276.0 * D_CUBIC ** 3 + 456.0 * D_CUBIC ** 2 - 83.0 * D_CUBIC - 96.0)
+
+def join_flag(join: str) -> bool:
+    """Return whether ``join`` (one of :data:`JOINS`) is the continuous one."""
+    if join not in JOINS:
+        raise ValueError('join must be one of %s, got %r' % (JOINS, join))
+    return join == 'continuous'
+
+
+def form_flag(form: str) -> bool:
+    """Return whether ``form`` (one of :data:`FORMS`) is the squared d_aim."""
+    if form not in FORMS:
+        raise ValueError('form must be squared or euclidean, got %r' % (form,))
+    return form == 'squared'
 
 
 def distance_potential(distance: np.ndarray, join: str = 'paper') -> np.ndarray:
     """
     Convert distances to potentials by Eq. 7.
+
+    The sections are :func:`mpemda_ros.kernels.potential` (one source with the compiled
+    field), here as numpy on the array.
 
     Parameters
     ----------
@@ -51,55 +66,34 @@ def distance_potential(distance: np.ndarray, join: str = 'paper') -> np.ndarray:
         f(d).
 
     """
-    if join not in JOINS:
-        raise ValueError('join must be one of %s, got %r' % (JOINS, join))
+    continuous = join_flag(join)
     d = np.asarray(distance, dtype=float)
-    # Evaluate each section only where it applies: exp(-9 d) underflows harmlessly, but the
-    # cubic must not leak outside (0.1, 0.8].
-    out = d.copy()
     if not d.size or d.min() > D_EXP:
-        return out        # all in the linear section (d_aim far from the target, say)
-    # The other sections on the points at or below 2.5 only, each formula on its own
-    # points (as few array operations as possible: the planner calls this per step).
-    near = d <= D_EXP
-    dn = d[near]
-    f = np.multiply(dn, -9.0)
-    np.exp(f, out=f)
-    f *= -18811.0
-    f += dn                                      # -18811 exp(-9 d) + d
-    low = dn <= D_CUBIC
-    if low.any():
-        dl = dn[low]
-        cubic = ((-276.0 * dl + 456.0) * dl - 83.0) * dl - 96.0
-        if join == 'continuous':
-            cubic += _JUMP * (dl - D_MIN) / (D_CUBIC - D_MIN)
-        f[low] = cubic
-        f[dn <= D_MIN] = F_FLOOR
-    out[near] = f
-    return out
+        return d.copy()   # all in the linear section (d_aim far from the target, say)
+    return np.asarray(kernels.potential(d, continuous), dtype=float)
 
 
 def aim_distance(points: np.ndarray, target: np.ndarray, form: str = 'squared') -> np.ndarray:
     """
     Return d_aim of Section II.C for points, shape (M,).
 
+    :func:`mpemda_ros.kernels.aim` as numpy on the columns.
+
     Parameters
     ----------
     points : ndarray, shape (M, 3)
         Query points.
-    target : array_like, shape (3,)
-        The attraction point (the goal, or the end of the straight feed for backward plans).
+    target : array_like, shape (3,) or (M, 3)
+        The attraction point (the goal, or the end of the straight feed for backward
+        plans), or one per point.
     form : {'squared', 'euclidean'}
         ``'squared'``: |p - target|^2 as printed; ``'euclidean'``: |p - target|.
 
     """
-    delta = np.asarray(points, float) - np.asarray(target, float)
-    squared = np.einsum('ij,ij->i', delta, delta)
-    if form == 'squared':
-        return squared
-    if form == 'euclidean':
-        return np.sqrt(squared)
-    raise ValueError('form must be squared or euclidean, got %r' % (form,))
+    squared = form_flag(form)
+    p = np.asarray(points, float)
+    t = np.asarray(target, float)
+    return kernels.aim(p[:, 0], p[:, 1], p[:, 2], t[..., 0], t[..., 1], t[..., 2], squared)
 
 
 def total_potential(d_aim: np.ndarray, d_obs: np.ndarray, join: str = 'paper') -> np.ndarray:

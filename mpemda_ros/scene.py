@@ -36,7 +36,7 @@ All arrays are float64.  Points are ``(M, 3)`` arrays; distances are ``(M,)``.
 import dataclasses
 import math
 import os
-from typing import Any, Dict, List, Optional, Sequence, Tuple, TYPE_CHECKING
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple, TYPE_CHECKING
 import warnings as _warnings
 
 from mpemda_ros import kernels
@@ -1182,27 +1182,69 @@ class _Evaluator:
         if self.wt.shape[0] == 0:
             out.fill(np.inf)
         else:
-            rows = min(m_all, self.chunk_rows)
-            ph = np.empty((rows, 4))
-            ph[:, 3] = 1.0
             impl = kernels.compiled()
-            for i in range(0, m_all, rows):
-                m = min(rows, m_all - i)
-                hp = ph[:m]
-                hp[:, :3] = p[i:i + m]
-                if impl is None:
+            if impl is None:
+                for i, m, hp in self._chunks(p):
                     out[i:i + m] = self._chunk(hp, m)
-                elif self.bounds is None:
-                    # The plain scene, inline: this call's fixed cost is the planner's.
-                    impl.chunk_distance(np.dot(self.wt, hp.T), *self.packed, out[i:i + m])
-                else:
-                    self._chunk_compiled(impl, hp, out[i:i + m])
+            else:
+                for i, m, loc, packed in self._products(p):
+                    impl.chunk_distance(loc, *packed, out[i:i + m])
         if impl is not None and not self.extras:
             return out                            # clipped by the compiled loop
         for o in self.extras:
             np.minimum(out, o.distance(p), out=out)
         np.maximum(out, 0.0, out=out)
         return out
+
+    def field(self, impl: Any, p: np.ndarray, targets: np.ndarray, squared: bool,
+              continuous: bool, cap: float) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+        """
+        Return (E, d_obs) of p (M, 3) by ``impl.field_energy``, or None when it cannot.
+
+        One compiled call per chunk (:meth:`Scene.field`); None with meshes or clouds
+        (their distances are not in the kernels) or without obstacles and walls.
+        """
+        if self.extras or self.wt.shape[0] == 0:
+            return None
+        m_all = p.shape[0]
+        energy, d_obs = np.empty(m_all), np.empty(m_all)
+        per_point = targets.shape[0] > 1
+        for i, m, loc, packed in self._products(p):
+            impl.field_energy(loc, *packed, p[i:i + m], targets[i:i + m] if per_point
+                              else targets, squared, continuous, cap, energy[i:i + m],
+                              d_obs[i:i + m])
+        return energy, d_obs
+
+    def _chunks(self, p: np.ndarray) -> Iterator[Tuple[int, int, np.ndarray]]:
+        """Yield (first row, rows, homogeneous points (m, 4)) of each chunk of p (M, 3)."""
+        m_all = p.shape[0]
+        rows = min(m_all, self.chunk_rows)
+        ph = np.empty((rows, 4))
+        ph[:, 3] = 1.0
+        for i in range(0, m_all, rows):
+            m = min(rows, m_all - i)
+            hp = ph[:m]
+            hp[:, :3] = p[i:i + m]
+            yield i, m, hp
+
+    def _products(self, p: np.ndarray) -> Iterator[Tuple[int, int, np.ndarray, tuple]]:
+        """
+        Yield (first row, rows, product, packed primitives) of each chunk, compiled path.
+
+        The product (R, m) and the (index, params) of ``kernels.chunk_distance``: all
+        primitives, or in the broad phase those kept for the chunk.
+        """
+        for i, m, hp in self._chunks(p):
+            # np.dot calls the same BLAS product as matmul (the same bits), with less
+            # overhead.
+            loc = np.dot(self.wt, hp.T)
+            if self.bounds is None:
+                yield i, m, loc, self.packed
+                continue
+            walls = None
+            if self.n_walls:
+                walls = loc[self.wall_start:self.wall_start + self.n_walls].min(axis=0)
+            yield i, m, loc, self._kept_groups(loc, walls).packed(self.wall_rows)
 
     def _kept_groups(self, loc: np.ndarray, walls: Optional[np.ndarray]) -> list:
         """
@@ -1278,14 +1320,6 @@ class _Evaluator:
             np.minimum(sq, direct, out=sq)
             return sq
         return direct
-
-    def _chunk_compiled(self, impl: Any, hp: np.ndarray, out: np.ndarray) -> None:
-        """Write the chunk's d_obs (``_chunk``'s, clipped at 0) to ``out``, compiled."""
-        loc = np.dot(self.wt, hp.T)
-        walls = None
-        if self.n_walls:
-            walls = loc[self.wall_start:self.wall_start + self.n_walls].min(axis=0)
-        impl.chunk_distance(loc, *self._kept_groups(loc, walls).packed(self.wall_rows), out)
 
 
 def _vec3(value: Any, what: str) -> np.ndarray:
@@ -1386,6 +1420,26 @@ class Scene:
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f'points must be an (M, 3) array, got shape {p.shape}')
         return self._ev.distance(p)
+
+    def field(self, points: np.ndarray, targets: np.ndarray, squared: bool, continuous: bool,
+              cap: float) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+        """
+        Return (E, d_obs) of points (M, 3) fused: d_obs and Eq. 7 in one compiled call.
+
+        :func:`mpemda_ros.kernels.field_energy` per chunk (the product as in
+        :meth:`distance`, then the kernels and E = f(d_aim) - f(min(d_obs, cap)) point by
+        point, ``targets`` (1, 3) or (M, 3)); the same bits as :meth:`distance` followed by
+        :mod:`mpemda_ros.potential`. None while the compiled path is not loaded, with meshes
+        or clouds, or without obstacles and walls: the caller takes the two steps then
+        (:func:`mpemda_ros.planners.mpemda.field.energy_at`).
+        """
+        impl = kernels.compiled()
+        if impl is None:
+            return None
+        p = np.ascontiguousarray(points, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f'points must be an (M, 3) array, got shape {p.shape}')
+        return self._ev.field(impl, p, targets, squared, continuous, cap)
 
     def distances_by_obstacle(self, points: np.ndarray) -> np.ndarray:
         """Return each obstacle's and wall's distance: (M, 3) -> (M, K), obstacles then walls."""

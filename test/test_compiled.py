@@ -17,7 +17,8 @@ import os
 import subprocess
 import sys
 
-from mpemda_ros import evaluation, follow, kernels, scene_families, selection
+from mpemda_ros import evaluation, follow, kernels, potential, scene_families, selection
+from mpemda_ros.planners.mpemda import field
 from mpemda_ros.pipeline import plan
 from mpemda_ros.problem import PlanningProblem
 from mpemda_ros.scene import (Cone, Cuboid, Cylinder, HalfSpace, IncompleteCylinder, load_scene,
@@ -136,6 +137,104 @@ def test_broad_phase_scenes_are_bit_identical_both_ways(impl):
             with kernels.numpy_path():
                 want = s.distance(pts)
             assert _bits(got) == _bits(want)
+
+
+def _energy_inputs(rng, count):
+    """Return distances covering every section of Eq. 7 and its breakpoints, (count,)."""
+    d = np.concatenate([rng.uniform(0.0, 3.0, count), [0.0, kernels.D_MIN, kernels.D_CUBIC,
+                                                        kernels.D_EXP, 1e3, np.inf]])
+    return np.concatenate([d, np.nextafter(d[-6:-2], 0.0), np.nextafter(d[-6:-2], 9.0)])
+
+
+def test_fused_field_kernels_equal_their_python_run(impl):
+    """field_energy and energies: compiled and as Python give the same bits, every form."""
+    py = kernels.python_functions()
+    rng = np.random.default_rng(21)
+    for trial in range(12):
+        count = int(rng.integers(1, 5))
+        d_obs = _energy_inputs(rng, 30)
+        m = len(d_obs)
+        loc = rng.normal(0.0, 2.0, (3 * count + 1, m))
+        index = np.column_stack([rng.integers(0, 6, count), np.arange(count) * 3,
+                                 np.arange(count) * 3 + 1, np.arange(count) * 3 + 2])
+        index = index.astype(np.int64)
+        params = np.abs(rng.normal(1.0, 0.5, (count, 4)))
+        params[:, 2] = np.minimum(params[:, 2], params[:, 0])
+        points = rng.normal(0.0, 1.0, (m, 3))
+        targets = points[:1] + rng.normal(0.0, 1.0, (m, 3)) if trial % 2 else \
+            rng.normal(0.0, 1.0, (1, 3))
+        for squared in (False, True):
+            for continuous in (False, True):
+                flags = (squared, continuous, field.D_OBS_CAP)
+                out = [np.empty(m) for _ in range(6)]
+                impl.field_energy(loc, index, params, points, targets, *flags, out[0], out[1])
+                py.field_energy(loc, index, params, points, targets, *flags, out[2], out[3])
+                impl.energies(points, targets, d_obs, *flags, out[4])
+                py.energies(points, targets, d_obs, *flags, out[5])
+                assert _bits(out[0]) == _bits(out[2]) and _bits(out[1]) == _bits(out[3])
+                assert _bits(out[4]) == _bits(out[5])
+
+
+def test_potential_element_equals_the_printed_sections(impl):
+    """kernels.potential, numpy and compiled, equals Eq. 7 section by section (masks)."""
+    rng = np.random.default_rng(4)
+    d = _energy_inputs(rng, 5000)
+    points = np.zeros((len(d), 3))
+    points[:, 0] = d
+    for join in potential.JOINS:
+        # The truth: each printed section on its own points (the reference's form).
+        want = d.copy()
+        near = d <= 2.5
+        want[near] = -18811.0 * np.exp(-9.0 * d[near]) + d[near]
+        low = d <= 0.8
+        cubic = ((-276.0 * d[low] + 456.0) * d[low] - 83.0) * d[low] - 96.0
+        if join == 'continuous':
+            cubic += kernels.JUMP * (d[low] - 0.1) / (0.8 - 0.1)
+        want[low] = cubic
+        want[d <= 0.1] = -100.0
+        assert _bits(potential.distance_potential(d, join)) == _bits(want)
+        # Compiled: E of points at d_aim = d (euclidean, target at the origin), d_obs = 1e3.
+        got = np.empty(len(d))
+        impl.energies(points, np.zeros((1, 3)), np.full(len(d), 1e3), False,
+                      join == 'continuous', field.D_OBS_CAP, got)
+        assert _bits(got) == _bits(want - potential.distance_potential(np.array([1e3])))
+
+
+def test_aim_element_keeps_the_einsum_order(impl):
+    """d_aim's sum (dx^2 + dz^2) + dy^2 gives the bits of the reference's np.einsum."""
+    rng = np.random.default_rng(9)
+    points = rng.normal(0.0, 10.0, (20000, 3))
+    target = np.array([20.0, 0.3, -0.1])
+    delta = points - target
+    want = np.einsum('ij,ij->i', delta, delta)
+    assert _bits(potential.aim_distance(points, target, 'squared')) == _bits(want)
+    assert _bits(potential.aim_distance(points, target, 'euclidean')) == _bits(np.sqrt(want))
+
+
+def test_fused_field_is_bit_identical_both_ways(impl):
+    """energy_at / energy_rows / energy_of compiled (fused) equal the numpy path, every scene."""
+    rng = np.random.default_rng(13)
+    for scene in _family_scenes():
+        for count in (1, 40, 241, 9000):
+            pts = _points(scene, rng, count)
+            rows = pts[:count - count % 4].reshape(4, -1, 3) if count >= 4 else pts[None]
+            row_targets = _points(scene, rng, len(rows))
+            for form in potential.FORMS:
+                for join in potential.JOINS:
+                    runs = []
+                    for numpy_path in (False, True):
+                        with kernels.numpy_path() if numpy_path else contextlib.nullcontext():
+                            a = field.energy_at(scene, pts, scene.goal, form, join)
+                            b = field.energy_rows(scene, rows, row_targets, form, join)
+                            c = field.energy_of(pts, a[1], pts[::-1], form, join)
+                        runs.append([_bits(v) for v in a + b + c])
+                    assert runs[0] == runs[1]
+    assert load_scene(PAPER).field(np.zeros((2, 3)), np.zeros((1, 3)), True, False, 1e3) \
+        is not None
+    empty = Scene(obstacles=(), walls=(), start=[0, 0, 0], straight_length=1.0, goal=[1, 0, 0])
+    assert empty.field(np.zeros((2, 3)), np.zeros((1, 3)), True, False, 1e3) is None
+    energy, d_obs = field.energy_at(empty, np.zeros((2, 3)), np.ones(3), 'squared', 'paper')
+    assert np.all(np.isinf(d_obs)) and np.all(np.isfinite(energy))
 
 
 def test_follow_chain_and_sweep_are_bit_identical_both_ways(impl, paper_problem):

@@ -4,11 +4,18 @@ The potential field E = f(d_aim) - f(d_obs) (Eq. 5-8) over candidate points.
 :mod:`mpemda_ros.potential` holds the distance -> potential map f of Eq. 7 and d_aim;
 here they are applied to candidate sets: one target for all points, one per point, or one
 per row of a (R, M, 3) stack (a batch of walks, each with its own attraction point).
+
+Once the compiled path is loaded, d_obs and E of a candidate set come out of one compiled
+call per chunk (:func:`mpemda_ros.kernels.field_energy`, through
+:meth:`mpemda_ros.scene.Scene.field`), and E of points whose d_obs is known out of one
+(:func:`mpemda_ros.kernels.energies`); both are the element functions of the numpy path
+(:func:`mpemda_ros.kernels.potential`, :func:`mpemda_ros.kernels.aim`), the same bits.
 """
 
 from typing import Tuple
 
-from mpemda_ros.potential import aim_distance, distance_potential
+from mpemda_ros import kernels
+from mpemda_ros.potential import aim_distance, distance_potential, form_flag, join_flag
 import numpy as np
 
 #: Distances above this count as this far in the potential (an empty scene gives inf).
@@ -32,9 +39,19 @@ class PotentialField:
         return energy.reshape(points.shape[:-1]), d_obs.reshape(points.shape[:-1])
 
 
+def _targets(targets: np.ndarray) -> np.ndarray:
+    """Return the targets as the compiled calls take them: (1, 3) or (M, 3), C float64."""
+    return np.ascontiguousarray(np.reshape(targets, (-1, 3)), dtype=np.float64)
+
+
 def energy_at(scene, points: np.ndarray, targets: np.ndarray, aim_form: str,
               join: str) -> Tuple[np.ndarray, np.ndarray]:
     """Return (E (M,), d_obs (M,)) of points (M, 3), one target (3,) or one per point."""
+    flags = (form_flag(aim_form), join_flag(join))
+    if kernels.compiled() is not None:
+        fused = scene.field(points, _targets(targets), *flags, D_OBS_CAP)
+        if fused is not None:
+            return fused
     return energy_of(points, scene.distance(points), targets, aim_form, join)
 
 
@@ -52,6 +69,13 @@ def energy_rows(scene, points: np.ndarray, row_targets: np.ndarray, aim_form: st
 def energy_of(points: np.ndarray, d_obs: np.ndarray, targets: np.ndarray, aim_form: str,
               join: str) -> Tuple[np.ndarray, np.ndarray]:
     """Return :func:`energy_at` of points (M, 3) whose distances d_obs (M,) are known."""
+    impl = kernels.compiled()
+    if impl is not None:
+        energy = np.empty(len(points))
+        impl.energies(np.ascontiguousarray(points, dtype=np.float64), _targets(targets),
+                      np.ascontiguousarray(d_obs, dtype=np.float64), form_flag(aim_form),
+                      join_flag(join), D_OBS_CAP, energy)
+        return energy, d_obs
     d_aim = aim_distance(points, targets, aim_form)
     # A scene without obstacles or walls gives d_obs = inf: cap it so that E stays finite
     # (f(d) = d there, so the cap only shifts E by a constant).
