@@ -212,12 +212,17 @@ def test_vs_batch_shares_its_distance_calls():
     problem = paper_problem()
     specs = [(variant, n) for variant in VS for n in VS_N]
     calls = [0]
-    distance = problem.scene.distance
+    scene = problem.scene
+    entries = {name: getattr(scene, name) for name in ('distance', 'field')}
 
-    def counted(points):
-        calls[0] += 1
-        return distance(points)
-    object.__setattr__(problem.scene, 'distance', counted)
+    def counted(entry):
+        def call(*args):
+            calls[0] += 1
+            return entry(*args)
+        return call
+    # Both entry points of the scene's distance: alone and fused with the field.
+    for name, entry in entries.items():
+        object.__setattr__(scene, name, counted(entry))
     try:
         plan_mpemda_batch(problem, specs)
         batch = calls[0]
@@ -225,7 +230,8 @@ def test_vs_batch_shares_its_distance_calls():
         for variant, n in specs:
             single_vs(problem, variant, n)
     finally:
-        object.__delattr__(problem.scene, 'distance')
+        for name in entries:
+            object.__delattr__(scene, name)
     assert batch * 4 < calls[0]
 
 
