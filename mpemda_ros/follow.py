@@ -897,38 +897,6 @@ def _travel_coord(feeds: np.ndarray, params: np.ndarray) -> np.ndarray:
 
 _BLOCK = 8           # samples per initial time block of the clearance search (motion)
 _MAX_LEVELS = 200    # cap of the refinement levels (never reached in practice)
-_MIN_FEED_GAP = 1e-4  # no sampler refinement below this feed gap (jumps of the motion)
-
-
-def _piece_bound(da: np.ndarray, db: np.ndarray, length: np.ndarray,
-                 set_distance: bool) -> np.ndarray:
-    """
-    Return a lower bound of the distance on segments with end distances da, db.
-
-    1-Lipschitz: ``(da + db - l) / 2``. Distance to a closed set S (0 inside): ``d(x)^2 =
-    |x|^2 + min_{o in S} (|o|^2 - 2 x.o)`` minus ``|x|^2`` is concave (a minimum of affine
-    functions), hence along ``x(t) = a + t (b - a)``, ``h(t) = d(x(t))^2 - l^2 t^2`` is
-    concave and lies above its chord: ``d(x(t))^2 >= (1 - t) da^2 + t db^2 - l^2 t (1 - t)``,
-    a quadratic in t minimized in closed form (second order in l where d is flat).
-    """
-    lip = 0.5 * (da + db - length)
-    if not set_distance:
-        return lip
-    a2, b2, l2 = da * da, db * db, length * length
-    with np.errstate(divide='ignore', invalid='ignore'):
-        t = (a2 + l2 - b2) / (2.0 * l2)
-        np.maximum(t, 0.0, out=t)
-        np.minimum(t, 1.0, out=t)
-        np.copyto(t, 0.0, where=~(l2 > 0.0))
-        # An empty scene gives inf distances: inf - inf is nan there, and fmax keeps lip.
-        q = b2 - a2 - l2
-        q += l2 * t
-        q *= t
-        q += a2
-    np.maximum(q, 0.0, out=q)
-    semi = np.sqrt(q, out=q)
-    np.fmax(lip, semi, out=semi)
-    return np.where((da >= 0.0) & (db >= 0.0), semi, lip)
 
 
 def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float,
@@ -942,7 +910,7 @@ def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float
     A *cell* is a time block ``[a, b]`` of samples times a piece ``[l0, l1]`` of one link
     (fractions of the link from joint i-1). With the scene distance d (1-Lipschitz) at its
     four corners, the piece keeps ``m_a >= (d00 + d10 - l_a) / 2`` (better:
-    :func:`_piece_bound`) at sample a (likewise
+    :func:`mpemda_ros.kernels.piece_bound`) at sample a (likewise
     at b), and every point of it travels at most ``delta`` (the larger travel of the two
     end joints over the block: a point of a link is a fixed convex combination of them)
     between a and b, so that over the block the distance of the piece is at least
@@ -1003,30 +971,41 @@ def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float
     span = ib - ia                     # samples spanned (>= 1), -1: between samples
     l0, l1 = lam[pc], lam[pc + 1]
     d00, d10, d01, d11 = dg[pa, lk, pc], dg[pa, lk, pc + 1], dg[pb, lk, pc], dg[pb, lk, pc + 1]
+    impl = kernels.compiled()
+    if impl is not None:
+        result, upper = _levels_compiled(
+            impl, dist, np.array([ia, ib, lk, span], dtype=np.int64),
+            np.array([d00, d10, d01, d11, l0, l1]), (feeds, raw, cum, base, vec, length),
+            upper, tol, threshold, set_distance, sampler)
+    else:
+        result, upper = _levels(dist, (ia, ib, lk, span, l0, l1, d00, d10, d01, d11),
+                                (feeds, raw, cum, base, vec, length), upper, tol, threshold,
+                                set_distance, sampler)
+    if upper <= 0.0:      # contact or penetration: reported negative (still a lower bound)
+        result = min(result, upper - tol)
+    return result
+
+
+def _levels(dist, cell, tables, upper: float, tol: float, threshold: Optional[float],
+            set_distance: bool, sampler) -> Tuple[float, float]:
+    """
+    Refine the cells of :func:`_clearance` level by level; return (result, upper).
+
+    The numpy form: all cells of a level at once, each bounded by
+    :func:`mpemda_ros.kernels.cell_bound`.
+    """
+    ia, ib, lk, span, l0, l1, d00, d10, d01, d11 = cell
+    feeds, raw, cum, base, vec, length = tables
     result = math.inf
     for _ in range(_MAX_LEVELS):   # loop over refinement levels, all cells at once
-        frac = l1 - l0
-        ncell = len(frac)
-        both = _piece_bound(np.concatenate([d00, d01]), np.concatenate([d10, d11]),
-                            np.concatenate([frac * length[ia, lk], frac * length[ib, lk]]),
-                            set_distance)           # the piece at samples a and b at once
-        ma, mb = both[:ncell], both[ncell:]
-        grown = span >= 1
-        delta = np.maximum(
-            np.where(grown, cum[ib, lk] - cum[ia, lk], np.abs(raw[ib, lk] - raw[ia, lk])),
-            np.where(grown, cum[ib, lk + 1] - cum[ia, lk + 1],
-                     np.abs(raw[ib, lk + 1] - raw[ia, lk + 1])))
-        bound = np.maximum(np.maximum(ma, mb) - delta, 0.5 * (ma + mb - delta))
         level = upper - tol if threshold is None else min(upper - tol, threshold)
-        piece = frac * np.maximum(length[ia, lk], length[ib, lk])
-        # Loss of the bound against the corners: in space (per sample) and in time.
-        loss_s = np.maximum(np.minimum(d00, d10) - ma, np.minimum(d01, d11) - mb)
-        can_time = (span >= 2) & (delta > 0.0)
-        if sampler is not None:
-            gap = feeds[ib] - feeds[ia]
-            can_time |= (span <= 1) & (delta > tol) & (gap > _MIN_FEED_GAP)
-        can_space = (piece > tol) & (can_time | (loss_s > 0.25 * tol))
-        split = (bound < level) & (can_time | can_space)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            bound, split, in_time = kernels.cell_bound(
+                d00, d10, d01, d11, l1 - l0, length[ia, lk], length[ib, lk], cum[ia, lk],
+                cum[ib, lk], cum[ia, lk + 1], cum[ib, lk + 1], raw[ia, lk], raw[ib, lk],
+                raw[ia, lk + 1], raw[ib, lk + 1], span,
+                0.0 if sampler is None else feeds[ib] - feeds[ia], level, tol, set_distance,
+                sampler is not None)
         if not split.all():
             result = min(result, float(bound[~split].min()))
         if not split.any():
@@ -1034,22 +1013,13 @@ def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float
         sel = np.flatnonzero(split)
         ia, ib, lk, l0, l1, span = ia[sel], ib[sel], lk[sel], l0[sel], l1[sel], span[sel]
         d00, d10, d01, d11 = d00[sel], d10[sel], d01[sel], d11[sel]
-        in_time = can_time[sel] & ((0.5 * delta[sel] > loss_s[sel]) | ~can_space[sel])
+        in_time = in_time[sel]
         # Middle samples of the time splits: existing ones, or new ones from the sampler.
         mid = ia + span // 2
         new = in_time & (span <= 1)
         if new.any():
-            fnew, inv = np.unique(0.5 * (feeds[ia[new]] + feeds[ib[new]]),
-                                  return_inverse=True)
-            p_new, j_new = sampler[2](fnew)
-            mid[new] = len(feeds) + inv.ravel()
-            feeds = np.concatenate([feeds, fnew])
-            raw = np.concatenate([raw, _travel_coord(fnew, p_new)])
-            cum = np.concatenate([cum, np.full((len(fnew), nj), np.nan)])
-            vnew = j_new[:, 1:] - j_new[:, :-1]
-            base = np.concatenate([base, j_new[:, :-1]])
-            vec = np.concatenate([vec, vnew])
-            length = np.concatenate([length, np.sqrt(np.einsum('sij,sij->si', vnew, vnew))])
+            tables, mid[new] = _sampled(sampler, tables, ia[new], ib[new])
+            feeds, raw, cum, base, vec, length = tables
         # Two new corner points per split cell: (l0, l1) at mid, or lm at a and b.
         lm = 0.5 * (l0 + l1)
         t_idx, s_idx = np.flatnonzero(in_time), np.flatnonzero(~in_time)
@@ -1078,9 +1048,78 @@ def _clearance(scene: Any, joints: np.ndarray, coord: np.ndarray, spacing: float
         d00, d10, d01 = d00n, d10n, d01n
     else:
         result = min(result, float(bound.min()))
-    if upper <= 0.0:      # contact or penetration: reported negative (still a lower bound)
-        result = min(result, upper - tol)
-    return result
+    return result, upper
+
+
+def _levels_compiled(impl: Any, dist, cells: np.ndarray, dists: np.ndarray, tables,
+                     upper: float, tol: float, threshold: Optional[float],
+                     set_distance: bool, sampler) -> Tuple[float, float]:
+    """
+    :func:`_levels` by the compiled loops: the same cells in the same order, the same bits.
+
+    ``cells`` (4, C) holds ia, ib, link, span, ``dists`` (6, C) d00, d10, d01, d11, l0,
+    l1 (:func:`mpemda_ros.kernels.clearance_cells`); per level one call bounds the cells,
+    one writes the new corner points, one builds the children.
+    """
+    tables = _contiguous(tables)
+    sampled = sampler is not None
+    result = math.inf
+    for _ in range(_MAX_LEVELS):
+        feeds, raw, cum, base, vec, length = tables
+        level = upper - tol if threshold is None else min(upper - tol, threshold)
+        count = cells.shape[1]
+        mid, code = np.empty(count, np.int64), np.empty(count, np.int64)
+        least, least_all, n_time, n_space = impl.clearance_cells(
+            cells, dists, length, cum, raw, feeds, level, tol, set_distance, sampled, mid,
+            code)
+        n_split = n_time + n_space
+        if n_split < count:
+            result = min(result, float(least))
+        if not n_split:
+            break
+        if sampled:
+            new = np.flatnonzero((code == 1) & (cells[3] <= 1))
+            if len(new):
+                tables, mid[new] = _sampled(sampler, tables, cells[0, new], cells[1, new])
+                tables = _contiguous(tables)
+                feeds, raw, cum, base, vec, length = tables
+        points = np.empty((2 * n_split, 3))
+        impl.clearance_queries(cells, dists, code, mid, base, vec, n_time, points)
+        e = dist(points)
+        upper = min(upper, float(e.min()))
+        children = np.empty((4, 2 * n_split), np.int64), np.empty((6, 2 * n_split))
+        impl.clearance_children(cells, dists, code, mid, e, n_time, *children)
+        cells, dists = children
+    else:
+        result = min(result, float(least_all))
+    return result, upper
+
+
+def _contiguous(tables):
+    """Return the tables of the levels C-contiguous float64 (the compiled loops' type)."""
+    feeds = np.zeros(1) if tables[0] is None else tables[0]
+    return tuple(np.ascontiguousarray(t, dtype=np.float64) for t in (feeds,) + tables[1:])
+
+
+def _sampled(sampler, tables, ia: np.ndarray, ib: np.ndarray):
+    """
+    Add the samples at the middle feeds of the blocks ia -> ib (between two samples).
+
+    Returns the extended tables (feeds, raw, cum, base, vec, length) and the sample of
+    each block's middle (the new feeds, sorted and unique, follow the old ones).
+    """
+    feeds, raw, cum, base, vec, length = tables
+    fnew, inv = np.unique(0.5 * (feeds[ia] + feeds[ib]), return_inverse=True)
+    p_new, j_new = sampler[2](fnew)
+    mid = len(feeds) + inv.ravel()
+    vnew = j_new[:, 1:] - j_new[:, :-1]
+    tables = (np.concatenate([feeds, fnew]),
+              np.concatenate([raw, _travel_coord(fnew, p_new)]),
+              np.concatenate([cum, np.full((len(fnew), cum.shape[1]), np.nan)]),
+              np.concatenate([base, j_new[:, :-1]]),
+              np.concatenate([vec, vnew]),
+              np.concatenate([length, np.sqrt(np.einsum('sij,sij->si', vnew, vnew))]))
+    return tables, mid
 
 
 def body_clearance(scene: Any, joints: Any, spacing: float = 0.02,
@@ -1092,7 +1131,7 @@ def body_clearance(scene: Any, joints: Any, spacing: float = 0.02,
     On a piece of length l of a link with end distances d_a, d_b the distance is at least
     ``(d_a + d_b - l) / 2`` (1-Lipschitz) and, for the distance to a closed set, at least
     the minimum of ``sqrt((1 - t) d_a^2 + t d_b^2 - l^2 t (1 - t))`` (second order; see
-    ``_piece_bound``). Between two samples a and b every point of link i moves by at most
+    ``kernels.piece_bound``). Between two samples a and b every point of link i moves at most
     ``delta = max(travel of joint i-1, travel of joint i)`` (a point of a segment is a
     fixed convex combination of its end joints), so that over the interval a point keeps
     at least ``(d(a) + d(b) - delta) / 2`` and at least ``max(d(a), d(b)) - delta``. A

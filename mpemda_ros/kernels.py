@@ -4,17 +4,20 @@ The compiled hot paths: one source, run by numba when it loads, as numpy when it
 A plan is dominated by the fixed cost of numpy calls, not by arithmetic: a step asks a few
 hundred points, and each numpy operation costs microseconds whatever its size.  The hot
 paths are therefore written once, as element functions (scalars in, scalars out) built
-from arithmetic, ``np.sqrt``, ``np.abs`` and the three helpers :func:`vmax`, :func:`vmin`
-and :func:`select`:
+from arithmetic, ``np.sqrt``, ``np.abs`` and the helpers :func:`vmax`, :func:`vmin`,
+:func:`vfmax` and :func:`select`:
 
 * run as numpy, an element function takes arrays and broadcasts (the helpers are
-  ``np.maximum``, ``np.minimum``, ``np.where``): this is the path without numba;
+  ``np.maximum``, ``np.minimum``, ``np.fmax``, ``np.where``): this is the path without
+  numba;
 * compiled, the same source is taken by numba with scalar helpers of the same semantics,
   and inlined into loops (:func:`chunk_distance`: the scene distance of a chunk of points;
   :func:`follow_step`: the next joint of the follow-the-leader chain; :func:`cap_frames`:
   the frames of the selection caps; :func:`field_energy`: the fused field, d_obs and E of
   Eq. 7 of a chunk of candidates in one call, and :func:`energies`: E where d_obs is
-  known), with no array temporaries and no Python in between.
+  known; :func:`clearance_cells`, :func:`clearance_queries` and
+  :func:`clearance_children`: a level of the branch and bound of the body clearance),
+  with no array temporaries and no Python in between.
 
 Both give the same bits: the same operations in the same order on IEEE doubles (numba is
 run without fastmath, so nothing is reassociated or contracted into fused multiply-adds).
@@ -48,7 +51,9 @@ __all__ = ['MODE_ENV', 'compiled', 'load', 'status', 'numpy_path', 'python_funct
            'vmax', 'vmin', 'select', 'sphere', 'cuboid', 'cylinder', 'cone',
            'incomplete_cylinder', 'chunk_distance', 'KIND_IDS', 'inside_ball', 'chord_root',
            'follow_step', 'cap_frame', 'cap_frames', 'D_MIN', 'D_CUBIC', 'D_EXP', 'F_FLOOR',
-           'JUMP', 'potential', 'aim', 'energy', 'energies', 'field_energy']
+           'JUMP', 'potential', 'aim', 'energy', 'energies', 'field_energy', 'vfmax',
+           'piece_bound', 'cell_bound', 'clearance_cells', 'clearance_queries',
+           'clearance_children']
 
 #: Environment variable: ``auto`` (default, load in the background), ``wait``, ``off``.
 MODE_ENV = 'MPEMDA_COMPILED'
@@ -67,6 +72,7 @@ def _warn(message: str, *args: Any) -> None:
 
 vmax = np.maximum
 vmin = np.minimum
+vfmax = np.fmax
 select = np.where
 
 
@@ -82,6 +88,15 @@ def _scalar_min(a, b):
     if a != a:
         return a
     return a if a < b else b
+
+
+def _scalar_fmax(a, b):
+    """Return np.fmax(a, b) of two floats as on arrays: NaN ignored, a tie gives ``b``."""
+    if b != b:
+        return a
+    if a != a:
+        return b
+    return a if a > b else b
 
 
 def _scalar_select(condition, a, b):
@@ -381,14 +396,192 @@ def follow_step(m, x, y, z, verts, seg, l2, out):
 
 
 # ---------------------------------------------------------------------------------------
+# Body clearance: a level of the branch and bound over the motion (mpemda_ros.follow's
+# _clearance, whose docstring derives the bounds).  A cell is a time block [a, b] of samples
+# times a piece [l0, l1] of a link; its corner distances are d00, d10 (sample a, piece ends)
+# and d01, d11 (sample b).
+# ---------------------------------------------------------------------------------------
+
+#: No sampler refinement below this feed gap (jumps of the motion).
+MIN_FEED_GAP = 1e-4
+
+
+def piece_bound(da, db, length, set_distance):
+    """
+    Return a lower bound of the distance on a segment with end distances da, db.
+
+    1-Lipschitz: ``(da + db - l) / 2``; for the distance to a closed set, the concave chord
+    bound ``min_t (1 - t) da^2 + t db^2 - l^2 t (1 - t)`` (its square root), the larger.
+    Non-finite inputs (an empty scene) keep the Lipschitz bound.
+    """
+    lip = 0.5 * (da + db - length)
+    if not set_distance:
+        return lip
+    a2, b2, l2 = da * da, db * db, length * length
+    t = vmin(vmax((a2 + l2 - b2) / (2.0 * l2), 0.0), 1.0)
+    t = select(l2 > 0.0, t, 0.0)
+    q = vmax(((b2 - a2 - l2) + l2 * t) * t + a2, 0.0)
+    return select((da >= 0.0) & (db >= 0.0), vfmax(lip, np.sqrt(q)), lip)
+
+
+def cell_bound(d00, d10, d01, d11, frac, la, lb, ta0, tb0, ta1, tb1, ra0, rb0, ra1, rb1,
+               span, gap, level, tol, set_distance, sampled):
+    """
+    Return (bound, split, in_time) of a cell: its lower bound and how it is refined.
+
+    ``frac`` = l1 - l0, ``la``, ``lb`` the link's lengths at a and b; ``t..`` the
+    cumulative and ``r..`` the raw travel coordinates of the link's two joints (0, 1) at a
+    and b; ``span`` the samples spanned (-1: between two), ``gap`` the feed gap. A cell
+    below ``level`` is split, in time when it can and the time loss dominates, else in
+    space, while its piece is longer than ``tol`` or the time can still be split.
+    """
+    ma = piece_bound(d00, d10, frac * la, set_distance)
+    mb = piece_bound(d01, d11, frac * lb, set_distance)
+    grown = span >= 1
+    delta = vmax(select(grown, tb0 - ta0, np.abs(rb0 - ra0)),
+                 select(grown, tb1 - ta1, np.abs(rb1 - ra1)))
+    bound = vmax(vmax(ma, mb) - delta, 0.5 * (ma + mb - delta))
+    piece = frac * vmax(la, lb)
+    # Loss of the bound against the corners: in space (per sample) and in time.
+    loss_s = vmax(vmin(d00, d10) - ma, vmin(d01, d11) - mb)
+    can_time = (span >= 2) & (delta > 0.0)
+    if sampled:
+        can_time = can_time | ((span <= 1) & (delta > tol) & (gap > MIN_FEED_GAP))
+    can_space = (piece > tol) & (can_time | (loss_s > 0.25 * tol))
+    split = (bound < level) & (can_time | can_space)
+    in_time = can_time & select(can_space, 0.5 * delta > loss_s, True)
+    return bound, split, in_time
+
+
+def clearance_cells(cells, dists, length, cum, raw, feeds, level, tol, set_distance,
+                    sampled, mid, code):
+    """
+    Bound the cells of a level; return the least bound of the unsplit and of all cells,
+    the numbers of time and of space splits.
+
+    ``cells`` (4, C) holds ia, ib, link, span (int64), ``dists`` (6, C) d00, d10, d01,
+    d11, l0, l1; ``length`` (S, N), ``cum``, ``raw`` (S, N + 1), ``feeds`` (S,) the
+    samples. Writes each cell's ``code`` (0 kept, 1 split in time, 2 in space) and the
+    ``mid`` sample of its time split (ia + span // 2).
+    """
+    least = math.inf
+    least_all = math.inf
+    n_time = 0
+    n_space = 0
+    for c in range(cells.shape[1]):
+        ia, ib, lk, span = cells[0, c], cells[1, c], cells[2, c], cells[3, c]
+        gap = feeds[ib] - feeds[ia] if sampled else 0.0
+        bound, split, in_time = cell_bound(
+            dists[0, c], dists[1, c], dists[2, c], dists[3, c], dists[5, c] - dists[4, c],
+            length[ia, lk], length[ib, lk], cum[ia, lk], cum[ib, lk], cum[ia, lk + 1],
+            cum[ib, lk + 1], raw[ia, lk], raw[ib, lk], raw[ia, lk + 1], raw[ib, lk + 1],
+            span, gap, level, tol, set_distance, sampled)
+        mid[c] = ia + span // 2
+        least_all = vmin(least_all, bound)
+        if not split:
+            code[c] = 0
+            least = vmin(least, bound)
+        elif in_time:
+            code[c] = 1
+            n_time += 1
+        else:
+            code[c] = 2
+            n_space += 1
+    return least, least_all, n_time, n_space
+
+
+def clearance_queries(cells, dists, code, mid, base, vec, n_time, points):
+    """
+    Write the two new corner points of every split cell to points (2 (T + S'), 3).
+
+    In the order of :func:`clearance_children`: the time splits' (l0, l1) at mid, then the
+    space splits' middle lm at a and at b; a point is base + lam vec of its sample's link.
+    """
+    n_split = points.shape[0] // 2
+    t = 0
+    s = 2 * n_time
+    for c in range(cells.shape[1]):
+        if code[c] == 0:
+            continue
+        lk = cells[2, c]
+        if code[c] == 1:
+            rows = (mid[c], mid[c])
+            lams = (dists[4, c], dists[5, c])
+            at = (t, t + n_time)
+            t += 1
+        else:
+            lm = 0.5 * (dists[4, c] + dists[5, c])
+            rows = (cells[0, c], cells[1, c])
+            lams = (lm, lm)
+            at = (s, s + n_split - n_time)
+            s += 1
+        for k in range(2):
+            for i in range(3):
+                points[at[k], i] = base[rows[k], lk, i] + lams[k] * vec[rows[k], lk, i]
+
+
+def clearance_children(cells, dists, code, mid, e, n_time, out_cells, out_dists):
+    """
+    Write the children of the split cells (2 each), their corners from the new ones ``e``.
+
+    The order of follow's numpy form: the first halves in time, the second halves, then
+    the space splits' first and second pieces; a time half of a block spanning fewer than
+    two samples spans -1 (between samples, refined by the sampler).
+    """
+    n_split = e.shape[0] // 2
+    n_space = n_split - n_time
+    t = 0
+    s = 0
+    for c in range(cells.shape[1]):
+        if code[c] == 0:
+            continue
+        ia, ib, lk, span = cells[0, c], cells[1, c], cells[2, c], cells[3, c]
+        d00, d10, d01, d11 = dists[0, c], dists[1, c], dists[2, c], dists[3, c]
+        l0, l1 = dists[4, c], dists[5, c]
+        if code[c] == 1:
+            e0, e1 = e[t], e[n_time + t]
+            half = span // 2 if span >= 2 else -1
+            rest = span - span // 2 if span >= 2 else -1
+            first, second = t, n_time + t
+            t += 1
+            out_cells[0, first], out_cells[1, first] = ia, mid[c]
+            out_cells[0, second], out_cells[1, second] = mid[c], ib
+            out_cells[3, first], out_cells[3, second] = half, rest
+            out_dists[0, first], out_dists[1, first] = d00, d10
+            out_dists[2, first], out_dists[3, first] = e0, e1
+            out_dists[0, second], out_dists[1, second] = e0, e1
+            out_dists[2, second], out_dists[3, second] = d01, d11
+            out_dists[4, first], out_dists[5, first] = l0, l1
+            out_dists[4, second], out_dists[5, second] = l0, l1
+        else:
+            ea, eb = e[2 * n_time + s], e[2 * n_time + n_space + s]
+            lm = 0.5 * (l0 + l1)
+            first, second = 2 * n_time + s, 2 * n_time + n_space + s
+            s += 1
+            out_cells[0, first], out_cells[1, first] = ia, ib
+            out_cells[0, second], out_cells[1, second] = ia, ib
+            out_cells[3, first], out_cells[3, second] = span, span
+            out_dists[0, first], out_dists[1, first] = d00, ea
+            out_dists[2, first], out_dists[3, first] = d01, eb
+            out_dists[0, second], out_dists[1, second] = ea, d10
+            out_dists[2, second], out_dists[3, second] = eb, d11
+            out_dists[4, first], out_dists[5, first] = l0, lm
+            out_dists[4, second], out_dists[5, second] = lm, l1
+        out_cells[2, first], out_cells[2, second] = lk, lk
+
+
+# ---------------------------------------------------------------------------------------
 # Loading
 # ---------------------------------------------------------------------------------------
 
 #: The element functions, in dependency order, and the compiled entry points.
 _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
-            'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim', 'energy')
-_ENTRY = ('chunk_distance', 'follow_step', 'cap_frames', 'energies', 'field_energy')
-_SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'select': _scalar_select}
+            'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim', 'energy',
+            'piece_bound', 'cell_bound')
+_ENTRY = ('chunk_distance', 'follow_step', 'cap_frames', 'energies', 'field_energy',
+          'clearance_cells', 'clearance_queries', 'clearance_children')
+_SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'vfmax': _scalar_fmax,
+                   'select': _scalar_select}
 
 
 def _warm_up(ns: Any) -> None:
@@ -406,6 +599,15 @@ def _warm_up(ns: Any) -> None:
                             continuous, 1e3, np.empty(2), np.empty(2))
             ns.energies(np.zeros((2, 3)), np.zeros((1, 3)), np.zeros(2), squared,
                         continuous, 1e3, np.empty(2))
+    cells, dists = np.array([[0], [1], [0], [1]], np.int64), np.ones((6, 1))
+    mid, code = np.zeros(1, np.int64), np.ones(1, np.int64)
+    for flag in (False, True):
+        ns.clearance_cells(cells, dists, np.ones((2, 1)), np.ones((2, 2)), np.ones((2, 2)),
+                           np.ones(2), 1.0, 0.01, flag, flag, mid, code)
+    ns.clearance_queries(cells, dists, code, mid, np.ones((2, 1, 3)), np.ones((2, 1, 3)), 1,
+                         np.empty((2, 3)))
+    ns.clearance_children(cells, dists, code, mid, np.ones(2), 1, np.empty((4, 2), np.int64),
+                          np.empty((6, 2)))
 
 
 def _rebound(names, helpers: Dict[str, Any], wrap) -> types.SimpleNamespace:

@@ -258,6 +258,56 @@ def test_follow_chain_and_sweep_are_bit_identical_both_ways(impl, paper_problem)
     assert runs[0] == runs[1]
 
 
+def test_clearance_levels_are_bit_identical_three_ways(impl, monkeypatch):
+    """The body clearance's branch and bound: compiled, as Python and numpy, every scene."""
+    py = kernels.python_functions()
+    checked = 0
+    for scene in _family_scenes()[:8]:
+        problem = PlanningProblem.from_scene(scene, variant='ES3', time_budget=3600.0,
+                                             fallback=False, complete_stage=False)
+        path = plan(problem).path
+        if path is None or len(path) < 2:
+            continue
+        arm = evaluation.arm_model(problem)
+        try:
+            motion = follow.compute_motion(path, arm, scene.straight_length, None)
+        except ValueError:          # the arm cannot follow this path to its end
+            continue
+        runs = []
+        for run in ('compiled', 'python', 'numpy'):
+            with contextlib.ExitStack() as stack:
+                if run == 'python':
+                    stack.enter_context(monkeypatch.context()).setattr(
+                        kernels, 'compiled', lambda: py)
+                    stack.enter_context(np.errstate(divide='ignore', invalid='ignore'))
+                elif run == 'numpy':
+                    stack.enter_context(kernels.numpy_path())
+                runs.append([float(v).hex() for v in (
+                    sweep_limits(path, arm, scene.straight_length, scene).min_body_clearance,
+                    follow.body_clearance(scene, motion.joints),
+                    follow.body_clearance(scene, motion.joints, threshold=0.5,
+                                          set_distance=False))])
+        assert runs[0] == runs[1] == runs[2], scene
+        checked += 1
+    assert checked >= 3
+
+
+def test_piece_bound_is_a_lower_bound_on_segments(impl):
+    """kernels.piece_bound lies below the distance along segments, above the Lipschitz one."""
+    rng = np.random.default_rng(17)
+    scene = load_scene(PAPER)
+    a = _points(scene, rng, 300)
+    b = a + rng.normal(0.0, 0.7, a.shape)
+    t = np.linspace(0.0, 1.0, 201)
+    true = scene.distance((a[:, None] + t[None, :, None] * (b - a)[:, None]).reshape(-1, 3))
+    true = true.reshape(len(a), -1).min(axis=1)
+    da, db, length = scene.distance(a), scene.distance(b), np.linalg.norm(b - a, axis=1)
+    bound = kernels.piece_bound(da, db, length, True)
+    assert np.all(bound <= true + 1e-12)
+    assert np.all(bound >= kernels.piece_bound(da, db, length, False))
+    assert np.any(bound > kernels.piece_bound(da, db, length, False) + 1e-3)
+
+
 def _result_bits(result):
     metrics = None if result.metrics is None else [
         float(getattr(result.metrics, key)).hex()
