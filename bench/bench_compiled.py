@@ -1,13 +1,15 @@
 """
 The compiled hot paths side by side with a base source tree, in one run, as ratios.
 
-Run: ``python bench/bench_compiled.py --base TREE [--quick] [--no-latency]``, TREE a
-checkout of the commit to compare with (``git worktree add /tmp/base <commit>``). Every
-measurement runs in a fresh worker process (``--worker``) with ``PYTHONPATH`` set to the
-tree it measures (this one or the base), the workers of the two trees alternating round by
-round so that the load of a shared machine falls on both alike; each number is the best
-(timings) or the median (latencies) over the rounds. Ratios are base / this (> 1: this tree
-is faster), except start-up, which is this / base (<= 1: not slower).
+Run: ``python bench/bench_compiled.py --base [NAME=]TREE [--base ...] [--quick]
+[--no-latency]``, each TREE a checkout of a commit to compare with (``git worktree add
+/tmp/base <commit>``, or ``git archive <commit> | tar -x -C /tmp/base``), NAME its label
+(default: the folder's name). Every measurement runs in a fresh worker process
+(``--worker``) with ``PYTHONPATH`` set to the tree it measures (this one or a base), the
+workers of the trees taking turns round by round (the order reversed every other round) so
+that the load of a shared machine falls on all alike; each number is the best (timings) or
+the median (latencies) over the rounds. Ratios are base / this (> 1: this tree is faster),
+except start-up, which is this / base (<= 1: not slower).
 
 * distance per call at 50, 240, 2000 and 1e5 points on the paper scene;
 * plan() of ES3, VS3 and AUTO on the paper scene (best of the repeats);
@@ -19,14 +21,16 @@ is faster), except start-up, which is this / base (<= 1: not slower).
 * obstacle -> planned_path latency over DDS of the node (bench_latency.py's run, fewer
   updates), and its ratio to plan().
 
-The worker of this tree loads the compiled path before timing (``kernels.load()``), except
-for start-up, which runs the default (background) loading. Writes
-``bench/results/compiled.json``.
+The workers load the compiled path before timing (``kernels.load()``, in the trees that
+have one), except for start-up, which runs the default (background) loading. Writes
+``bench/results/compiled.json`` with the machine line (``uname``, CPU model, load average
+before and after the run).
 """
 
 import glob
 import json
 import os
+import platform
 import subprocess
 import sys
 import time
@@ -146,14 +150,16 @@ def _clear_numba_cache(tree: str) -> None:
         os.remove(path)
 
 
-def run(base: str, quick: bool, latency: bool) -> dict:
-    """Run every measurement for both trees, alternating; return the raw data and ratios."""
-    trees = {'base': os.path.abspath(base), 'this': common.ROOT}
+def run(bases: dict, quick: bool, latency: bool) -> dict:
+    """Run every measurement for every tree, taking turns; return the raw data and ratios."""
+    trees = {name: os.path.abspath(tree) for name, tree in bases.items()}
+    trees['this'] = common.ROOT
     rounds = 2 if quick else 3
     raw = {name: {'timing': [], 'startup_cold': [], 'startup_warm': [], 'latency': []}
            for name in trees}
     for r in range(rounds):
-        for name, tree in (trees.items() if r % 2 == 0 else reversed(trees.items())):
+        for name, tree in (list(trees.items()) if r % 2 == 0 else
+                           list(reversed(trees.items()))):
             print('round %d: %s timing' % (r + 1, name), flush=True)
             raw[name]['timing'].append(_worker(tree, 'timing', int(quick)))
             _clear_numba_cache(tree)
@@ -167,12 +173,14 @@ def run(base: str, quick: bool, latency: bool) -> dict:
 
 
 def summarize(raw: dict) -> dict:
-    """Return the best (or median) of each number per tree and the ratios."""
+    """Return the best (or median) of each number per tree and the ratios to each base."""
+    bases = [name for name in raw if name != 'this']
+
     def best(name, *keys):
         values = []
         for sample in raw[name][keys[0]]:
             for key in keys[1:]:
-                sample = sample[key]
+                sample = sample.get(key, float('nan')) if isinstance(sample, dict) else sample
             values.append(sample)
         return min(values) if values else float('nan')
     out = {}
@@ -187,42 +195,65 @@ def summarize(raw: dict) -> dict:
     for label, (kind, key) in out.items():
         field = {'distance': 'distance_us', 'plan': 'plan_ms', 'family': 'families_ms'}[kind]
         path = ('timing', field, key) + (('ms',) if kind == 'family' else ())
-        b, t = best('base', *path), best('this', *path)
-        table[label] = {'base': b, 'this': t, 'ratio': b / t}
+        t = best('this', *path)
+        row = {'this': t}
+        for name in bases:
+            row[name] = best(name, *path)
+            row['ratio ' + name] = row[name] / t
+        table[label] = row
     for which in ('cold', 'warm'):
-        b = best('base', 'startup_' + which, 'first_path_s')
         t = best('this', 'startup_' + which, 'first_path_s')
-        table['start-up to first path, %s cache (s)' % which] = {
-            'base': b, 'this': t, 'ratio': t / b, 'ratio_is': 'this / base'}
+        row = {'this': t, 'ratio_is': 'this / base'}
+        for name in bases:
+            row[name] = best(name, 'startup_' + which, 'first_path_s')
+            row['ratio ' + name] = t / row[name]
+        table['start-up to first path, %s cache (s)' % which] = row
     for which in ('cold', 'warm'):
-        t = best('this', 'startup_' + which, 'compiled_ready_s')
-        table['start-up to compiled path ready, %s cache (s)' % which] = {
-            'base': float('nan'), 'this': t, 'ratio': float('nan'), 'ratio_is': '-'}
+        row = {'this': best('this', 'startup_' + which, 'compiled_ready_s'), 'ratio_is': '-'}
+        for name in bases:
+            row[name] = best(name, 'startup_' + which, 'compiled_ready_s')
+            row['ratio ' + name] = float('nan')
+        table['start-up to compiled path ready, %s cache (s)' % which] = row
     if raw['this']['latency']:
-        for name in ('base', 'this'):
+        for name in raw:
             sample = raw[name]['latency'][0]
             table['%s: obstacle -> path latency / plan()' % name] = {
                 'latency_ms': sample['latency_ms'], 'plan_ms': sample['plan_ms'],
                 'ratio': sample['latency_ms'] / sample['plan_ms']}
-        b, t = (raw[name]['latency'][0]['latency_ms'] for name in ('base', 'this'))
-        table['obstacle -> path latency over DDS (ms)'] = {
-            'base': b, 'this': t, 'ratio': b / t}
+        t = raw['this']['latency'][0]['latency_ms']
+        row = {'this': t}
+        for name in bases:
+            row[name] = raw[name]['latency'][0]['latency_ms']
+            row['ratio ' + name] = row[name] / t
+        table['obstacle -> path latency over DDS (ms)'] = row
     return table
 
 
-def markdown(summary: dict) -> str:
-    """Return the side-by-side table."""
+def markdown(summary: dict, bases: list) -> str:
+    """Return the side-by-side table: each base, this tree, the ratio to each base."""
     rows = []
     for label, row in summary.items():
         if 'latency_ms' in row:
-            rows.append([label, common.fmt(row['latency_ms'], 1) + ' / '
-                         + common.fmt(row['plan_ms'], 1), '', common.fmt(row['ratio'], 2)])
-        else:
-            digits = 3 if '(s)' in label else 1
-            rows.append([label, common.fmt(row['base'], digits), common.fmt(row['this'], digits),
-                         common.fmt(row['ratio'], 2)
-                         + (' (this / base)' if row.get('ratio_is') else '')])
-    return common.table(['measure', 'base', 'this', 'ratio base / this'], rows)
+            rows.append([label] + [''] * len(bases) + [
+                common.fmt(row['latency_ms'], 1) + ' / ' + common.fmt(row['plan_ms'], 1)]
+                + [common.fmt(row['ratio'], 2)] + [''] * (len(bases) - 1))
+            continue
+        digits = 3 if '(s)' in label else 1
+        suffix = ' (this / base)' if row.get('ratio_is') == 'this / base' else ''
+        rows.append([label] + [common.fmt(row[name], digits) for name in bases]
+                    + [common.fmt(row['this'], digits)]
+                    + [common.fmt(row['ratio ' + name], 2) + suffix for name in bases])
+    return common.table(['measure'] + bases + ['this']
+                        + ['ratio %s / this' % name for name in bases], rows)
+
+
+def _bases(values: list) -> dict:
+    """Return {label: tree} of the --base values ``[NAME=]TREE``."""
+    out = {}
+    for value in values:
+        name, _, tree = value.rpartition('=')
+        out[name or os.path.basename(os.path.normpath(tree))] = tree
+    return out
 
 
 def main() -> None:
@@ -239,16 +270,22 @@ def main() -> None:
         print(json.dumps(out))
         return
     parser = common.base_parser(__doc__)
-    parser.add_argument('--base', required=True, help='source tree of the base commit')
+    parser.add_argument('--base', required=True, action='append',
+                        help='[NAME=]source tree of a base commit (repeatable)')
     parser.add_argument('--no-latency', action='store_true', help='skip the DDS latency')
     args = parser.parse_args()
-    data = run(args.base, args.quick, not args.no_latency)
-    notes = ('base = %s, this = %s; each in fresh worker processes, alternating, best of '
-             'the rounds (latency: the median of one run each). this tree: compiled path '
-             'loaded before timing (start-up: the default background loading). Ratios base '
-             '/ this, start-up this / base.' % (data['trees']['base'], data['trees']['this']))
-    common.report('compiled', 'Compiled hot paths against the base commit',
-                  markdown(data['summary']), data, notes)
+    bases = _bases(args.base)
+    machine = common.machine_info()       # the load average before the run
+    data = run(bases, args.quick, not args.no_latency)
+    after = common.load_average() or []
+    notes = ('%s; this = %s; each in fresh worker processes, taking turns, best of the '
+             'rounds (latency: the median of one run each). Compiled path loaded before '
+             'timing (start-up: the default background loading). Ratios base / this, '
+             'start-up this / base. %s; load average after the run %s.' % (
+                 ', '.join('%s = %s' % item for item in bases.items()), data['trees']['this'],
+                 ' '.join(platform.uname()[:3]), ' / '.join('%.2f' % v for v in after)))
+    common.report('compiled', 'Compiled hot paths against the base commits',
+                  markdown(data['summary'], list(bases)), data, notes, machine)
 
 
 if __name__ == '__main__':

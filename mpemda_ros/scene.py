@@ -1186,6 +1186,10 @@ class _Evaluator:
             if impl is None:
                 for i, m, hp in self._chunks(p):
                     out[i:i + m] = self._chunk(hp, m)
+            elif self.bounds is None and m_all <= self.chunk_rows:
+                # One chunk of the plain scene, inline: this call's fixed cost is the
+                # planner's.
+                impl.chunk_distance(self._product(p), *self.packed, out)
             else:
                 for i, m, loc, packed in self._products(p):
                     impl.chunk_distance(loc, *packed, out[i:i + m])
@@ -1208,12 +1212,24 @@ class _Evaluator:
             return None
         m_all = p.shape[0]
         energy, d_obs = np.empty(m_all), np.empty(m_all)
+        if self.bounds is None and m_all <= self.chunk_rows:
+            impl.field_energy(self._product(p), *self.packed, p, targets, squared, continuous,
+                              cap, energy, d_obs)         # one chunk, inline (distance)
+            return energy, d_obs
         per_point = targets.shape[0] > 1
         for i, m, loc, packed in self._products(p):
             impl.field_energy(loc, *packed, p[i:i + m], targets[i:i + m] if per_point
                               else targets, squared, continuous, cap, energy[i:i + m],
                               d_obs[i:i + m])
         return energy, d_obs
+
+    def _product(self, p: np.ndarray) -> np.ndarray:
+        """Return the product (R, m) of a chunk of points p (m, 3): body and wall rows."""
+        hp = np.empty((p.shape[0], 4))
+        hp[:, :3] = p
+        hp[:, 3] = 1.0
+        # np.dot calls the same BLAS product as matmul (the same bits), with less overhead.
+        return np.dot(self.wt, hp.T)
 
     def _chunks(self, p: np.ndarray) -> Iterator[Tuple[int, int, np.ndarray]]:
         """Yield (first row, rows, homogeneous points (m, 4)) of each chunk of p (M, 3)."""
@@ -1231,13 +1247,13 @@ class _Evaluator:
         """
         Yield (first row, rows, product, packed primitives) of each chunk, compiled path.
 
-        The product (R, m) and the (index, params) of ``kernels.chunk_distance``: all
-        primitives, or in the broad phase those kept for the chunk.
+        The product (R, m) (:meth:`_product`) and the (index, params) of
+        ``kernels.chunk_distance``: all primitives, or in the broad phase those kept for
+        the chunk.
         """
-        for i, m, hp in self._chunks(p):
-            # np.dot calls the same BLAS product as matmul (the same bits), with less
-            # overhead.
-            loc = np.dot(self.wt, hp.T)
+        for i in range(0, p.shape[0], self.chunk_rows):
+            m = min(self.chunk_rows, p.shape[0] - i)
+            loc = self._product(p[i:i + m])
             if self.bounds is None:
                 yield i, m, loc, self.packed
                 continue
