@@ -1191,8 +1191,10 @@ class _Evaluator:
                 # planner's.
                 impl.chunk_distance(self._product(p), *self.packed, out)
             else:
-                for i, m, loc, packed in self._products(p):
-                    impl.chunk_distance(loc, *packed, out[i:i + m])
+                for i, m, hp in self._chunks(p):
+                    loc = self._dot(hp)
+                    impl.chunk_distance(loc, *self._packing(loc), out[i:i + m])
+                    del loc     # before the next product: its pages are reused
         if impl is not None and not self.extras:
             return out                            # clipped by the compiled loop
         for o in self.extras:
@@ -1217,22 +1219,29 @@ class _Evaluator:
                               cap, energy, d_obs)         # one chunk, inline (distance)
             return energy, d_obs
         per_point = targets.shape[0] > 1
-        for i, m, loc, packed in self._products(p):
-            impl.field_energy(loc, *packed, p[i:i + m], targets[i:i + m] if per_point
-                              else targets, squared, continuous, cap, energy[i:i + m],
-                              d_obs[i:i + m])
+        for i, m, hp in self._chunks(p):
+            loc = self._dot(hp)
+            impl.field_energy(loc, *self._packing(loc), p[i:i + m], targets[i:i + m]
+                              if per_point else targets, squared, continuous, cap,
+                              energy[i:i + m], d_obs[i:i + m])
+            del loc         # before the next product: its pages are reused
         return energy, d_obs
 
     def _product(self, p: np.ndarray) -> np.ndarray:
-        """Return the product (R, m) of a chunk of points p (m, 3): body and wall rows."""
+        """Return the product (R, m) of one chunk of points p (m, 3): body and wall rows."""
         hp = np.empty((p.shape[0], 4))
         hp[:, :3] = p
         hp[:, 3] = 1.0
+        return self._dot(hp)
+
+    def _dot(self, hp: np.ndarray) -> np.ndarray:
+        """Return the product (R, m) of homogeneous points hp (m, 4), C-contiguous rows."""
         # np.dot calls the same BLAS product as matmul (the same bits), with less overhead.
         return np.dot(self.wt, hp.T)
 
     def _chunks(self, p: np.ndarray) -> Iterator[Tuple[int, int, np.ndarray]]:
         """Yield (first row, rows, homogeneous points (m, 4)) of each chunk of p (M, 3)."""
+        # One buffer for all chunks: fresh arrays of this size are fresh pages each time.
         m_all = p.shape[0]
         rows = min(m_all, self.chunk_rows)
         ph = np.empty((rows, 4))
@@ -1243,24 +1252,18 @@ class _Evaluator:
             hp[:, :3] = p[i:i + m]
             yield i, m, hp
 
-    def _products(self, p: np.ndarray) -> Iterator[Tuple[int, int, np.ndarray, tuple]]:
+    def _packing(self, loc: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """
-        Yield (first row, rows, product, packed primitives) of each chunk, compiled path.
+        Return the (index, params) of ``kernels.chunk_distance`` for a chunk's product.
 
-        The product (R, m) (:meth:`_product`) and the (index, params) of
-        ``kernels.chunk_distance``: all primitives, or in the broad phase those kept for
-        the chunk.
+        All primitives, or in the broad phase those kept for the chunk.
         """
-        for i in range(0, p.shape[0], self.chunk_rows):
-            m = min(self.chunk_rows, p.shape[0] - i)
-            loc = self._product(p[i:i + m])
-            if self.bounds is None:
-                yield i, m, loc, self.packed
-                continue
-            walls = None
-            if self.n_walls:
-                walls = loc[self.wall_start:self.wall_start + self.n_walls].min(axis=0)
-            yield i, m, loc, self._kept_groups(loc, walls).packed(self.wall_rows)
+        if self.bounds is None:
+            return self.packed
+        walls = None
+        if self.n_walls:
+            walls = loc[self.wall_start:self.wall_start + self.n_walls].min(axis=0)
+        return self._kept_groups(loc, walls).packed(self.wall_rows)
 
     def _kept_groups(self, loc: np.ndarray, walls: Optional[np.ndarray]) -> list:
         """
@@ -1309,9 +1312,7 @@ class _Evaluator:
         return out
 
     def _chunk(self, hp: np.ndarray, m: int) -> np.ndarray:
-        # (R, m), C-contiguous rows; np.dot calls the same BLAS product as matmul (the same
-        # bits), with less overhead.
-        loc = np.dot(self.wt, hp.T)
+        loc = self._dot(hp)
         sq = None
         direct = None
         if self.n_walls:
