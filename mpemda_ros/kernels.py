@@ -410,9 +410,13 @@ def piece_bound(da, db, length, set_distance):
     """
     Return a lower bound of the distance on a segment with end distances da, db.
 
-    1-Lipschitz: ``(da + db - l) / 2``; for the distance to a closed set, the concave chord
-    bound ``min_t (1 - t) da^2 + t db^2 - l^2 t (1 - t)`` (its square root), the larger.
-    Non-finite inputs (an empty scene) keep the Lipschitz bound.
+    1-Lipschitz: ``(da + db - l) / 2``. Distance to a closed set S (0 inside): ``d(x)^2 =
+    |x|^2 + min_{o in S} (|o|^2 - 2 x.o)`` minus ``|x|^2`` is concave (a minimum of affine
+    functions), hence along ``x(t) = a + t (b - a)``, ``h(t) = d(x(t))^2 - l^2 t^2`` is
+    concave and lies above its chord: ``d(x(t))^2 >= (1 - t) da^2 + t db^2 - l^2 t (1 - t)``,
+    a quadratic in t minimized in closed form (second order in l where d is flat); the
+    larger of the two bounds. An empty scene gives inf distances: inf - inf is nan there,
+    and fmax keeps the Lipschitz bound.
     """
     lip = 0.5 * (da + db - length)
     if not set_distance:
@@ -456,13 +460,13 @@ def cell_bound(d00, d10, d01, d11, frac, la, lb, ta0, tb0, ta1, tb1, ra0, rb0, r
 def clearance_cells(cells, dists, length, cum, raw, feeds, level, tol, set_distance,
                     sampled, mid, code):
     """
-    Bound the cells of a level; return the least bound of the unsplit and of all cells,
-    the numbers of time and of space splits.
+    Bound the cells of a level (:func:`cell_bound`) and code how each is refined.
 
-    ``cells`` (4, C) holds ia, ib, link, span (int64), ``dists`` (6, C) d00, d10, d01,
-    d11, l0, l1; ``length`` (S, N), ``cum``, ``raw`` (S, N + 1), ``feeds`` (S,) the
-    samples. Writes each cell's ``code`` (0 kept, 1 split in time, 2 in space) and the
-    ``mid`` sample of its time split (ia + span // 2).
+    Returns the least bound of the unsplit cells and of all cells, and the numbers of time
+    and of space splits. ``cells`` (4, C) holds ia, ib, link, span (int64), ``dists``
+    (6, C) d00, d10, d01, d11, l0, l1; ``length`` (S, N), ``cum``, ``raw`` (S, N + 1),
+    ``feeds`` (S,) the samples. Writes each cell's ``code`` (0 kept, 1 split in time, 2 in
+    space) and the ``mid`` sample of its time split (ia + span // 2).
     """
     least = math.inf
     least_all = math.inf

@@ -18,8 +18,8 @@ import subprocess
 import sys
 
 from mpemda_ros import evaluation, follow, kernels, potential, scene_families, selection
-from mpemda_ros.planners.mpemda import field
 from mpemda_ros.pipeline import plan
+from mpemda_ros.planners.mpemda import field
 from mpemda_ros.problem import PlanningProblem
 from mpemda_ros.scene import (Cone, Cuboid, Cylinder, HalfSpace, IncompleteCylinder, load_scene,
                               Pose, Scene, scene_from_dict, Sphere)
@@ -141,8 +141,8 @@ def test_broad_phase_scenes_are_bit_identical_both_ways(impl):
 
 def _energy_inputs(rng, count):
     """Return distances covering every section of Eq. 7 and its breakpoints, (count,)."""
-    d = np.concatenate([rng.uniform(0.0, 3.0, count), [0.0, kernels.D_MIN, kernels.D_CUBIC,
-                                                        kernels.D_EXP, 1e3, np.inf]])
+    breaks = [0.0, kernels.D_MIN, kernels.D_CUBIC, kernels.D_EXP, 1e3, np.inf]
+    d = np.concatenate([rng.uniform(0.0, 3.0, count), breaks])
     return np.concatenate([d, np.nextafter(d[-6:-2], 0.0), np.nextafter(d[-6:-2], 9.0)])
 
 
