@@ -54,6 +54,13 @@ import ompl_peers  # noqa: E402,I100
 # Imported once before the workers fork, as in a node that has refined before: the
 # refinement imports it on first use (0.7-2 s), which would count in one scene's budget.
 import scipy.optimize  # noqa: E402,F401,I100
+from mpemda_ros import kernels  # noqa: E402,I100
+
+# The compiled path loaded before the workers fork too, as in a node that has run for a
+# second (its loading, 0.5-1 s from the cache, would fall in one scene's budget of every
+# worker); MPEMDA_COMPILED=off benchmarks the numpy path.
+if os.environ.get(kernels.MODE_ENV, 'auto').strip().lower() != 'off':
+    kernels.load()
 
 FAMILIES = ('paper', 'clutter', 'sensor', 'narrow')
 SCENES = 100
