@@ -206,6 +206,7 @@ def over_dds(clouds: dict, repeats: int, timeout: float = 5.0,
     with os.fdopen(fd, 'w') as fh:
         yaml.safe_dump(walls_only, fh)
     params = {'variant': VARIANT, 'n': 1.5, 'stream_setpoints': False,
+              'execution.auto_start': False,  # the arm at rest: plans from the start
               'replan_policy': 'always', 'scene_file': scene_file,
               'cloud.inflation': INFLATION}
     out = {}

@@ -13,7 +13,8 @@ except start-up, which is this / base (<= 1: not slower).
 
 * distance per call at 50, 240, 2000 and 1e5 points on the paper scene;
 * plan() of ES3, VS3 and AUTO on the paper scene (best of the repeats);
-* time to a feasible path on the generated scene families (the default configuration:
+* time to a feasible path on the generated scene families, drawn once by this tree's
+  generator and read by every tree from YAML (the same scenes; the default configuration:
   ES3 with its fallback; the planning_ms of each scene, summed per family);
 * start-up to the first path of a fresh process (import, scene, ES3 plan), with a cold
   numba cache (deleted first) and a warm one, and (this tree) until the compiled path is
@@ -31,8 +32,10 @@ import glob
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -73,11 +76,25 @@ def _best_us(fn, calls: int, rounds: int = 5) -> float:
     return best * 1e6
 
 
-def work_timing(quick: bool) -> dict:
-    """Distance per call, plan() of the variants, time to feasible on the families."""
-    import numpy as np
+def family_scenes(quick: bool, folder: str) -> None:
+    """
+    Write the family scenes of the timing to ``folder`` as ``<family>_<seed>.yaml``.
+
+    Drawn by this tree's generator, so that every tree plans the same scenes (a base may
+    draw a family differently, or not have it).
+    """
+    import yaml
     from mpemda_ros import scene_families
-    from mpemda_ros.scene import scene_from_dict
+    for family in scene_families.FAMILIES:
+        for seed in range(3 if quick else 6):
+            with open(os.path.join(folder, '%s_%d.yaml' % (family, seed)), 'w') as fh:
+                yaml.safe_dump(scene_families.generate(family, seed), fh)
+
+
+def work_timing(quick: bool, folder: str) -> dict:
+    """Distance per call, plan() of the variants, time to feasible on the family scenes."""
+    import numpy as np
+    from mpemda_ros.scene import load_scene
     mode = _load_compiled()
     scene = common.paper_scene()
     rng = np.random.default_rng(0)
@@ -90,10 +107,13 @@ def work_timing(quick: bool) -> dict:
         problem = common.problem_for(scene, variant=variant)
         out['plan_ms'][variant] = min(common.time_ms(lambda: common.plan(problem),
                                                      5 if quick else 15, warmup=2))
-    for family in scene_families.FAMILIES:
+    families = sorted({name.rsplit('_', 1)[0] for name in os.listdir(folder)},
+                      key=['paper', 'clutter', 'sensor', 'narrow'].index)
+    for family in families:
         total, feasible = 0.0, 0
         for seed in range(3 if quick else 6):
-            problem = common.problem_for(scene_from_dict(scene_families.generate(family, seed)))
+            problem = common.problem_for(load_scene(os.path.join(
+                folder, '%s_%d.yaml' % (family, seed))))
             common.plan(problem)                            # warm-up
             result = common.plan(problem)
             feasible += result.status.value == 'SUCCEEDED'
@@ -124,6 +144,9 @@ def work_latency(updates: int) -> dict:
     obstacles = data['obstacles']
     return {'latency_ms': obstacles['latency_ms']['median'],
             'plan_ms': obstacles['plan_ms']['median'],
+            'per_message': [(m['latency_ms']['median'], m['plan_ms']['median'])
+                            for m in obstacles['per_message']],
+            'pairs_mean_ms': obstacles['pairs_mean_ms'],
             'startup_to_first_path_s': data['startup_to_first_path_s']}
 
 
@@ -157,14 +180,17 @@ def run(bases: dict, quick: bool, latency: bool) -> dict:
     rounds = 2 if quick else 3
     raw = {name: {'timing': [], 'startup_cold': [], 'startup_warm': [], 'latency': []}
            for name in trees}
+    folder = tempfile.mkdtemp(prefix='bench_compiled_scenes_')
+    family_scenes(quick, folder)
     for r in range(rounds):
         for name, tree in (list(trees.items()) if r % 2 == 0 else
                            list(reversed(trees.items()))):
             print('round %d: %s timing' % (r + 1, name), flush=True)
-            raw[name]['timing'].append(_worker(tree, 'timing', int(quick)))
+            raw[name]['timing'].append(_worker(tree, 'timing', int(quick), folder))
             _clear_numba_cache(tree)
             raw[name]['startup_cold'].append(_worker(tree, 'startup'))
             raw[name]['startup_warm'].append(_worker(tree, 'startup'))
+    shutil.rmtree(folder, ignore_errors=True)
     if latency:
         for name, tree in trees.items():
             print('%s latency over DDS' % name, flush=True)
@@ -217,9 +243,14 @@ def summarize(raw: dict) -> dict:
     if raw['this']['latency']:
         for name in raw:
             sample = raw[name]['latency'][0]
-            table['%s: obstacle -> path latency / plan()' % name] = {
-                'latency_ms': sample['latency_ms'], 'plan_ms': sample['plan_ms'],
-                'ratio': sample['latency_ms'] / sample['plan_ms']}
+            # Each obstacle set alone (medians of one mode each: one set needs the fallback),
+            # then all updates time-weighted (sum of latencies / sum of plans).
+            for index, (latency, plan) in enumerate(sample['per_message']):
+                table['%s: latency / plan(), obstacle set %s' % (name, 'AB'[index])] = {
+                    'latency_ms': latency, 'plan_ms': plan, 'ratio': latency / plan}
+            latency, plan = sample['pairs_mean_ms']
+            table['%s: latency / plan(), all updates (means)' % name] = {
+                'latency_ms': latency, 'plan_ms': plan, 'ratio': latency / plan}
         t = raw['this']['latency'][0]['latency_ms']
         row = {'this': t}
         for name in bases:
@@ -262,7 +293,7 @@ def main() -> None:
         tree, kind, args = sys.argv[2], sys.argv[3], sys.argv[4:]
         _use_tree(tree)
         if kind == 'timing':
-            out = work_timing(bool(int(args[0])))
+            out = work_timing(bool(int(args[0])), args[1])
         elif kind == 'startup':
             out = work_startup()
         else:

@@ -5,8 +5,10 @@ Run: ``python bench/bench_latency.py [--quick] [--updates N]`` (needs the venv's
 ``.venv/bin/planner``: ``bash scripts/bootstrap.sh``). Uses ROS_DOMAIN_ID (150-199 from the
 pid when unset) and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST.
 
-The node runs as ``planner --ros-args -p variant:=ES3 -p stream_setpoints:=false`` (the
-default replan policy ``on_invalid``). A client node in this process
+The node runs as ``planner --ros-args -p variant:=ES3 -p stream_setpoints:=false -p
+execution.auto_start:=false`` (the default replan policy ``on_invalid``): the arm at rest,
+so that every update is planned from the start as ``plan()`` is (the moving arm:
+bench_motion.py). A client node in this process
 
 1. publishes ``goal_pose`` alternating between two goals and measures the time from the
    publish call to the arrival of the new ``planned_path``;
@@ -147,6 +149,9 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
     """
     total, rest_ms, plan_ms, missed, by_stamp = [], [], [], 0, 0
     node_ms, outside_ms, stages = [], [], {}
+    # (latency, plan()) of each message: one obstacle set may need the fallback (a plan of
+    # 100-200 ms) and the other not (5-20 ms), so medians over both would mix two modes.
+    pairs = [[] for _ in messages]
     legs = {'in': [], 'out': [], 'client': []}
     for k in range(warmup + count):
         msg = messages[k % len(messages)]
@@ -191,6 +196,7 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
         if diag:
             plan_ms.append(float(diag[0][1]['planning_ms']))
             rest_ms.append(total[-1] - plan_ms[-1])
+            pairs[k % len(messages)].append((total[-1], plan_ms[-1]))
             if diag[0][1].get('input_to_path_ms'):
                 # The node's own time from accepting the input (its callback) to the
                 # published path; the rest is DDS both ways, the executors and this client.
@@ -215,7 +221,13 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
             'outside_node_ms': common.stats(outside_ms),
             'outside_split_ms': {k: common.stats(v) for k, v in legs.items()},
             'node_stages_ms': {k: common.stats(v) for k, v in stages.items()},
-            'matched_by_stamp': by_stamp, 'samples_ms': total}
+            'matched_by_stamp': by_stamp, 'samples_ms': total,
+            'per_message': [{'latency_ms': common.stats([a for a, _ in pair]),
+                             'plan_ms': common.stats([b for _, b in pair])}
+                            for pair in pairs],
+            # The time-weighted ratio: the mean latency over the mean plan() of all updates.
+            'pairs_mean_ms': [float(np.mean([v[i] for pair in pairs for v in pair]))
+                              if any(pairs) else float('nan') for i in (0, 1)]}
 
 
 def _set_stamp(msg, wall: float) -> float:
@@ -239,7 +251,9 @@ def run(updates: int) -> dict:
     print('ROS_DOMAIN_ID=%d; spheres A %s B %s; goals %s %s' % (
         domain, np.round(ca, 3).tolist(), np.round(cb, 3).tolist(), goals[0].tolist(),
         goals[1].tolist()), flush=True)
-    params = {'variant': VARIANT, 'n': 1.5, 'stream_setpoints': False}
+    # The arm at rest (no stream, no motion): a base tree without the parameter ignores it.
+    params = {'variant': VARIANT, 'n': 1.5, 'stream_setpoints': False,
+              'execution.auto_start': False}
     out = {'domain_id': domain, 'params': params, 'sphere_radius': SPHERE_RADIUS,
            'sphere_A': ca.tolist(), 'sphere_B': cb.tolist(),
            'goals': [g.tolist() for g in goals],
@@ -467,7 +481,8 @@ def main() -> None:
     p95 = data['obstacles']['latency_ms']['p95']
     notes = (
         'Node: `.venv/bin/planner --ros-args -p variant:=%s -p n:=1.5 -p '
-        'stream_setpoints:=false` (replan_policy on_invalid), Fast DDS, localhost, '
+        'stream_setpoints:=false -p execution.auto_start:=false` (the arm at rest; '
+        'replan_policy on_invalid), Fast DDS, localhost, '
         'ROS_DOMAIN_ID %d. %d updates per test after 3 warm-ups, alternating between two '
         'obstacle sets (or two goals) so that every update invalidates the current path. '
         'plan() = the planning_ms the node reports on /diagnostics for that plan; rest = '

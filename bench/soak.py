@@ -462,7 +462,7 @@ STATE_ARGS = {
     'planning': ['-p', 'variant:=AUTO', '-p', 'n_sweep:=[1.0, 3.0, 0.002]',
                  '-p', 'clearance:=3.0', '-p', 'time_budget:=60.0'],
     'streaming': ['-p', 'setpoint_rate:=50.0'],
-    'idle': ['-p', 'stream_setpoints:=false'],
+    'idle': ['-p', 'stream_setpoints:=false', '-p', 'execution.auto_start:=false'],
 }
 
 
