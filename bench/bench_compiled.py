@@ -28,6 +28,7 @@ have one), except for start-up, which runs the default (background) loading. Wri
 before and after the run).
 """
 
+import compileall
 import glob
 import json
 import os
@@ -182,6 +183,11 @@ def run(bases: dict, quick: bool, latency: bool) -> dict:
            for name in trees}
     folder = tempfile.mkdtemp(prefix='bench_compiled_scenes_')
     family_scenes(quick, folder)
+    for tree in trees.values():
+        # Byte code compiled in every tree, as an install has it: a tree whose .pyc files
+        # are stale (PYTHONDONTWRITEBYTECODE, edited sources) compiles its modules at every
+        # import, ~50 ms more start-up.
+        compileall.compile_dir(os.path.join(tree, 'mpemda_ros'), quiet=1)
     for r in range(rounds):
         for name, tree in (list(trees.items()) if r % 2 == 0 else
                            list(reversed(trees.items()))):
