@@ -46,8 +46,9 @@ import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import InvalidHandle, ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.guard_condition import GuardCondition
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
@@ -262,6 +263,7 @@ class PlannerShell:
 
     store: Optional[InputStore] = None
     worker: Optional[Worker] = None
+    _timers_guard: Optional[GuardCondition] = None   # made with the interface
 
     def declare_planner(self) -> Dict[str, object]:
         """
@@ -357,7 +359,8 @@ class PlannerShell:
             return
         for timer in (self._stream_timer, self._diagnostics_timer, self._watchdog_timer):
             self.destroy_timer(timer)
-        self.destroy_guard_condition(self._timers_guard)
+        guard, self._timers_guard = self._timers_guard, None
+        self.destroy_guard_condition(guard)
         self._subscribe_feedback('')
         for subscription in self._subscriptions_made:
             self.destroy_subscription(subscription)
@@ -445,8 +448,20 @@ class PlannerShell:
         self._update_timers()
 
     def wake_timers(self) -> None:
-        """Have the executor update its timers soon (any thread: the worker starts motions)."""
-        self._timers_guard.trigger()
+        """
+        Have the executor update its timers soon (any thread: the worker starts motions).
+
+        A worker that finishes a plan after :meth:`destroy_interface` (or after the context
+        shut down) finds the guard condition destroyed: the timers are gone too, so there
+        is nothing to wake.
+        """
+        guard = self._timers_guard
+        if guard is None:
+            return
+        try:
+            guard.trigger()
+        except InvalidHandle:
+            pass
 
     def _update_timers(self) -> None:
         """
