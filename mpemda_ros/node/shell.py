@@ -618,24 +618,27 @@ class PlannerShell:
     def _on_hold(self, request: Trigger.Request, response: Trigger.Response
                  ) -> Trigger.Response:
         response.success, response.message = self.store.execution.hold(time.monotonic())
-        self._output.report_execution()
-        self._republish_trajectory()
-        self._update_timers()
+        self._execution_changed()
         return response
 
     def _on_resume(self, request: Trigger.Request, response: Trigger.Response
                    ) -> Trigger.Response:
         response.success, response.message = self.store.execution.resume(time.monotonic())
-        self._output.report_execution()
-        self._republish_trajectory()
-        self._update_timers()
+        self._execution_changed()
         return response
 
-    def _republish_trajectory(self) -> None:
-        """Publish joint_trajectory again after the execution's state changed (held: one frame)."""
+    def _execution_changed(self) -> None:
+        """
+        Say what follows a change of the execution's state (executor thread).
+
+        /diagnostics, joint_trajectory again (while the arm holds: its current frame
+        alone) and the stream timer (it stops once the motion ended and nothing streams).
+        """
+        self._output.report_execution()
         plan = self.store.plan
         if plan is not None:
             self._output.publish_trajectory(plan, str(self.store.settings['frame_id']))
+        self._update_timers()
 
     def _on_stream_timer(self) -> None:
         """
@@ -654,11 +657,9 @@ class PlannerShell:
         if setpoint is not None and bool(store.settings['stream_setpoints']):
             self._output.publish_setpoint(setpoint)
         if arm.changed:
-            self._output.report_execution()
-            self._republish_trajectory()
+            self._execution_changed()
             if arm.guard_blocked():
                 store.request('blocked')
-            self._update_timers()       # stops when the motion ended and nothing streams
 
     def _on_diagnostics_timer(self) -> None:
         if self._output.last_diagnostics is not None:
