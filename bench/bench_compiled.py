@@ -79,16 +79,18 @@ def _best_us(fn, calls: int, rounds: int = 5) -> float:
 
 def family_scenes(quick: bool, folder: str) -> None:
     """
-    Write the family scenes of the timing to ``folder`` as ``<family>_<seed>.yaml``.
+    Write the family scenes of the timing to ``folder`` as ``<k>_<family>_<seed>.yaml``.
 
     Drawn by this tree's generator, so that every tree plans the same scenes (a base may
-    draw a family differently, or not have it).
+    draw a family differently, or not have it); ``k``, the family's place in
+    ``scene_families.FAMILIES``, keeps their order in the file names.
     """
     import yaml
     from mpemda_ros import scene_families
-    for family in scene_families.FAMILIES:
+    for k, family in enumerate(scene_families.FAMILIES):
         for seed in range(3 if quick else 6):
-            with open(os.path.join(folder, '%s_%d.yaml' % (family, seed)), 'w') as fh:
+            name = '%02d_%s_%02d.yaml' % (k, family, seed)   # sorted by name: in order
+            with open(os.path.join(folder, name), 'w') as fh:
                 yaml.safe_dump(scene_families.generate(family, seed), fh)
 
 
@@ -108,18 +110,14 @@ def work_timing(quick: bool, folder: str) -> dict:
         problem = common.problem_for(scene, variant=variant)
         out['plan_ms'][variant] = min(common.time_ms(lambda: common.plan(problem),
                                                      5 if quick else 15, warmup=2))
-    families = sorted({name.rsplit('_', 1)[0] for name in os.listdir(folder)},
-                      key=['paper', 'clutter', 'sensor', 'narrow'].index)
-    for family in families:
-        total, feasible = 0.0, 0
-        for seed in range(3 if quick else 6):
-            problem = common.problem_for(load_scene(os.path.join(
-                folder, '%s_%d.yaml' % (family, seed))))
-            common.plan(problem)                            # warm-up
-            result = common.plan(problem)
-            feasible += result.status.value == 'SUCCEEDED'
-            total += result.planning_ms
-        out['families_ms'][family] = {'ms': total, 'feasible': feasible}
+    for name in sorted(os.listdir(folder)):
+        family = name.split('_')[1]
+        problem = common.problem_for(load_scene(os.path.join(folder, name)))
+        common.plan(problem)                                # warm-up
+        result = common.plan(problem)
+        row = out['families_ms'].setdefault(family, {'ms': 0.0, 'feasible': 0})
+        row['feasible'] += result.status.value == 'SUCCEEDED'
+        row['ms'] += result.planning_ms
     return out
 
 
