@@ -59,7 +59,7 @@ from mpemda_ros import kernels  # noqa: E402,I100
 # The compiled path loaded before the workers fork too, as in a node that has run for a
 # second (its loading, 0.5-1 s from the cache, would fall in one scene's budget of every
 # worker); MPEMDA_COMPILED=off benchmarks the numpy path.
-if os.environ.get(kernels.MODE_ENV, 'auto').strip().lower() != 'off':
+if kernels.mode() != 'off':
     kernels.load()
 
 FAMILIES = ('paper', 'clutter', 'sensor', 'narrow')

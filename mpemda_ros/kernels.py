@@ -47,7 +47,7 @@ from typing import Any, Dict, Iterator, Optional, Tuple
 
 import numpy as np
 
-__all__ = ['MODE_ENV', 'compiled', 'load', 'status', 'numpy_path', 'python_functions',
+__all__ = ['MODE_ENV', 'compiled', 'load', 'mode', 'status', 'numpy_path', 'python_functions',
            'vmax', 'vmin', 'select', 'sphere', 'cuboid', 'cylinder', 'cone',
            'incomplete_cylinder', 'chunk_distance', 'KIND_IDS', 'inside_ball', 'chord_root',
            'follow_step', 'cap_frame', 'cap_frames', 'D_MIN', 'D_CUBIC', 'D_EXP', 'F_FLOOR',
@@ -702,9 +702,10 @@ def _load_now() -> None:
         _state['done'] = True
 
 
-def _mode() -> str:
-    mode = os.environ.get(MODE_ENV, 'auto').strip().lower()
-    return mode if mode in ('auto', 'wait', 'off') else 'auto'
+def mode() -> str:
+    """Return the loading mode of :data:`MODE_ENV`: 'auto' (also when unset), 'wait' or 'off'."""
+    value = os.environ.get(MODE_ENV, 'auto').strip().lower()
+    return value if value in ('auto', 'wait', 'off') else 'auto'
 
 
 def compiled() -> Optional[types.SimpleNamespace]:
@@ -718,14 +719,14 @@ def compiled() -> Optional[types.SimpleNamespace]:
     impl = _state['impl']
     if impl is not None or _state['done']:
         return impl
-    mode = _mode()
-    if mode == 'off':
+    how = mode()
+    if how == 'off':
         with _lock:
             if not _state['done']:
                 _set_status('off', '%s=off' % MODE_ENV)
                 _state['done'] = True
         return None
-    if mode == 'wait':
+    if how == 'wait':
         return load()
     with _lock:
         if _state['thread'] is None:

@@ -2,6 +2,7 @@
 
 import os
 
+from mpemda_ros import kernels
 from mpemda_ros.problem import PlanningProblem
 from mpemda_ros.scene import load_scene, Scene
 import pytest
@@ -37,3 +38,11 @@ def paper_problem(paper_scene) -> PlanningProblem:
 def problem_for():
     """Return ``f(scene, **config)``, the problem of a scene with PlannerConfig changes."""
     return _problem_for
+
+
+def pytest_sessionstart(session) -> None:
+    """Load the compiled path before the first test (unless MPEMDA_COMPILED=off)."""
+    # In a fresh clone numba compiles the kernels once (seconds, holding the GIL): in the
+    # background of the first tests it starved their planners' wall-clock bounds.
+    if kernels.mode() != 'off':
+        kernels.load()
