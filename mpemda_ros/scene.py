@@ -1957,6 +1957,8 @@ def load_scene(path: str) -> Scene:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise SceneError(f'{path}: invalid YAML: {exc}') from None
+    except ValueError as exc:   # PyYAML's scanner: an escape "\U..." beyond Unicode
+        raise SceneError(f'{path}: invalid YAML: {exc}') from None
     return scene_from_dict(data, source=path,
                            base_dir=os.path.dirname(os.path.abspath(path)))
 
