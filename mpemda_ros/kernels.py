@@ -19,6 +19,16 @@ from arithmetic, ``np.sqrt``, ``np.abs`` and the helpers :func:`vmax`, :func:`vm
   :func:`clearance_children`: a level of the branch and bound of the body clearance),
   with no array temporaries and no Python in between.
 
+The row rules of the cap search (the grid choice, the refinement patch, the refined choice
+and the segment checks of :mod:`mpemda_ros.planners.mpemda.search`: :func:`cap_points`,
+:func:`cap_grid_choice`, :func:`cap_patch`, :func:`cap_refine`, :func:`cap_checked`,
+:func:`cap_speculated`) are array functions instead, written once in numpy: their
+element-wise arithmetic is compiled by numba as it stands, and what goes across a row is
+one of the helpers :func:`row_any`, :func:`row_argmin`, :func:`row_pick`,
+:func:`rows_where`, :func:`where_inf`, :func:`samples_clear`, :func:`segment_samples`:
+numpy calls on the numpy path, loops of the same semantics once compiled.  :func:`rules`
+returns the one or the other.
+
 Both give the same bits: the same operations in the same order on IEEE doubles (numba is
 run without fastmath, so nothing is reassociated or contracted into fused multiply-adds).
 test/test_compiled.py holds the two equal, and the compiled functions equal to their
@@ -41,6 +51,7 @@ in every process.  If numba is missing or fails, the numpy path stays, said once
 import contextlib
 import math
 import os
+import sys
 import threading
 import types
 from typing import Any, Dict, Iterator, Optional, Tuple
@@ -53,7 +64,11 @@ __all__ = ['MODE_ENV', 'compiled', 'load', 'mode', 'status', 'numpy_path', 'pyth
            'follow_step', 'cap_frame', 'cap_frames', 'D_MIN', 'D_CUBIC', 'D_EXP', 'F_FLOOR',
            'JUMP', 'potential', 'aim', 'energy', 'energies', 'field_energy', 'vfmax',
            'piece_bound', 'cell_bound', 'clearance_cells', 'clearance_queries',
-           'clearance_children']
+           'clearance_children', 'rules', 'SEGMENT_SAMPLES', 'row_any', 'row_argmin',
+           'row_pick', 'samples_clear', 'segment_samples', 'cap_points', 'cap_grid_choice',
+           'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated']
+
+_MODULE = sys.modules[__name__]
 
 #: Environment variable: ``auto`` (default, load in the background), ``wait``, ``off``.
 MODE_ENV = 'MPEMDA_COMPILED'
@@ -575,17 +590,264 @@ def clearance_children(cells, dists, code, mid, e, n_time, out_cells, out_dists)
 
 
 # ---------------------------------------------------------------------------------------
+# The row rules of the cap search (mpemda_ros.planners.mpemda.search): array functions over
+# a stack of R rows (caps) of M candidates.  They are written once, in numpy: element-wise
+# arithmetic and comparisons (numba compiles them into loops of the same operations), and
+# the helpers below for what goes across a row (a reduction, a pick, a choice of rows) or
+# broadcasts over four axes.  Here the helpers are numpy calls; compiled (and in the Python
+# run) they are the loops ``_loop_*`` of the same semantics, which numba compiles in a
+# fraction of the time its generic array functions take (np.where, 4-axis broadcasting).
+# ---------------------------------------------------------------------------------------
+
+#: Samples of a segment from the current point to a candidate (the end included).
+SEGMENT_SAMPLES = 8
+_SEGMENT_T = np.arange(1, SEGMENT_SAMPLES + 1) / SEGMENT_SAMPLES
+
+
+def column(values):
+    """Return values (R,) as a column (R, 1), to broadcast over the rows' candidates."""
+    return values.reshape(-1, 1)
+
+
+def lerp(a, b, t):
+    """Return the point a + t (b - a) of the segment a -> b."""
+    return a + t * (b - a)
+
+
+def row_any(a):
+    """Return whether each row of a (R, M) bool array has a True: a.any(axis=1)."""
+    return a.any(axis=1)
+
+
+def row_argmin(a):
+    """Return the first index of each row's minimum (a NaN's, if any): a.argmin(axis=1)."""
+    return a.argmin(axis=1)
+
+
+def row_pick(a, index):
+    """Return a[r, index[r]] of every row r of a (R, M) or (R, M, 3) array."""
+    return a[np.arange(len(index)), index]
+
+
+def rows_where(condition, a, b):
+    """Return the rows of a where condition (R,) holds, else those of b: (R,) or (R, 3)."""
+    return np.where(condition.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+
+
+def where_inf(condition, a):
+    """Return a where condition holds, else inf: np.where(condition, a, inf), (R, M)."""
+    return np.where(condition, a, np.inf)
+
+
+def samples_clear(d, start, count, clearance):
+    """
+    Return (R, K) masks: whether the ``count`` samples of a segment all keep the clearance.
+
+    ``d[:, start:]`` (R, K * count) are the distances of the samples of K segments per row,
+    segment by segment.
+    """
+    return (d[:, start:].reshape(d.shape[0], -1, count) > clearance).all(axis=2)
+
+
+def segment_samples(origins, ends):
+    """
+    Return the SEGMENT_SAMPLES points (J, S, K, 3) of segments origins[j] -> ends[j, s].
+
+    The samples are at t = 1/K, ..., 1 (:func:`lerp`; the end point included, the origin
+    not).
+    """
+    return lerp(origins[:, None, None, :], ends[:, :, None, :], _SEGMENT_T[:, None])
+
+
+def _loop_row_any(a):
+    out = np.zeros(a.shape[0], np.bool_)
+    for r in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if a[r, j]:
+                out[r] = True
+                break
+    return out
+
+
+def _loop_row_argmin(a):
+    out = np.zeros(a.shape[0], np.int64)
+    for r in range(a.shape[0]):
+        best, low = 0, a[r, 0]
+        if low == low:
+            for j in range(1, a.shape[1]):
+                value = a[r, j]
+                if value != value:          # the first NaN, as np.argmin
+                    best = j
+                    break
+                if value < low:
+                    best, low = j, value
+        out[r] = best
+    return out
+
+
+def _loop_row_pick(a, index):
+    out = np.empty_like(a[:, 0])
+    for r in range(index.shape[0]):
+        out[r] = a[r, index[r]]
+    return out
+
+
+def _loop_rows_where(condition, a, b):
+    out = b.copy()
+    for r in range(condition.shape[0]):
+        if condition[r]:
+            out[r] = a[r]
+    return out
+
+
+def _loop_where_inf(condition, a):
+    out = np.empty_like(a)
+    for r in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            out[r, j] = a[r, j] if condition[r, j] else math.inf
+    return out
+
+
+def _loop_samples_clear(d, start, count, clearance):
+    segments = (d.shape[1] - start) // count
+    out = np.ones((d.shape[0], segments), np.bool_)
+    for r in range(d.shape[0]):
+        for k in range(segments):
+            for s in range(count):
+                if not d[r, start + k * count + s] > clearance:
+                    out[r, k] = False
+                    break
+    return out
+
+
+def _loop_segment_samples(origins, ends):
+    out = np.empty((ends.shape[0], ends.shape[1], SEGMENT_SAMPLES, 3))
+    for j in range(ends.shape[0]):
+        for s in range(ends.shape[1]):
+            for k in range(SEGMENT_SAMPLES):
+                for c in range(3):
+                    out[j, s, k, c] = lerp(origins[j, c], ends[j, s, c], _SEGMENT_T[k])
+    return out
+
+
+def cap_points(origin, dirs, length):
+    """Return the points origin[r] + length[r] * dirs[r, m] (R, M, 3) of a cap stack."""
+    return origin.reshape(-1, 1, 3) + dirs * length.reshape(-1, 1, 1)
+
+
+def cap_grid_choice(points, dirs, energy, d_obs, free):
+    """
+    Return the grid choice of every row: the free candidate of least E (any, if none).
+
+    Returns (any free (R,), the masked E (R, M): inf where not eligible, the index (R,),
+    and the chosen point, direction, E, d_obs and free).
+    """
+    any_free = row_any(free)
+    masked = where_inf(free | ~column(any_free), energy)
+    best = row_argmin(masked)
+    return (any_free, masked, best, row_pick(points, best), row_pick(dirs, best),
+            row_pick(energy, best), row_pick(d_obs, best), row_pick(free, best))
+
+
+def cap_patch(origin, axis, length, pdirs, cos_limit, grid_point, speculate):
+    """
+    Return the refinement patch of every row: (inside the cap (R, P), points, request).
+
+    ``pdirs`` (R, P, 3) are the patch directions about the grid choice; a direction is
+    inside the cap when its cosine to the unit axis is at least ``cos_limit`` (less 1e-12:
+    the grid's own boundary directions). The request is the points to evaluate: the patch
+    points, followed (``speculate``) by the SEGMENT_SAMPLES samples of the segments from
+    the origin to every patch point and to the grid choice, segment by segment.
+    """
+    ax, ay, az = axis[:, 0], axis[:, 1], axis[:, 2]
+    norm = np.sqrt((ax * ax + ay * ay) + az * az)
+    ux, uy, uz = column(ax / norm), column(ay / norm), column(az / norm)
+    # (x + z) + y: the order of np.einsum('jmk,jk->jm'), the reference's, to the bit.
+    cosine = (pdirs[:, :, 0] * ux + pdirs[:, :, 2] * uz) + pdirs[:, :, 1] * uy
+    inside = cosine >= column(cos_limit) - 1e-12
+    ppoints = cap_points(origin, pdirs, length)
+    if not speculate:
+        return inside, ppoints, ppoints
+    ends = np.concatenate((ppoints, grid_point.reshape(-1, 1, 3)), axis=1)
+    samples = segment_samples(origin, ends)
+    return inside, ppoints, np.concatenate(
+        (ppoints, samples.reshape(origin.shape[0], -1, 3)), axis=1)
+
+
+def cap_refine(inside, ppoints, pdirs, penergy, pd_obs, npatch, clearance, grid_point,
+               grid_dir, grid_energy, grid_d_obs, grid_free):
+    """
+    Return the refined choice of every row: the patch point of least E that is better.
+
+    A patch point is taken when it is inside the cap, keeps the clearance (unless the grid
+    choice does not either) and has a lower E than the grid choice. ``penergy`` and
+    ``pd_obs`` (R, >= npatch) hold the patch's E and d_obs in their first ``npatch``
+    columns. Returns (refined (R,), index (R,), point, direction, E, d_obs).
+    """
+    energy, dist = penergy[:, :npatch], pd_obs[:, :npatch]
+    ok = inside & ((dist > clearance) | ~column(grid_free)) & (energy < column(grid_energy))
+    refined = row_any(ok)
+    best = row_argmin(where_inf(ok, energy))
+    return (refined, best,
+            rows_where(refined, row_pick(ppoints, best), grid_point),
+            rows_where(refined, row_pick(pdirs, best), grid_dir),
+            rows_where(refined, row_pick(energy, best), grid_energy),
+            rows_where(refined, row_pick(dist, best), grid_d_obs))
+
+
+def cap_checked(any_free, clear_refined, clear_grid, point, direction, energy, d_obs, free,
+                grid_point, grid_dir, grid_energy, grid_d_obs):
+    """
+    Return the choice after the segment checks, and the rows left for the fallback.
+
+    Rows with a free candidate whose refined choice's segment is blocked take the grid
+    choice if its segment is clear; if it is blocked too, they are the fallback's rows.
+    """
+    grid_only = any_free & ~clear_refined & clear_grid
+    return (rows_where(grid_only, grid_point, point),
+            rows_where(grid_only, grid_dir, direction),
+            rows_where(grid_only, grid_energy, energy),
+            rows_where(grid_only, grid_d_obs, d_obs),
+            free | grid_only,
+            any_free & ~clear_refined & ~clear_grid)
+
+
+def cap_speculated(inside, ppoints, pdirs, penergy, pd_obs, npatch, clearance, any_free,
+                   grid_point, grid_dir, grid_energy, grid_d_obs, grid_free):
+    """
+    Return :func:`cap_checked` of :func:`cap_refine`, the segments' samples in the request.
+
+    ``pd_obs[:, npatch:]`` are the distances of the samples of :func:`cap_patch`'s
+    speculative request: the segments to every patch point, then to the grid choice.
+    """
+    refined, best, point, direction, energy, d_obs = cap_refine(
+        inside, ppoints, pdirs, penergy, pd_obs, npatch, clearance, grid_point, grid_dir,
+        grid_energy, grid_d_obs, grid_free)
+    clear = samples_clear(pd_obs, npatch, SEGMENT_SAMPLES, clearance)
+    pick = rows_where(refined, best, np.full_like(best, npatch))
+    return cap_checked(any_free, row_pick(clear, pick), clear[:, npatch], point, direction,
+                       energy, d_obs, grid_free, grid_point, grid_dir, grid_energy,
+                       grid_d_obs)
+
+
+# ---------------------------------------------------------------------------------------
 # Loading
 # ---------------------------------------------------------------------------------------
 
 #: The element functions, in dependency order, and the compiled entry points.
 _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
             'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim', 'energy',
-            'piece_bound', 'cell_bound')
+            'piece_bound', 'cell_bound', 'column', 'lerp')
 _ENTRY = ('chunk_distance', 'follow_step', 'cap_frames', 'energies', 'field_energy',
-          'clearance_cells', 'clearance_queries', 'clearance_children')
+          'clearance_cells', 'clearance_queries', 'clearance_children', 'cap_points',
+          'cap_grid_choice', 'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated')
+#: The helpers' forms on scalars and loops (compiled, and the Python run).
 _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'vfmax': _scalar_fmax,
-                   'select': _scalar_select}
+                   'select': _scalar_select, 'row_any': _loop_row_any,
+                   'row_argmin': _loop_row_argmin, 'row_pick': _loop_row_pick,
+                   'rows_where': _loop_rows_where, 'where_inf': _loop_where_inf,
+                   'samples_clear': _loop_samples_clear,
+                   'segment_samples': _loop_segment_samples}
 
 
 def _warm_up(ns: Any) -> None:
@@ -612,24 +874,45 @@ def _warm_up(ns: Any) -> None:
                          np.empty((2, 3)))
     ns.clearance_children(cells, dists, code, mid, np.ones(2), 1, np.empty((4, 2), np.int64),
                           np.empty((6, 2)))
+    # The cap search's row rules, with the C-contiguous arrays of its callers.
+    row, dirs, vec = np.ones((1, 3)), np.ones((1, 2, 3)), np.ones(1)
+    grid, mask, flag = np.ones((1, 2)), np.ones((1, 2), np.bool_), np.ones(1, np.bool_)
+    ns.cap_points(row, dirs, vec)
+    ns.cap_grid_choice(dirs, dirs, grid, grid, mask)
+    for speculate in (False, True):
+        ns.cap_patch(row, row, vec, dirs, vec, row, speculate)
+    ns.cap_refine(mask, dirs, dirs, grid, grid, 2, 0.5, row, row, vec, vec, flag)
+    ns.cap_checked(flag, flag, flag, row, row, vec, vec, flag, row, row, vec, vec)
+    request = np.ones((1, 2 + 3 * SEGMENT_SAMPLES))
+    ns.cap_speculated(mask, dirs, dirs, request, request, 2, 0.5, flag, row, row, vec, vec,
+                      flag)
 
 
 def _rebound(names, helpers: Dict[str, Any], wrap) -> types.SimpleNamespace:
-    """Return the functions ``names`` of this module bound to ``helpers``, each wrapped."""
+    """
+    Return the functions ``names`` of this module bound to ``helpers``, each wrapped.
+
+    ``helpers`` maps a helper's name to its scalar or loop form, bound like the rest (a
+    loop may call an element function).
+    """
     space = dict(globals())
-    space.update(helpers)
     out = {}
-    for name in _ELEMENT + _ENTRY:
-        fn = globals()[name]
+
+    def bind(name: str, fn: Any) -> Any:
         copy = types.FunctionType(fn.__code__, space, name, fn.__defaults__)
         copy.__qualname__, copy.__module__, copy.__doc__ = fn.__qualname__, __name__, fn.__doc__
-        space[name] = out[name] = wrap(copy)
+        return wrap(copy)
+
+    for name, fn in helpers.items():
+        space[name] = bind(name, fn)
+    for name in _ELEMENT + _ENTRY:
+        space[name] = out[name] = bind(name, globals()[name])
     return types.SimpleNamespace(**{name: out[name] for name in names})
 
 
 def python_functions() -> types.SimpleNamespace:
     """Return the compiled functions as plain Python (scalar helpers): the reference run."""
-    return _rebound(_ENTRY, dict(_SCALAR_HELPERS), lambda fn: fn)
+    return _rebound(_ENTRY, _SCALAR_HELPERS, lambda fn: fn)
 
 
 def _cache_ready(numba: Any) -> bool:
@@ -668,8 +951,7 @@ def _build() -> types.SimpleNamespace:
     # The helpers and element functions are inlined into the loops (numba IR inlining):
     # a call per element would cost as much as the arithmetic.
     inline = dict(options, inline='always')
-    helpers = {name: numba.njit(**inline)(fn) for name, fn in _SCALAR_HELPERS.items()}
-    ns = _rebound(_ENTRY, helpers, lambda fn: numba.njit(
+    ns = _rebound(_ENTRY, _SCALAR_HELPERS, lambda fn: numba.njit(
         **(options if fn.__name__ in _ENTRY else inline))(fn))
     _warm_up(ns)
     _set_status('compiled', 'numba %s%s' % (numba.__version__,
@@ -770,6 +1052,12 @@ def numpy_path() -> Iterator[None]:
     finally:
         with _lock:
             _state['suspended'] -= 1
+
+
+def rules() -> Any:
+    """Return the compiled functions once loaded (:func:`compiled`), else this module."""
+    impl = compiled()
+    return _MODULE if impl is None else impl
 
 
 def status() -> Tuple[str, str]:

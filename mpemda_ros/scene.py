@@ -1453,7 +1453,8 @@ class Scene:
         impl = kernels.compiled()
         if impl is None:
             return None
-        p = np.ascontiguousarray(points, dtype=np.float64)
+        # C-contiguous and writable: the one signature the compiled call has.
+        p = np.require(points, np.float64, 'CW')
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f'points must be an (M, 3) array, got shape {p.shape}')
         return self._ev.field(impl, p, targets, squared, continuous, cap)

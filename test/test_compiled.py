@@ -13,6 +13,7 @@ written leaves the compiled path working.
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -339,8 +340,70 @@ def test_plans_compile_nothing_beyond_the_warm_up(impl, paper_scene):
     ext.next_joint(np.zeros(1), frozen[:1])
     selection.frames_from_axes(frozen)
     follow.compute_motion(result.path, arm, paper_scene.straight_length, paper_scene)
-    for name in ('chunk_distance', 'follow_step', 'cap_frames'):
-        assert len(getattr(impl, name).signatures) == 1, getattr(impl, name).signatures
+    for scene in _family_scenes()[1:6]:
+        for variant in ('ES1', 'VS3', 'AUTO'):
+            plan(PlanningProblem.from_scene(scene, variant=variant, time_budget=0.3))
+    for name in kernels._ENTRY:
+        signatures = getattr(impl, name).signatures
+        assert len(signatures) == 1, (name, [(k, a, b) for k, (a, b) in enumerate(
+            zip(*signatures[:2])) if a != b])
+
+
+def _rule_inputs(rng, rows, count):
+    """Return random inputs of the cap search's rules, with ties, NaN and empty rows."""
+    energy = rng.choice([0.5, 1.0, 2.0, np.nan], (rows, count), p=[0.3, 0.3, 0.38, 0.02])
+    energy[::3] = rng.normal(size=(len(energy[::3]), count))
+    d_obs = rng.uniform(0.0, 2.0, (rows, count))
+    free = d_obs > 0.6
+    free[1::4] = False                         # rows without a free candidate
+    points, dirs = rng.normal(size=(rows, count, 3)), rng.normal(size=(rows, count, 3))
+    return points, dirs, energy, d_obs, free
+
+
+def test_cap_search_rules_are_bit_identical_three_ways(impl):
+    """The row rules give the same bits compiled, as Python loops and as numpy."""
+    py = kernels.python_functions()
+    rng = np.random.default_rng(11)
+
+    def same(name, *args):
+        outs = [getattr(ns, name)(*args) for ns in (impl, py, kernels)]
+        for got in outs[:2]:
+            assert len(got) == len(outs[2])
+            for a, b in zip(got, outs[2]):
+                assert a.dtype == b.dtype and a.shape == b.shape, name
+                assert np.asarray(a).tobytes() == np.asarray(b).tobytes(), name
+        return outs[2]
+
+    for rows, count in ((1, 7), (5, 3), (9, 40)):
+        points, dirs, energy, d_obs, free = _rule_inputs(rng, rows, count)
+        origin, axis = rng.normal(size=(rows, 3)), rng.normal(size=(rows, 3))
+        length, cos_limit = rng.uniform(0.5, 2.0, rows), rng.uniform(-1.0, 1.0, rows)
+        assert impl.cap_points(origin, dirs, length).tobytes() == \
+            kernels.cap_points(origin, dirs, length).tobytes()
+        any_free, masked, best, *grid, grid_free = same('cap_grid_choice', points, dirs,
+                                                        energy, d_obs, free)
+        for speculate in (False, True):
+            inside, ppoints, request = same('cap_patch', origin, axis, length, dirs,
+                                            cos_limit, grid[0], speculate)
+        npatch = count
+        penergy = np.concatenate([energy, rng.normal(size=(rows, request.shape[1] - count))],
+                                 axis=1)
+        pd_obs = rng.uniform(0.5, 2.0, (rows, request.shape[1]))
+        same('cap_refine', inside, ppoints, dirs, penergy, pd_obs, npatch, 0.6, *grid,
+             grid_free)
+        flags = rng.random((2, rows)) < 0.5
+        same('cap_checked', any_free, flags[0], flags[1], *grid, grid_free, *grid[::-1][::-1])
+        same('cap_speculated', inside, ppoints, dirs, penergy, pd_obs, npatch, 0.6, any_free,
+             *grid, grid_free)
+        # The numpy path against an independent reading of its reductions.
+        for r in range(rows):
+            row = [k for k in range(count) if free[r, k]] or list(range(count))
+            values = [energy[r, k] for k in row]
+            nan = [k for k, v in zip(row, values) if v != v]
+            want = nan[0] if nan else row[int(np.argmin(values))] if values else 0
+            if not nan and all(v == math.inf for v in values):
+                want = 0
+            assert best[r] == want
 
 
 def _run(code, **env):

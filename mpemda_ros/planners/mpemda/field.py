@@ -41,7 +41,7 @@ class PotentialField:
 
 def _targets(targets: np.ndarray) -> np.ndarray:
     """Return the targets as the compiled calls take them: (1, 3) or (M, 3), C float64."""
-    return np.ascontiguousarray(np.reshape(targets, (-1, 3)), dtype=np.float64)
+    return np.require(np.reshape(targets, (-1, 3)), np.float64, 'CW')
 
 
 def energy_at(scene, points: np.ndarray, targets: np.ndarray, aim_form: str,
@@ -72,8 +72,9 @@ def energy_of(points: np.ndarray, d_obs: np.ndarray, targets: np.ndarray, aim_fo
     impl = kernels.compiled()
     if impl is not None:
         energy = np.empty(len(points))
-        impl.energies(np.ascontiguousarray(points, dtype=np.float64), _targets(targets),
-                      np.ascontiguousarray(d_obs, dtype=np.float64), form_flag(aim_form),
+        # C-contiguous and writable: the one signature the compiled call has.
+        impl.energies(np.require(points, np.float64, 'CW'), _targets(targets),
+                      np.require(d_obs, np.float64, 'CW'), form_flag(aim_form),
                       join_flag(join), D_OBS_CAP, energy)
         return energy, d_obs
     d_aim = aim_distance(points, targets, aim_form)

@@ -24,7 +24,7 @@ of all its walks into one search.
 import functools
 import math
 
-from mpemda_ros import selection
+from mpemda_ros import kernels, selection
 import numpy as np
 
 #: Candidates per refinement patch and number of refinement rounds.
@@ -32,7 +32,7 @@ REFINE_CANDIDATES = 24
 REFINE_ROUNDS = 2
 #: Best candidates whose segment from the current point is checked at once.
 SEGMENT_CHECKS = 8
-SEGMENT_SAMPLES = 8
+SEGMENT_SAMPLES = kernels.SEGMENT_SAMPLES
 #: Up to this many patch points in one search, the segment checks ride along with the
 #: patch evaluation (one distance call fewer per step; :func:`search_caps_steps`).
 SPECULATE_PATCHES = 160
@@ -136,17 +136,7 @@ def norms(vectors: np.ndarray) -> np.ndarray:
     return np.sqrt(np.add.reduce(vectors * vectors, axis=-1))
 
 
-_SEGMENT_T = (np.arange(1, SEGMENT_SAMPLES + 1) / SEGMENT_SAMPLES)[None, None, :, None]
-
-
-def segment_samples(origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """
-    Return the SEGMENT_SAMPLES points (J, S, K, 3) of segments origins[j] -> ends[j, s].
-
-    The samples are at t = 1/K, ..., 1 (the end point included, the origin not).
-    """
-    start = origins[:, None, None, :]
-    return start + _SEGMENT_T * (ends[:, :, None, :] - start)
+segment_samples = kernels.segment_samples
 
 
 def segments_clear_steps(origins: np.ndarray, ends: np.ndarray, clearance: float):
@@ -206,10 +196,15 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
         each search's choice: one search per cap (S = J), or one (S = 1) for the union.
 
     """
+    rule = kernels.rules()
+    # C-contiguous and writable, a float clearance: the signatures of the compiled rules.
+    clearance = float(clearance)
+    if not (origin.flags.c_contiguous and origin.flags.writeable):
+        origin = np.array(origin, np.float64)
     rows = np.arange(len(origin))
     # 1. The grid candidates of every cap.
     dirs = selection.rotate_local(local, axis)
-    points = origin[:, None, :] + dirs * length[:, None, None]
+    points = rule.cap_points(origin, dirs, length)
     energy, d_obs = yield 'eval', points, rows
     free = d_obs > clearance
     preferring = np.zeros(len(rows), bool)
@@ -226,61 +221,41 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
         width = points.shape[1]
         points, dirs = points.reshape(1, -1, 3), dirs.reshape(1, -1, 3)
         energy, d_obs, free = energy.reshape(1, -1), d_obs.reshape(1, -1), free.reshape(1, -1)
-    any_free = free.any(axis=1)
-    masked = np.where(free | ~any_free[:, None], energy, np.inf)
-    best = masked.argmin(axis=1)
-    search = np.arange(len(best))
+    any_free, masked, best, *grid, grid_free = rule.cap_grid_choice(points, dirs, energy,
+                                                                    d_obs, free)
     if union:
         # The rest of a union search runs on the cap of its best grid candidate.
         cap = best // width
         origin, axis, length = origin[cap], axis[cap], length[cap]
         patch, cos_limit, preferring = patch[cap], cos_limit[cap], preferring[cap]
-    grid_point, grid_dir = points[search, best], dirs[search, best]
-    grid_energy, grid_free = energy[search, best], free[search, best]
     # 2. Refinement patches about the grid choice, inside the cap.
-    pdirs = selection.rotate_local(patch, grid_dir)
-    unit_axis = axis / norms(axis)[:, None]
-    ok = np.einsum('jmk,jk->jm', pdirs, unit_axis) >= cos_limit[:, None] - 1e-12
-    ppoints = origin[:, None, :] + length[:, None, None] * pdirs
-    if speculate:
-        npatch = ppoints.shape[1]
-        ends_all = np.concatenate([ppoints, grid_point[:, None, :]], axis=1)   # (J, P+1, 3)
-        samples = segment_samples(origin, ends_all)                           # (J, P+1, S, 3)
-        penergy, pd_obs = yield 'eval', np.concatenate(
-            [ppoints, samples.reshape(len(search), -1, 3)], axis=1), cap
-        seg_clear = (pd_obs[:, npatch:].reshape(samples.shape[:3]) > clearance).all(axis=2)
-        penergy, pd_obs = penergy[:, :npatch], pd_obs[:, :npatch]
-    else:
-        penergy, pd_obs = yield 'eval', ppoints, cap
-    ok &= (pd_obs > clearance) | ~grid_free[:, None]
-    ok &= penergy < grid_energy[:, None]
-    pref = np.flatnonzero(preferring & grid_free)
-    if len(pref):
-        ok[pref] &= prefer[1](cap[pref], ppoints[pref])
-    refined = ok.any(axis=1)
-    best2 = np.where(ok, penergy, np.inf).argmin(axis=1)
-    choice = [np.where(refined[:, None], ppoints[search, best2], grid_point),
-              np.where(refined[:, None], pdirs[search, best2], grid_dir),
-              np.where(refined, penergy[search, best2], grid_energy),
-              np.where(refined, pd_obs[search, best2], d_obs[search, best]),
-              grid_free.copy()]
+    pdirs = selection.rotate_local(patch, grid[1])
+    inside, ppoints, request = rule.cap_patch(origin, axis, length, pdirs, cos_limit, grid[0],
+                                              speculate)
+    penergy, pd_obs = yield 'eval', request, cap
+    if prefer is not None:
+        pref = np.flatnonzero(preferring & grid_free)
+        if len(pref):
+            inside[pref] &= prefer[1](cap[pref], ppoints[pref])
     # 3. Segment checks: the refined, then the grid choice, then the next best grid ones.
-    check = np.flatnonzero(any_free)
-    if len(check):
-        if speculate:
-            pick = np.where(refined[check], best2[check], npatch)
-            clear = np.empty((len(check), 2), bool)
-            clear[:, 0], clear[:, 1] = seg_clear[check, pick], seg_clear[check, npatch]
-        else:
-            ends = np.concatenate([choice[0][check, None], grid_point[check, None]], axis=1)
-            clear = yield from segments_clear_steps(origin[check], ends, clearance)
-        grid_only = check[~clear[:, 0] & clear[:, 1]]
-        if len(grid_only):
-            take(choice, grid_only, points, dirs, energy, d_obs, best[grid_only])
-        fallback = check[~clear[:, 0] & ~clear[:, 1]]
-        if len(fallback):
-            yield from fallback_steps(clearance, choice, fallback, origin, points, dirs,
-                                      energy, d_obs, masked, best)
+    npatch = ppoints.shape[1]
+    if speculate:
+        *choice, fallback = rule.cap_speculated(inside, ppoints, pdirs, penergy, pd_obs,
+                                                npatch, clearance, any_free, *grid, grid_free)
+    else:
+        _, _, *choice = rule.cap_refine(inside, ppoints, pdirs, penergy, pd_obs, npatch,
+                                        clearance, *grid, grid_free)
+        clear = np.ones((2, len(any_free)), bool)    # the refined's and the grid's
+        check = np.flatnonzero(any_free)
+        if len(check):
+            ends = np.concatenate([choice[0][check, None], grid[0][check, None]], axis=1)
+            clear[:, check] = (yield from segments_clear_steps(origin[check], ends,
+                                                               clearance)).T
+        *choice, fallback = rule.cap_checked(any_free, clear[0], clear[1], *choice,
+                                             grid_free, *grid)
+    if fallback.any():
+        yield from fallback_steps(clearance, choice, np.flatnonzero(fallback), origin, points,
+                                  dirs, energy, d_obs, masked, best)
     return tuple(choice) + (cap,)
 
 
