@@ -59,6 +59,7 @@ from typing import Any, Dict, Iterator, Optional, Tuple
 import numpy as np
 
 __all__ = ['MODE_ENV', 'compiled', 'load', 'mode', 'status', 'numpy_path', 'python_functions',
+           'homogeneous',
            'vmax', 'vmin', 'select', 'sphere', 'cuboid', 'cylinder', 'cone',
            'incomplete_cylinder', 'chunk_distance', 'KIND_IDS', 'inside_ball', 'chord_root',
            'follow_step', 'cap_frame', 'cap_frames', 'D_MIN', 'D_CUBIC', 'D_EXP', 'F_FLOOR',
@@ -196,6 +197,12 @@ def incomplete_cylinder(x, y, z, p):
 #: Kind numbers of the primitive kernels in :func:`chunk_distance`.
 KIND_IDS = {'sphere': 0, 'cuboid': 1, 'cylinder': 2, 'cone': 3, 'incomplete_cylinder': 4,
             'wall': 5}
+
+
+def homogeneous(points, out):
+    """Write the homogeneous coordinates (m, 4) of points (m, 3) to out: (x, y, z, 1)."""
+    out[:, :3] = points
+    out[:, 3] = 1.0
 
 
 def chunk_distance(loc, index, params, out):
@@ -838,7 +845,7 @@ def cap_speculated(inside, ppoints, pdirs, penergy, pd_obs, npatch, clearance, a
 _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
             'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim', 'energy',
             'piece_bound', 'cell_bound', 'column', 'lerp')
-_ENTRY = ('chunk_distance', 'follow_step', 'cap_frames', 'energies', 'field_energy',
+_ENTRY = ('homogeneous', 'chunk_distance', 'follow_step', 'cap_frames', 'energies', 'field_energy',
           'clearance_cells', 'clearance_queries', 'clearance_children', 'cap_points',
           'cap_grid_choice', 'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated')
 #: The helpers' forms on scalars and loops (compiled, and the Python run).
@@ -852,6 +859,7 @@ _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'vfmax': _scalar_fm
 
 def _warm_up(ns: Any) -> None:
     """Call every entry point once with the argument types of its callers (compile/load)."""
+    ns.homogeneous(np.zeros((2, 3)), np.empty((2, 4)))
     for kind in range(6):
         ns.chunk_distance(np.zeros((3, 2)), np.array([[kind, 0, 1, 2]], np.int64),
                           np.ones((1, 4)), np.empty(2))

@@ -1189,7 +1189,7 @@ class _Evaluator:
             elif self.bounds is None and m_all <= self.chunk_rows:
                 # One chunk of the plain scene, inline: this call's fixed cost is the
                 # planner's.
-                impl.chunk_distance(self._product(p), *self.packed, out)
+                impl.chunk_distance(self._product(p, impl), *self.packed, out)
             else:
                 for i, m, hp in self._chunks(p):
                     loc = self._dot(hp)
@@ -1215,7 +1215,7 @@ class _Evaluator:
         m_all = p.shape[0]
         energy, d_obs = np.empty(m_all), np.empty(m_all)
         if self.bounds is None and m_all <= self.chunk_rows:
-            impl.field_energy(self._product(p), *self.packed, p, targets, squared, continuous,
+            impl.field_energy(self._product(p, impl), *self.packed, p, targets, squared, continuous,
                               cap, energy, d_obs)         # one chunk, inline (distance)
             return energy, d_obs
         per_point = targets.shape[0] > 1
@@ -1227,11 +1227,14 @@ class _Evaluator:
             del loc         # before the next product: its pages are reused
         return energy, d_obs
 
-    def _product(self, p: np.ndarray) -> np.ndarray:
+    def _product(self, p: np.ndarray, impl: Any) -> np.ndarray:
         """Return the product (R, m) of one chunk of points p (m, 3): body and wall rows."""
         hp = np.empty((p.shape[0], 4))
-        hp[:, :3] = p
-        hp[:, 3] = 1.0
+        flags = p.flags
+        if flags.c_contiguous and flags.writeable:
+            impl.homogeneous(p, hp)         # the compiled signature: a C, writable p
+        else:
+            kernels.homogeneous(p, hp)
         return self._dot(hp)
 
     def _dot(self, hp: np.ndarray) -> np.ndarray:
