@@ -200,9 +200,16 @@ KIND_IDS = {'sphere': 0, 'cuboid': 1, 'cylinder': 2, 'cone': 3, 'incomplete_cyli
 
 
 def homogeneous(points, out):
-    """Write the homogeneous coordinates (m, 4) of points (m, 3) to out: (x, y, z, 1)."""
-    out[:, :3] = points
-    out[:, 3] = 1.0
+    """
+    Write the homogeneous coordinates (m, 4) of points (m, 3) to out: (x, y, z, 1).
+
+    The loop form of the numpy path's two assignments (mpemda_ros.scene: the chunks of
+    the scene's product); numba compiles a loop in a tenth of the time of a slice
+    assignment.
+    """
+    for j in range(points.shape[0]):
+        out[j, 0], out[j, 1], out[j, 2], out[j, 3] = points[j, 0], points[j, 1], \
+            points[j, 2], 1.0
 
 
 def chunk_distance(loc, index, params, out):
@@ -859,10 +866,10 @@ _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'vfmax': _scalar_fm
 
 def _warm_up(ns: Any) -> None:
     """Call every entry point once with the argument types of its callers (compile/load)."""
-    ns.homogeneous(np.zeros((2, 3)), np.empty((2, 4)))
     for kind in range(6):
         ns.chunk_distance(np.zeros((3, 2)), np.array([[kind, 0, 1, 2]], np.int64),
                           np.ones((1, 4)), np.empty(2))
+    ns.homogeneous(np.zeros((2, 3)), np.empty((2, 4)))
     ns.follow_step(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros(1),
                    np.ones((3, 1)), np.ones((8, 1)), 0.5, np.empty((4, 1)))
     ns.cap_frames(np.ones((1, 3)), np.empty((1, 3, 3)))

@@ -1231,10 +1231,9 @@ class _Evaluator:
         """Return the product (R, m) of one chunk of points p (m, 3): body and wall rows."""
         hp = np.empty((p.shape[0], 4))
         flags = p.flags
-        if flags.c_contiguous and flags.writeable:
-            impl.homogeneous(p, hp)         # the compiled signature: a C, writable p
-        else:
-            kernels.homogeneous(p, hp)
+        if not (flags.c_contiguous and flags.writeable):
+            p = np.array(p)                 # the one compiled signature: C, writable
+        impl.homogeneous(p, hp)
         return self._dot(hp)
 
     def _dot(self, hp: np.ndarray) -> np.ndarray:
