@@ -619,7 +619,7 @@ _SEGMENT_T = np.arange(1, SEGMENT_SAMPLES + 1) / SEGMENT_SAMPLES
 
 
 def column(values):
-    """Return values (R,) as a column (R, 1), to broadcast over the rows' candidates."""
+    """Return values (R,) reshaped to (R, 1), to broadcast over the rows' candidates."""
     return values.reshape(-1, 1)
 
 
@@ -839,9 +839,10 @@ def cap_speculated(inside, ppoints, pdirs, penergy, pd_obs, npatch, clearance, a
         grid_energy, grid_d_obs, grid_free)
     clear = samples_clear(pd_obs, npatch, SEGMENT_SAMPLES, clearance)
     pick = rows_where(refined, best, np.full_like(best, npatch))
-    return cap_checked(any_free, row_pick(clear, pick), clear[:, npatch], point, direction,
-                       energy, d_obs, grid_free, grid_point, grid_dir, grid_energy,
-                       grid_d_obs)
+    # (A C-contiguous copy of the column: the one signature of cap_checked.)
+    return cap_checked(any_free, row_pick(clear, pick), clear[:, npatch].copy(), point,
+                       direction, energy, d_obs, grid_free, grid_point, grid_dir,
+                       grid_energy, grid_d_obs)
 
 
 # ---------------------------------------------------------------------------------------

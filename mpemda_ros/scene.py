@@ -1215,8 +1215,8 @@ class _Evaluator:
         m_all = p.shape[0]
         energy, d_obs = np.empty(m_all), np.empty(m_all)
         if self.bounds is None and m_all <= self.chunk_rows:
-            impl.field_energy(self._product(p, impl), *self.packed, p, targets, squared, continuous,
-                              cap, energy, d_obs)         # one chunk, inline (distance)
+            impl.field_energy(self._product(p, impl), *self.packed, p, targets, squared,
+                              continuous, cap, energy, d_obs)     # one chunk, inline
             return energy, d_obs
         per_point = targets.shape[0] > 1
         for i, m, hp in self._chunks(p):

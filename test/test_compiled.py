@@ -331,6 +331,9 @@ def test_plans_are_bit_identical_both_ways(impl, variant):
 
 def test_plans_compile_nothing_beyond_the_warm_up(impl, paper_scene):
     """Every variant, the motion and the sweep call the one signature loaded ahead."""
+    # (Loaded ahead: what the warm-up compiled or loaded from the cache.)
+    loaded = {name: len(getattr(impl, name).signatures) for name in kernels._ENTRY}
+    assert all(loaded.values()), loaded
     for variant in ('ES1', 'ES3', 'VS1', 'VS3', 'AUTO', 'APF1'):
         result = plan(PlanningProblem.from_scene(paper_scene, variant=variant))
     arm = follow.ArmModel()
@@ -345,8 +348,7 @@ def test_plans_compile_nothing_beyond_the_warm_up(impl, paper_scene):
             plan(PlanningProblem.from_scene(scene, variant=variant, time_budget=0.3))
     for name in kernels._ENTRY:
         signatures = getattr(impl, name).signatures
-        assert len(signatures) == 1, (name, [(k, a, b) for k, (a, b) in enumerate(
-            zip(*signatures[:2])) if a != b])
+        assert len(signatures) == loaded[name] == 1, (name, signatures)
 
 
 def _rule_inputs(rng, rows, count):

@@ -371,7 +371,9 @@ def test_joint_trajectory_equals_constructor_built_message(monkeypatch, fast):
     truth = _trajectory_by_constructors(names, positions, times)
     assert msg == truth
     data = serialize_message(msg)
-    assert data == serialize_message(truth)
+    # The same length, and the same message back (CDR's alignment padding is not zeroed by
+    # the serializer: the bytes of two serializations of one message may differ there).
+    assert len(data) == len(serialize_message(truth))
     back = deserialize_message(data, JointTrajectory)
     assert back == truth and back.points[-1].time_from_start.sec == 2
     assert list(back.points[7].accelerations) == [] and list(back.points[7].effort) == []
