@@ -273,9 +273,11 @@ def test_get_plan_does_not_block_the_topics(monkeypatch):
         return real(problem, cancel)
     # The arm does not move (execution.auto_start false): the goal is planned from the start
     # pose, whatever the load makes of the time before it arrives (on a moving arm it would
-    # be a continuation of a prefix that depends on that time).
+    # be a continuation of a prefix that depends on that time). The held ~/plan's budget
+    # runs from its request: it must outlast the hold (a loaded machine took 1.6 s).
     with planner_in_process(executor_class=MultiThreadedExecutor,
-                            parameter_overrides={'execution.auto_start': False}) \
+                            parameter_overrides={'execution.auto_start': False,
+                                                 'time_budget': 6 * TIMEOUT}) \
             as (planner, client):
         monkeypatch.setattr(core, 'plan', held)
         assert client.plan_client.wait_for_service(timeout_sec=TIMEOUT)
