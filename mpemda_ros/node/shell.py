@@ -29,6 +29,7 @@ import gc
 import os
 import signal
 import sys
+import threading
 import time
 from typing import Dict, List, Optional, Sequence
 
@@ -47,7 +48,8 @@ from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import InvalidHandle, ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import (ConditionReachedException, ExternalShutdownException,
+                             MultiThreadedExecutor, ShutdownException, TimeoutException)
 from rclpy.guard_condition import GuardCondition
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -690,6 +692,58 @@ class PlannerNode(PlannerShell, Node):
         self.start_worker('startup')
 
 
+class PlannerExecutor(MultiThreadedExecutor):
+    """
+    rclpy's MultiThreadedExecutor whose loop waits for a callback to start in its thread.
+
+    rclpy's loop (Jazzy, rclpy 7.1, ``Executor._wait_for_ready_callbacks``) yields a
+    callback handed to the pool but not yet started again at every turn, and the base
+    class hands it to the pool again: the spinning thread turns without blocking and keeps
+    the GIL, which the pool thread that should run the callback gets only after the
+    interpreter's switch interval (5 ms). Measured on an obstacles message: 1-6 ms from
+    its arrival to its callback. Here each callback goes to the pool once, and the spinning
+    thread waits (releasing the GIL) until it started, at most ``start_wait`` seconds (all
+    threads of the pool busy: the loop still turns, for a signal or the shutdown).
+    Otherwise as the base class: the callback groups, the threads and the exceptions that
+    a callback raises (re-raised by the spin call that finds it done).
+    """
+
+    def __init__(self, num_threads: int, start_wait: float, **kwargs) -> None:
+        super().__init__(num_threads, **kwargs)
+        self.start_wait = start_wait
+        self._started: Dict[object, threading.Event] = {}   # per handed-over callback
+
+    def _spin_once_impl(self, timeout_sec: Optional[float] = None,
+                        wait_condition=lambda: False) -> None:
+        try:
+            handler, _, _ = self.wait_for_ready_callbacks(timeout_sec, None, wait_condition)
+        except (ExternalShutdownException, ShutdownException, TimeoutException,
+                ConditionReachedException):
+            return
+        started = self._started.get(handler)
+        if started is None:
+            self._futures.append(handler)
+        if started is None or (started.is_set() and not handler.executing()):
+            # New, or a coroutine callback that awaits (yielded again to be resumed).
+            started = self._started[handler] = threading.Event()
+            self.submit(handler, started)
+        started.wait(self.start_wait)
+        for future in self._futures[:]:
+            if future.done():
+                self._futures.remove(future)
+                del self._started[future]
+                future.result()  # raise any exception of the callback
+
+    def submit(self, handler: object, started: threading.Event) -> None:
+        """Hand ``handler`` (an rclpy Task) to the pool; ``started`` is set as it starts."""
+        self._executor.submit(_run_started, handler, started)
+
+
+def _run_started(handler, started: threading.Event) -> None:
+    started.set()
+    handler()
+
+
 #: Signals that stop the node; set by :func:`_on_stop_signal` (main thread only).
 _STOP_SIGNALS: List[int] = []
 #: Longest wait for the worker at exit (s); a plan that does not notice the stop flag
@@ -749,7 +803,7 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True,
     # Two threads: the node's callbacks share its default (mutually exclusive) callback
     # group, so they still run one at a time; ``~/plan`` has its own group and plans in
     # the second thread without blocking them.
-    executor = MultiThreadedExecutor(num_threads=2)
+    executor = PlannerExecutor(num_threads=2, start_wait=SPIN_PERIOD)
     code = 0
     thresholds = gc.get_threshold()
     try:
