@@ -56,6 +56,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
 from rclpy.qos_overriding_options import QoSOverridingOptions, QoSPolicyKind
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float64MultiArray, Header, String
@@ -314,13 +315,16 @@ class PlannerShell:
             # Two subscriptions (docs/interface.md, obstacles): the volatile one matches
             # every reliable publisher, the transient local one gets a latched publisher's
             # last message when this node starts later; a sample of a transient local
-            # publisher reaches both and is applied once.
+            # publisher reaches both and is applied once. The executor takes the volatile
+            # one's first (it was made first); the transient local one's is taken
+            # serialized, so that the second copy costs no conversion to Python objects
+            # (~0.25 ms while the worker starts planning the first).
             self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles,
                                      own_qos(OBSTACLES_QOS),
                                      qos_overriding_options=QOS_OVERRIDES),
-            self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles,
+            self.create_subscription(MarkerArray, 'obstacles', self._on_latched_obstacles,
                                      own_qos(LATCHED_QOS),
-                                     qos_overriding_options=QOS_OVERRIDES_LATCHED),
+                                     qos_overriding_options=QOS_OVERRIDES_LATCHED, raw=True),
             self.create_subscription(PointCloud2, 'obstacle_cloud', self._on_cloud,
                                      own_qos(qos_profile_sensor_data),
                                      qos_overriding_options=QOS_OVERRIDES),
@@ -503,15 +507,34 @@ class PlannerShell:
         goal, direction = converted
         self.store.set_goal(goal, direction, _stamp_ns(msg.header.stamp))
 
-    def _on_obstacles(self, msg: MarkerArray, info: Dict[str, int]) -> None:
-        # The same sample on both obstacles subscriptions has the same source timestamp
-        # and publication sequence number (rmw message info): the second copy is dropped.
-        # An rmw without a source timestamp (0) gives no key: nothing is dropped then.
+    def _first_copy(self, info: Dict[str, int]) -> bool:
+        """
+        Return whether an obstacles sample is new, not the copy of one already received.
+
+        The same sample on both obstacles subscriptions has the same source timestamp and
+        publication sequence number (rmw message info): the second copy is dropped. An rmw
+        without a source timestamp (0) gives no key: nothing is dropped then.
+        """
         key = (info.get('source_timestamp'), info.get('publication_sequence_number'))
         if key[0]:
             if key in self._obstacles_seen:
-                return
+                return False
             self._obstacles_seen.append(key)
+        return True
+
+    def _on_latched_obstacles(self, data: bytes, info: Dict[str, int]) -> None:
+        # Serialized (raw subscription): converted only when it is not the second copy.
+        if self._first_copy(info):
+            msg = self._convert('obstacles', deserialize_message, data, MarkerArray)
+            if msg is not None:
+                self._apply_obstacles(msg)
+
+    def _on_obstacles(self, msg: MarkerArray, info: Dict[str, int]) -> None:
+        if self._first_copy(info):
+            self._apply_obstacles(msg)
+
+    def _apply_obstacles(self, msg: MarkerArray) -> None:
+        """Apply an obstacles message to the marker obstacles and ask for a plan."""
         frame_id = str(self.store.settings['frame_id'])
         current = self.store.markers
         converted = self._convert('obstacles', conversions.apply_marker_array, current, msg,
