@@ -41,22 +41,38 @@ PSI_TOLERANCE_DEG = 0.05
 GEOMETRY_TOLERANCE = 1e-5
 
 
+def dense_samples(path: np.ndarray, spacing: float = DENSE_SPACING) -> np.ndarray:
+    """
+    Return the points (M, 3) that :func:`dense_min_distance` evaluates.
+
+    The path's first point, then ``a + (k / count) (b - a)`` for k = 1..count on every
+    segment ab, count = ceil(|ab| / spacing) (at least 1). All segments at once, with the
+    same operations per point as one segment at a time: the same points to the bit
+    (test_invariants holds it to the per-segment loop).
+    """
+    path = np.asarray(path, float).reshape(-1, 3)
+    if len(path) < 2:
+        return path.copy()
+    steps = path[1:] - path[:-1]
+    # |ab| as np.linalg.norm takes it (sqrt of the dot product), segment by segment.
+    counts = np.array([max(1, int(math.ceil(math.sqrt(v.dot(v)) / spacing))) for v in steps])
+    seg = np.repeat(np.arange(len(steps)), counts)
+    k = np.arange(1, len(seg) + 1) - np.repeat(np.cumsum(counts) - counts, counts)
+    t = (k / counts[seg])[:, None]
+    return np.concatenate([path[:1], path[:-1][seg] + t * steps[seg]])
+
+
 def dense_min_distance(scene, path: np.ndarray, spacing: float = DENSE_SPACING) -> float:
     """
     Return the smallest ``scene.distance`` over points sampled every ``spacing`` on a path.
 
     An upper estimate of the true minimum (it is a minimum over samples), computed without
-    the Lipschitz segment bound that the planner's evaluation uses.
+    the Lipschitz segment bound that the planner's evaluation uses (:func:`dense_samples`).
     """
     path = np.asarray(path, float).reshape(-1, 3)
     if len(path) == 0:
         return float('nan')
-    pieces = [path[:1]]
-    for a, b in zip(path[:-1], path[1:]):
-        count = max(1, int(math.ceil(np.linalg.norm(b - a) / spacing)))
-        t = np.arange(1, count + 1)[:, None] / count
-        pieces.append(a + t * (b - a))
-    return float(np.min(scene.distance(np.concatenate(pieces))))
+    return float(np.min(scene.distance(dense_samples(path, spacing))))
 
 
 def _link_cosines(joints: np.ndarray) -> tuple:

@@ -1,6 +1,7 @@
 """The invariant's motion checks: max psi and link lengths as the per-angle formulas give."""
 
 import dataclasses
+import math
 import re
 
 from mpemda_ros import follow, invariants, pipeline
@@ -83,3 +84,28 @@ def test_dense_sampling_points_every_spacing_on_each_segment(path):
         truth += [a + (k / count) * (b - a) for k in range(1, count + 1)]
     np.testing.assert_allclose(scene.points, truth, atol=1e-12)
     assert found == pytest.approx(min(np.linalg.norm(truth, axis=1)))
+
+
+def _dense_samples_one_segment_at_a_time(path, spacing):
+    """Return the points of invariants.dense_samples one segment after the other (reference)."""
+    pieces = [path[:1]]
+    for a, b in zip(path[:-1], path[1:]):
+        count = max(1, int(math.ceil(np.linalg.norm(b - a) / spacing)))
+        t = np.arange(1, count + 1)[:, None] / count
+        pieces.append(a + t * (b - a))
+    return np.concatenate(pieces)
+
+
+@pytest.mark.parametrize('seed', range(4))
+def test_dense_samples_are_those_of_one_segment_at_a_time_to_the_bit(seed):
+    rng = np.random.default_rng(seed)
+    for trial in range(200):
+        count = int(rng.integers(1, 30))
+        scale = rng.choice([1e-4, 0.01, 1.0, 5.0])
+        path = np.cumsum(rng.normal(size=(count, 3)) * scale, axis=0) + rng.normal(size=3) * 10
+        if trial % 5 == 0 and count > 2:
+            path[2] = path[1]                   # a zero-length segment: one sample
+        spacing = float(rng.choice([0.02, 0.01, 0.0137, 0.5]))
+        found = invariants.dense_samples(path, spacing)
+        truth = _dense_samples_one_segment_at_a_time(path, spacing)
+        assert found.shape == truth.shape and np.array_equal(found, truth), (seed, trial)
