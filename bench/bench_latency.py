@@ -1,9 +1,11 @@
 """
 End-to-end replanning latency over DDS, with the planner node in its own process.
 
-Run: ``python bench/bench_latency.py [--quick] [--updates N]`` (needs the venv's
-``.venv/bin/planner``: ``bash scripts/bootstrap.sh``). Uses ROS_DOMAIN_ID (150-199 from the
-pid when unset) and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST.
+Run: ``python bench/bench_latency.py [--quick] [--updates N] [--planner EXE] [--json PATH]``
+(needs the venv's ``.venv/bin/planner``: ``bash scripts/bootstrap.sh``; ``--planner`` runs
+another tree's installed node instead, e.g. a base commit's, and ``--json`` writes the
+results elsewhere than ``bench/results/latency.json``). Uses ROS_DOMAIN_ID (150-199 from
+the pid when unset) and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST.
 
 The node runs as ``planner --ros-args -p variant:=ES3 -p stream_setpoints:=false -p
 execution.auto_start:=false`` (the default replan policy ``on_invalid``): the arm at rest,
@@ -24,14 +26,16 @@ with the stamp of the input it answers, so the path is matched by its stamp (by 
 when a node does not echo stamps). ``plan()`` is the node's own planning_ms from
 ``/diagnostics``; the rest is DDS, callbacks, the worker, the validity check, the motion
 and the invariant check. The node's /diagnostics also split its part (``input_to_path_ms``
-from accepting the input to the published path, and ``stages_ms``); an in-process table
-repeats the same calls. The next update is sent only after the /diagnostics of this plan
-(matched by ``plan_input_stamp_ns``), i.e. once the node is idle again. Writes
-``bench/results/latency.json``.
+from accepting the input to the published path, and ``stages_ms``), over all updates and
+per obstacle set (one set may need the fallback, a long plan, the other not); an
+in-process table repeats the same calls. The next update is sent only after the
+/diagnostics of this plan (matched by ``plan_input_stamp_ns``), i.e. once the node is idle
+again. Writes ``bench/results/latency.json``.
 """
 
 import contextlib
 import gc
+import json
 import os
 import sys
 
@@ -152,6 +156,8 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
     # (latency, plan()) of each message: one obstacle set may need the fallback (a plan of
     # 100-200 ms) and the other not (5-20 ms), so medians over both would mix two modes.
     pairs = [[] for _ in messages]
+    # The node's split of each message's updates: (input_to_path, {stage: ms}) per update.
+    splits = [[] for _ in messages]
     legs = {'in': [], 'out': [], 'client': []}
     for k in range(warmup + count):
         msg = messages[k % len(messages)]
@@ -202,10 +208,13 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
                 # published path; the rest is DDS both ways, the executors and this client.
                 node_ms.append(float(diag[0][1]['input_to_path_ms']))
                 outside_ms.append(total[-1] - node_ms[-1])
+                split = {}
                 for item in diag[0][1].get('stages_ms', '').split(', '):
                     name, _, value = item.rpartition(' ')
                     if name:
                         stages.setdefault(name, []).append(float(value))
+                        split[name] = float(value)
+                splits[k % len(messages)].append((node_ms[-1], split))
                 if info is not None:
                     # The path's DDS sample times (system clock, as the input's stamp):
                     # written by the node, received by this client's DDS layer.
@@ -223,8 +232,12 @@ def measure(client, messages, publish, accept, count: int, warmup: int = 3,
             'node_stages_ms': {k: common.stats(v) for k, v in stages.items()},
             'matched_by_stamp': by_stamp, 'samples_ms': total,
             'per_message': [{'latency_ms': common.stats([a for a, _ in pair]),
-                             'plan_ms': common.stats([b for _, b in pair])}
-                            for pair in pairs],
+                             'plan_ms': common.stats([b for _, b in pair]),
+                             'node_input_to_path_ms': common.stats([a for a, _ in split]),
+                             'node_stages_ms': {name: common.stats([s[name] for _, s in split
+                                                                    if name in s])
+                                                for name in stages}}
+                            for pair, split in zip(pairs, splits)],
             # The time-weighted ratio: the mean latency over the mean plan() of all updates.
             'pairs_mean_ms': [float(np.mean([v[i] for pair in pairs for v in pair]))
                               if any(pairs) else float('nan') for i in (0, 1)]}
@@ -444,6 +457,26 @@ def node_split_markdown(data: dict) -> str:
                          'goal p50 / p95 ms'], rows)
 
 
+def per_set_markdown(data: dict) -> str:
+    """Return the obstacle updates per obstacle set (A: the sphere A arrives), p50 ms."""
+    per = data['obstacles']['per_message']
+    names = []
+    for m in per:
+        names += [n for n in m.get('node_stages_ms', {}) if n not in names]
+    rows = []
+    for label, m in zip('AB', per):
+        latency, planned = m['latency_ms']['median'], m['plan_ms']['median']
+        stages = m.get('node_stages_ms', {})
+        rows.append([label, m['latency_ms']['n'], common.fmt(latency, 1),
+                     common.fmt(planned, 1), '%.2f' % (latency / planned),
+                     common.fmt(m.get('node_input_to_path_ms', {}).get('median'), 1)] +
+                    [common.fmt(stages[n]['median'], 2) if n in stages else '-'
+                     for n in names])
+    return common.table(['obstacle set', 'updates', 'latency p50 ms', 'plan() p50 ms',
+                         'latency / plan()', 'node: input -> path p50 ms'] +
+                        ['%s p50 ms' % n for n in names], rows)
+
+
 def _same(path, last) -> bool:
     ref = last['path']
     return ref is not None and path.shape == ref.shape and np.allclose(path, ref)
@@ -470,14 +503,22 @@ def main() -> None:
     parser = common.base_parser(__doc__)
     parser.add_argument('--updates', type=int, default=None,
                         help='updates per test (default 100, 30 with --quick)')
+    parser.add_argument('--planner', default=common.PLANNER_EXE,
+                        help="the node's executable (default: this tree's); another tree's "
+                             '.venv/bin/planner measures that tree (the in-process table '
+                             'is always this tree)')
+    parser.add_argument('--json', default=None,
+                        help='write the results here instead of bench/results/latency.json')
     args = parser.parse_args()
     updates = args.updates or (30 if args.quick else 100)
+    common.PLANNER_EXE = os.path.abspath(args.planner)
     data = run(updates)
+    data['planner'] = common.PLANNER_EXE
     scene = common.paper_scene()
     data['node_stages'] = node_stages(scene, np.asarray(data['sphere_A']),
                                       np.asarray(data['sphere_B']), 20 if not args.quick else 5)
-    text = markdown(data) + '\n\n' + node_split_markdown(data) + '\n\n' + \
-        stages_markdown(data['node_stages'])
+    text = markdown(data) + '\n\n' + per_set_markdown(data) + '\n\n' + \
+        node_split_markdown(data) + '\n\n' + stages_markdown(data['node_stages'])
     p95 = data['obstacles']['latency_ms']['p95']
     notes = (
         'Node: `.venv/bin/planner --ros-args -p variant:=%s -p n:=1.5 -p '
@@ -497,7 +538,17 @@ def main() -> None:
         '- Goal "obstacle update -> new planned_path p95 <= %.0f ms": p95 %.1f ms: **%s**.'
         % (VARIANT, data['domain_id'], updates, GOAL_P95_MS, p95,
            'met' if p95 <= GOAL_P95_MS else 'not met'))
-    common.report('latency', '3. End-to-end replanning latency over DDS', text, data, notes)
+    title = '3. End-to-end replanning latency over DDS'
+    if args.json is None:
+        common.report('latency', title, text, data, notes)
+        return
+    machine = common.machine_info()
+    print('\n## %s\n\nMachine: %s\n\n%s\n\n%s' % (
+        title, common.machine_line(machine), text, notes))
+    with open(args.json, 'w') as fh:
+        json.dump({'name': 'latency', 'title': title, 'machine': machine, 'markdown': text,
+                   'notes': notes, 'data': data}, fh, indent=2, default=common._json_default)
+    print('\nwritten %s' % args.json)
 
 
 if __name__ == '__main__':
