@@ -11,8 +11,7 @@ exception of a callback comes out of the spin call.
 import contextlib
 import threading
 
-from mpemda_ros import node as node_mod
-from mpemda_ros.node import managed, shell
+from mpemda_ros.node import shell
 import pytest
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -187,25 +186,3 @@ def test_an_exception_of_a_callback_comes_out_of_the_spin_call():
         assert wait_until(lambda: errors, TIMEOUT)
     with pytest.raises(RuntimeError, match='callback failed: x'):
         raise errors[0]
-
-
-@pytest.mark.parametrize('node_class', [node_mod.PlannerNode, managed.ManagedPlannerNode])
-def test_only_the_subscriptions_wait_on_qos_events(node_class):
-    """The executor's wait set holds no QoS event handler of a publisher of the node."""
-    with ros_context() as context:
-        planner = node_class(context=context)
-        try:
-            if node_class is managed.ManagedPlannerNode:
-                planner.trigger_configure()
-            output = planner._output
-            publishers = [output.pub_path, output.pub_trajectory, output.pub_markers,
-                          output.pub_setpoints, output.pub_cables, output.pub_diagnostics,
-                          output.pub_description, output.pub_joint_states]
-            assert all(pub.event_handlers == [] for pub in publishers)
-            subscriptions = planner._subscriptions_made
-            assert len(subscriptions) == 4 and all(sub.event_handlers for sub in subscriptions)
-            handlers = {id(h) for h in planner.waitables}
-            assert {id(h) for sub in subscriptions for h in sub.event_handlers} <= handlers
-        finally:
-            planner.stop()
-            planner.destroy_node()

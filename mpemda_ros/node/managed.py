@@ -55,7 +55,8 @@ class ManagedPlannerNode(shell.PlannerShell, LifecycleNode):
 
     def make_publisher(self, msg_type: type, topic: str, qos: QoSProfile) -> object:
         """Return a lifecycle publisher: it publishes only while the node is active."""
-        return self.create_lifecycle_publisher(msg_type, topic, qos, **shell.publisher_options())
+        return self.create_lifecycle_publisher(msg_type, topic, qos,
+                                               qos_overriding_options=shell.QOS_OVERRIDES)
 
     def drop_publisher(self, publisher: object) -> None:
         """Destroy a lifecycle publisher."""

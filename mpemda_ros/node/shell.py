@@ -47,7 +47,6 @@ import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.exceptions import InvalidHandle, ParameterException
 from rclpy.executors import (ConditionReachedException, ExternalShutdownException,
                              MultiThreadedExecutor, ShutdownException, TimeoutException)
@@ -92,22 +91,6 @@ QOS_OVERRIDES_LATCHED = QoSOverridingOptions(policy_kinds=QOS_OVERRIDES.policy_k
 #: How many obstacles messages are remembered to drop the second copy of a sample that both
 #: obstacles subscriptions receive (a transient local publisher matches both).
 OBSTACLES_SEEN = 64
-
-
-def publisher_options() -> Dict[str, object]:
-    """
-    Return the keyword arguments of ``create_publisher`` for the node's publishers.
-
-    The QoS overrides, and no default event callbacks: rclpy's default registers two QoS
-    event handlers per publisher (incompatible QoS, incompatible type: a log warning), and
-    the executor rebuilds its wait set, in Python, at every wake-up, about five per
-    obstacles message: the 16 handlers of the eight publishers took ~0.1 ms of each
-    rebuild, held from the worker that starts planning. An incompatible subscriber is
-    still reported, by its own node (the subscription's event); the node's subscriptions
-    keep theirs (a perception publisher that does not connect is logged here).
-    """
-    return {'qos_overriding_options': QOS_OVERRIDES,
-            'event_callbacks': PublisherEventCallbacks(use_default_callbacks=False)}
 
 
 def own_qos(profile: QoSProfile) -> QoSProfile:
@@ -307,7 +290,8 @@ class PlannerShell:
 
     def make_publisher(self, msg_type: type, topic: str, qos: QoSProfile) -> object:
         """Return a publisher of the interface (the managed node makes lifecycle ones)."""
-        return self.create_publisher(msg_type, topic, own_qos(qos), **publisher_options())
+        return self.create_publisher(msg_type, topic, own_qos(qos),
+                                     qos_overriding_options=QOS_OVERRIDES)
 
     def create_interface(self, settings: Dict[str, object]) -> None:
         """
