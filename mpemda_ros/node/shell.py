@@ -309,26 +309,25 @@ class PlannerShell:
         self._output.publish_robot_description(settings)
         self.pipeline = planning.Pipeline(self.store, self._output)
         self._obstacles_seen: collections.deque = collections.deque(maxlen=OBSTACLES_SEEN)
-        self._subscriptions_made = [
-            self.create_subscription(PoseStamped, 'goal_pose', self._on_goal,
-                                     own_qos(GOAL_QOS), qos_overriding_options=QOS_OVERRIDES),
-            # Two subscriptions (docs/interface.md, obstacles): the volatile one matches
-            # every reliable publisher, the transient local one gets a latched publisher's
-            # last message when this node starts later; a sample of a transient local
-            # publisher reaches both and is applied once. The executor takes the volatile
-            # one's first (it was made first); the transient local one's is taken
-            # serialized, so that the second copy costs no conversion to Python objects
-            # (~0.25 ms while the worker starts planning the first).
-            self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles,
-                                     own_qos(OBSTACLES_QOS),
-                                     qos_overriding_options=QOS_OVERRIDES),
-            self.create_subscription(MarkerArray, 'obstacles', self._on_latched_obstacles,
-                                     own_qos(LATCHED_QOS),
-                                     qos_overriding_options=QOS_OVERRIDES_LATCHED, raw=True),
-            self.create_subscription(PointCloud2, 'obstacle_cloud', self._on_cloud,
-                                     own_qos(qos_profile_sensor_data),
-                                     qos_overriding_options=QOS_OVERRIDES),
-        ]
+        goal = self.create_subscription(PoseStamped, 'goal_pose', self._on_goal,
+                                        own_qos(GOAL_QOS), qos_overriding_options=QOS_OVERRIDES)
+        # Two subscriptions (docs/interface.md, obstacles): the volatile one matches every
+        # reliable publisher, the transient local one gets a latched publisher's last
+        # message when this node starts later; a sample of a transient local publisher
+        # reaches both and is applied once. The executor takes the volatile one's first (it
+        # is made first); the transient local one's is taken serialized, so that the second
+        # copy costs no conversion to Python objects, and by the volatile one's callback
+        # when it is there already (_take_latched).
+        obstacles = self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles,
+                                             own_qos(OBSTACLES_QOS),
+                                             qos_overriding_options=QOS_OVERRIDES)
+        self._latched_obstacles = self.create_subscription(
+            MarkerArray, 'obstacles', self._on_latched_obstacles, own_qos(LATCHED_QOS),
+            qos_overriding_options=QOS_OVERRIDES_LATCHED, raw=True)
+        cloud = self.create_subscription(PointCloud2, 'obstacle_cloud', self._on_cloud,
+                                         own_qos(qos_profile_sensor_data),
+                                         qos_overriding_options=QOS_OVERRIDES)
+        self._subscriptions_made = [goal, obstacles, self._latched_obstacles, cloud]
         self._services_made = [
             self.create_service(Trigger, '~/replan', self._on_replan),
             self.create_service(Trigger, '~/cancel', self._on_cancel),
@@ -532,6 +531,27 @@ class PlannerShell:
     def _on_obstacles(self, msg: MarkerArray, info: Dict[str, int]) -> None:
         if self._first_copy(info):
             self._apply_obstacles(msg)
+        self._take_latched()
+
+    def _take_latched(self) -> None:
+        """
+        Take the transient local subscription's waiting sample, if any, and handle it now.
+
+        A latched publisher's sample arrives on both subscriptions together: taken here,
+        its second copy does not wake the executor again (each wake-up rebuilds the wait
+        set in Python, ~0.4 ms, twice more for its callback: ~1 ms of the GIL while the
+        worker starts planning the first copy). A sample that is not a copy (another
+        latched publisher's) is applied, in the order of that subscription, as its own
+        callback would; the executor's own take then finds nothing.
+        """
+        subscription = self._latched_obstacles
+        try:
+            with subscription.handle:
+                taken = subscription.handle.take_message(subscription.msg_type, True)
+        except InvalidHandle:
+            return    # destroyed meanwhile (destroy_interface)
+        if taken is not None:
+            self._on_latched_obstacles(*taken)
 
     def _apply_obstacles(self, msg: MarkerArray) -> None:
         """Apply an obstacles message to the marker obstacles and ask for a plan."""
