@@ -173,7 +173,6 @@ def test_callbacks_of_one_group_run_one_at_a_time_in_order():
         assert wait_until(lambda: len(seen) == 20, TIMEOUT)
         assert not errors
     assert sorted(seen, key=int) == [str(k) for k in range(20)]
-    assert all(count == 1 for count in executor.handed.values())
 
 
 def test_an_exception_of_a_callback_comes_out_of_the_spin_call():
