@@ -29,6 +29,7 @@ import gc
 import os
 import signal
 import sys
+import threading
 import time
 from typing import Dict, List, Optional, Sequence
 
@@ -47,13 +48,15 @@ from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import InvalidHandle, ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import (ConditionReachedException, ExternalShutdownException,
+                             MultiThreadedExecutor, ShutdownException, TimeoutException)
 from rclpy.guard_condition import GuardCondition
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
 from rclpy.qos_overriding_options import QoSOverridingOptions, QoSPolicyKind
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float64MultiArray, Header, String
@@ -306,23 +309,25 @@ class PlannerShell:
         self._output.publish_robot_description(settings)
         self.pipeline = planning.Pipeline(self.store, self._output)
         self._obstacles_seen: collections.deque = collections.deque(maxlen=OBSTACLES_SEEN)
-        self._subscriptions_made = [
-            self.create_subscription(PoseStamped, 'goal_pose', self._on_goal,
-                                     own_qos(GOAL_QOS), qos_overriding_options=QOS_OVERRIDES),
-            # Two subscriptions (docs/interface.md, obstacles): the volatile one matches
-            # every reliable publisher, the transient local one gets a latched publisher's
-            # last message when this node starts later; a sample of a transient local
-            # publisher reaches both and is applied once.
-            self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles,
-                                     own_qos(OBSTACLES_QOS),
-                                     qos_overriding_options=QOS_OVERRIDES),
-            self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles,
-                                     own_qos(LATCHED_QOS),
-                                     qos_overriding_options=QOS_OVERRIDES_LATCHED),
-            self.create_subscription(PointCloud2, 'obstacle_cloud', self._on_cloud,
-                                     own_qos(qos_profile_sensor_data),
-                                     qos_overriding_options=QOS_OVERRIDES),
-        ]
+        goal = self.create_subscription(PoseStamped, 'goal_pose', self._on_goal,
+                                        own_qos(GOAL_QOS), qos_overriding_options=QOS_OVERRIDES)
+        # Two subscriptions (docs/interface.md, obstacles): the volatile one matches every
+        # reliable publisher, the transient local one gets a latched publisher's last
+        # message when this node starts later; a sample of a transient local publisher
+        # reaches both and is applied once. The executor takes the volatile one's first (it
+        # is made first); the transient local one's is taken serialized, so that the second
+        # copy costs no conversion to Python objects, and by the volatile one's callback
+        # when it is there already (_take_latched).
+        obstacles = self.create_subscription(MarkerArray, 'obstacles', self._on_obstacles,
+                                             own_qos(OBSTACLES_QOS),
+                                             qos_overriding_options=QOS_OVERRIDES)
+        self._latched_obstacles = self.create_subscription(
+            MarkerArray, 'obstacles', self._on_latched_obstacles, own_qos(LATCHED_QOS),
+            qos_overriding_options=QOS_OVERRIDES_LATCHED, raw=True)
+        cloud = self.create_subscription(PointCloud2, 'obstacle_cloud', self._on_cloud,
+                                         own_qos(qos_profile_sensor_data),
+                                         qos_overriding_options=QOS_OVERRIDES)
+        self._subscriptions_made = [goal, obstacles, self._latched_obstacles, cloud]
         self._services_made = [
             self.create_service(Trigger, '~/replan', self._on_replan),
             self.create_service(Trigger, '~/cancel', self._on_cancel),
@@ -501,15 +506,55 @@ class PlannerShell:
         goal, direction = converted
         self.store.set_goal(goal, direction, _stamp_ns(msg.header.stamp))
 
-    def _on_obstacles(self, msg: MarkerArray, info: Dict[str, int]) -> None:
-        # The same sample on both obstacles subscriptions has the same source timestamp
-        # and publication sequence number (rmw message info): the second copy is dropped.
-        # An rmw without a source timestamp (0) gives no key: nothing is dropped then.
+    def _first_copy(self, info: Dict[str, int]) -> bool:
+        """
+        Return whether an obstacles sample is new, not the copy of one already received.
+
+        The same sample on both obstacles subscriptions has the same source timestamp and
+        publication sequence number (rmw message info): the second copy is dropped. An rmw
+        without a source timestamp (0) gives no key: nothing is dropped then.
+        """
         key = (info.get('source_timestamp'), info.get('publication_sequence_number'))
         if key[0]:
             if key in self._obstacles_seen:
-                return
+                return False
             self._obstacles_seen.append(key)
+        return True
+
+    def _on_latched_obstacles(self, data: bytes, info: Dict[str, int]) -> None:
+        # Serialized (raw subscription): converted only when it is not the second copy.
+        if self._first_copy(info):
+            msg = self._convert('obstacles', deserialize_message, data, MarkerArray)
+            if msg is not None:
+                self._apply_obstacles(msg)
+
+    def _on_obstacles(self, msg: MarkerArray, info: Dict[str, int]) -> None:
+        if self._first_copy(info):
+            self._apply_obstacles(msg)
+        self._take_latched()
+
+    def _take_latched(self) -> None:
+        """
+        Take the transient local subscription's waiting sample, if any, and handle it now.
+
+        A latched publisher's sample arrives on both subscriptions together: taken here,
+        its second copy does not wake the executor again (each wake-up rebuilds the wait
+        set in Python, ~0.4 ms, twice more for its callback: ~1 ms of the GIL while the
+        worker starts planning the first copy). A sample that is not a copy (another
+        latched publisher's) is applied, in the order of that subscription, as its own
+        callback would; the executor's own take then finds nothing.
+        """
+        subscription = self._latched_obstacles
+        try:
+            with subscription.handle:
+                taken = subscription.handle.take_message(subscription.msg_type, True)
+        except InvalidHandle:
+            return    # destroyed meanwhile (destroy_interface)
+        if taken is not None:
+            self._on_latched_obstacles(*taken)
+
+    def _apply_obstacles(self, msg: MarkerArray) -> None:
+        """Apply an obstacles message to the marker obstacles and ask for a plan."""
         frame_id = str(self.store.settings['frame_id'])
         current = self.store.markers
         converted = self._convert('obstacles', conversions.apply_marker_array, current, msg,
@@ -690,6 +735,58 @@ class PlannerNode(PlannerShell, Node):
         self.start_worker('startup')
 
 
+class PlannerExecutor(MultiThreadedExecutor):
+    """
+    rclpy's MultiThreadedExecutor whose loop waits for a callback to start in its thread.
+
+    rclpy's loop (Jazzy, rclpy 7.1, ``Executor._wait_for_ready_callbacks``) yields a
+    callback handed to the pool but not yet started again at every turn, and the base
+    class hands it to the pool again: the spinning thread turns without blocking and keeps
+    the GIL, which the pool thread that should run the callback gets only after the
+    interpreter's switch interval (5 ms). Measured on an obstacles message: 1-6 ms from
+    its arrival to its callback. Here each callback goes to the pool once, and the spinning
+    thread waits (releasing the GIL) until it started, at most ``start_wait`` seconds (all
+    threads of the pool busy: the loop still turns, for a signal or the shutdown).
+    Otherwise as the base class: the callback groups, the threads and the exceptions that
+    a callback raises (re-raised by the spin call that finds it done).
+    """
+
+    def __init__(self, num_threads: int, start_wait: float, **kwargs) -> None:
+        super().__init__(num_threads, **kwargs)
+        self.start_wait = start_wait
+        self._started: Dict[object, threading.Event] = {}   # per handed-over callback
+
+    def _spin_once_impl(self, timeout_sec: Optional[float] = None,
+                        wait_condition=lambda: False) -> None:
+        try:
+            handler, _, _ = self.wait_for_ready_callbacks(timeout_sec, None, wait_condition)
+        except (ExternalShutdownException, ShutdownException, TimeoutException,
+                ConditionReachedException):
+            return
+        started = self._started.get(handler)
+        if started is None:
+            self._futures.append(handler)
+        if started is None or (started.is_set() and not handler.executing()):
+            # New, or a coroutine callback that awaits (yielded again to be resumed).
+            started = self._started[handler] = threading.Event()
+            self.submit(handler, started)
+        started.wait(self.start_wait)
+        for future in self._futures[:]:
+            if future.done():
+                self._futures.remove(future)
+                del self._started[future]
+                future.result()  # raise any exception of the callback
+
+    def submit(self, handler: object, started: threading.Event) -> None:
+        """Hand ``handler`` (an rclpy Task) to the pool; ``started`` is set as it starts."""
+        self._executor.submit(_run_started, handler, started)
+
+
+def _run_started(handler, started: threading.Event) -> None:
+    started.set()
+    handler()
+
+
 #: Signals that stop the node; set by :func:`_on_stop_signal` (main thread only).
 _STOP_SIGNALS: List[int] = []
 #: Longest wait for the worker at exit (s); a plan that does not notice the stop flag
@@ -749,7 +846,7 @@ def main(args: Optional[List[str]] = None, exit_process: bool = True,
     # Two threads: the node's callbacks share its default (mutually exclusive) callback
     # group, so they still run one at a time; ``~/plan`` has its own group and plans in
     # the second thread without blocking them.
-    executor = MultiThreadedExecutor(num_threads=2)
+    executor = PlannerExecutor(num_threads=2, start_wait=SPIN_PERIOD)
     code = 0
     thresholds = gc.get_threshold()
     try:
