@@ -83,7 +83,17 @@ def _startup(client, process):
     if msg is None:
         process.kill()
         pytest.fail('no startup plan from the node process; stderr:\n' + process.stderr)
-    assert client.wait_matched(), 'planner services and subscriptions not discovered'
+    # Discovery of the new process's endpoints by the module's client: as long as the
+    # startup plan may take (a loaded CI machine took over 10 s twice).
+    if not client.wait_matched(timeout=STARTUP_TIMEOUT):
+        seen = {'goal_pose': client.goal_pub.get_subscription_count(),
+                'obstacles': client.obstacles_pub.get_subscription_count(),
+                'obstacle_cloud': client.cloud_pub.get_subscription_count(),
+                'set_parameters': client.set_client.service_is_ready(),
+                '~/replan': client.replan_client.service_is_ready()}
+        process.kill()
+        pytest.fail('planner services and subscriptions not discovered: %s; stderr:\n%s'
+                    % (seen, process.stderr))
     return msg
 
 
