@@ -963,10 +963,15 @@ def _build() -> types.SimpleNamespace:
         _warn('no writable numba cache folder (beside the package, in the user '
               'cache, NUMBA_CACHE_DIR or the temp dir): the compiled kernels are '
               'compiled in every process')
-    options = {'cache': cache, 'nogil': True, 'error_model': 'numpy'}
+    options = {'cache': cache, 'nogil': False, 'error_model': 'numpy'}
     # The helpers and element functions are inlined into the loops (numba IR inlining):
     # a call per element would cost as much as the arithmetic.
     inline = dict(options, inline='always')
+
+    # No call releases the GIL (nogil False): they take microseconds to a few
+    # milliseconds, and a released GIL had to be won back after every call from the
+    # threads that took it meanwhile (a spinning executor keeps it up to the 5 ms switch
+    # interval): a plan beside a busy executor stalled for seconds.
     ns = _rebound(_ENTRY, _SCALAR_HELPERS, lambda fn: numba.njit(
         **(options if fn.__name__ in _ENTRY else inline))(fn))
     _warm_up(ns)
