@@ -239,7 +239,12 @@ def _get_plan(client, goal, start=None, frame='world'):
 
 
 def test_get_plan_answers_without_changing_the_published_plan():
-    with planner_in_process(executor_class=MultiThreadedExecutor) as (planner, client):
+    # The arm does not move (execution.auto_start false): goal_pose is then planned from the
+    # start, as ~/plan is, not as the continuation of a prefix that depends on the time
+    # since the startup plan (a CI run took 1.4 s, and the paths differed).
+    with planner_in_process(executor_class=MultiThreadedExecutor,
+                            parameter_overrides={'execution.auto_start': False}) \
+            as (planner, client):
         assert wait_idle(planner) and client.wait('trajectory') is not None
         published, count = planner.store.plan, client.count('path')
         trajectory_count = client.count('trajectory')
