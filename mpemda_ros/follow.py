@@ -167,8 +167,7 @@ class _ExtendedPath:
         impl = kernels.compiled()
         if impl is not None:
             out = np.empty((4, len(m)))
-            # C-contiguous, writable float64: the one signature compiled ahead.
-            x, y, z = (np.require(v, np.float64, 'CW') for v in (x, y, z))
+            x, y, z = (kernels.c_array(v) for v in (x, y, z))   # the one signature
             impl.follow_step(m, x, y, z, self._verts, self._segs, l2, out)
             return m - 1, out[0], out[1], out[2], out[3]
         vx, vy, vz = self._vx, self._vy, self._vz

@@ -65,7 +65,7 @@ __all__ = ['MODE_ENV', 'compiled', 'load', 'mode', 'status', 'numpy_path', 'pyth
            'follow_step', 'cap_frame', 'cap_frames', 'D_MIN', 'D_CUBIC', 'D_EXP', 'F_FLOOR',
            'JUMP', 'potential', 'aim', 'energy', 'energies', 'field_energy', 'vfmax',
            'piece_bound', 'cell_bound', 'clearance_cells', 'clearance_queries',
-           'clearance_children', 'rules', 'SEGMENT_SAMPLES', 'row_any', 'row_argmin',
+           'clearance_children', 'rules', 'c_array', 'SEGMENT_SAMPLES', 'row_any', 'row_argmin',
            'row_pick', 'samples_clear', 'segment_samples', 'cap_points', 'cap_grid_choice',
            'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated']
 
@@ -1073,6 +1073,21 @@ def numpy_path() -> Iterator[None]:
     finally:
         with _lock:
             _state['suspended'] -= 1
+
+
+def c_array(values: Any) -> np.ndarray:
+    """
+    Return ``values`` as the compiled calls take arrays: C-contiguous, aligned, writable.
+
+    float64; the array itself when it is one already, else a copy. A call with another
+    layout (a view, a read-only or unaligned buffer) would make numba compile a new
+    signature at run time, for seconds, beside the plan.
+    """
+    if isinstance(values, np.ndarray) and values.dtype == np.float64:
+        flags = values.flags
+        if flags.c_contiguous and flags.aligned and flags.writeable:
+            return values
+    return np.array(values, np.float64, order='C')
 
 
 def rules() -> Any:

@@ -1230,10 +1230,7 @@ class _Evaluator:
     def _product(self, p: np.ndarray, impl: Any) -> np.ndarray:
         """Return the product (R, m) of one chunk of points p (m, 3): body and wall rows."""
         hp = np.empty((p.shape[0], 4))
-        flags = p.flags
-        if not (flags.c_contiguous and flags.writeable):
-            p = np.array(p)                 # the one compiled signature: C, writable
-        impl.homogeneous(p, hp)
+        impl.homogeneous(kernels.c_array(p), hp)
         return self._dot(hp)
 
     def _dot(self, hp: np.ndarray) -> np.ndarray:
@@ -1455,8 +1452,7 @@ class Scene:
         impl = kernels.compiled()
         if impl is None:
             return None
-        # C-contiguous and writable: the one signature the compiled call has.
-        p = np.require(points, np.float64, 'CW')
+        p = kernels.c_array(points)             # the one signature compiled ahead
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f'points must be an (M, 3) array, got shape {p.shape}')
         return self._ev.field(impl, p, targets, squared, continuous, cap)

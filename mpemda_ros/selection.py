@@ -186,8 +186,7 @@ def frames_from_axes(axes: np.ndarray) -> np.ndarray:
         Non-zero finite vectors (need not be unit).
 
     """
-    # C-contiguous, writable float64: the one signature the compiled loop has.
-    axes = np.require(np.reshape(axes, (-1, 3)), np.float64, 'CW')
+    axes = kernels.c_array(np.reshape(axes, (-1, 3)))   # the one signature compiled ahead
     frames = np.empty((len(axes), 3, 3))
     impl = kernels.compiled()
     if impl is not None:

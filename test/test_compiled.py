@@ -351,6 +351,21 @@ def test_plans_compile_nothing_beyond_the_warm_up(impl, paper_scene):
         assert len(signatures) == loaded[name] == 1, (name, signatures)
 
 
+def test_c_array_copies_only_what_the_compiled_signature_does_not_take():
+    """A C, aligned, writable float64 array is passed as it is; anything else is copied."""
+    good = np.arange(12.0).reshape(4, 3)
+    assert kernels.c_array(good) is good
+    frozen = good.copy()
+    frozen.setflags(write=False)
+    unaligned = np.frombuffer(bytearray(8 * 12 + 1), np.float64, 12, 1).reshape(4, 3)
+    for other in (frozen, np.asfortranarray(good), good[:, :2], good.astype(np.int64),
+                  good.tolist(), unaligned):
+        got = kernels.c_array(other)
+        assert got is not other and got.dtype == np.float64
+        assert got.flags.c_contiguous and got.flags.aligned and got.flags.writeable
+        np.testing.assert_array_equal(got, np.asarray(other, np.float64))
+
+
 def _rule_inputs(rng, rows, count):
     """Return random inputs of the cap search's rules, with ties, NaN and empty rows."""
     energy = rng.choice([0.5, 1.0, 2.0, np.nan], (rows, count), p=[0.3, 0.3, 0.38, 0.02])

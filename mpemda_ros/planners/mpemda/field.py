@@ -41,7 +41,7 @@ class PotentialField:
 
 def _targets(targets: np.ndarray) -> np.ndarray:
     """Return the targets as the compiled calls take them: (1, 3) or (M, 3), C float64."""
-    return np.require(np.reshape(targets, (-1, 3)), np.float64, 'CW')
+    return kernels.c_array(np.reshape(targets, (-1, 3)))
 
 
 def energy_at(scene, points: np.ndarray, targets: np.ndarray, aim_form: str,
@@ -72,10 +72,8 @@ def energy_of(points: np.ndarray, d_obs: np.ndarray, targets: np.ndarray, aim_fo
     impl = kernels.compiled()
     if impl is not None:
         energy = np.empty(len(points))
-        # C-contiguous and writable: the one signature the compiled call has.
-        impl.energies(np.require(points, np.float64, 'CW'), _targets(targets),
-                      np.require(d_obs, np.float64, 'CW'), form_flag(aim_form),
-                      join_flag(join), D_OBS_CAP, energy)
+        impl.energies(kernels.c_array(points), _targets(targets), kernels.c_array(d_obs),
+                      form_flag(aim_form), join_flag(join), D_OBS_CAP, energy)
         return energy, d_obs
     d_aim = aim_distance(points, targets, aim_form)
     # A scene without obstacles or walls gives d_obs = inf: cap it so that E stays finite

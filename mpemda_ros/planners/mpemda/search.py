@@ -197,10 +197,9 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
 
     """
     rule = kernels.rules()
-    # C-contiguous and writable, a float clearance: the signatures of the compiled rules.
-    clearance = float(clearance)
-    if not (origin.flags.c_contiguous and origin.flags.writeable):
-        origin = np.array(origin, np.float64)
+    # The signatures of the compiled rules: a float clearance, the caller's origin as
+    # kernels.c_array (the other arrays are this search's own or its callers' stacks).
+    clearance, origin = float(clearance), kernels.c_array(origin)
     rows = np.arange(len(origin))
     # 1. The grid candidates of every cap.
     dirs = selection.rotate_local(local, axis)
