@@ -411,17 +411,146 @@ def follow_step(m, x, y, z, verts, seg, l2, out):
     next joint's x, y, z; the next joint's segment is m - 1.
     """
     for j in range(m.shape[0]):
-        k = m[j]
-        while inside_ball(verts[0, k], verts[1, k], verts[2, k], x[j], y[j], z[j], l2):
-            k += 1
-        m[j] = k
-        k -= 1
-        t = chord_root(seg[0, k], seg[1, k], seg[2, k], seg[3, k], seg[4, k], seg[5, k],
-                       seg[6, k], x[j], y[j], z[j], l2)
-        out[0, j] = seg[7, k] + t
-        out[1, j] = seg[0, k] + t * seg[3, k]
-        out[2, j] = seg[1, k] + t * seg[4, k]
-        out[3, j] = seg[2, k] + t * seg[5, k]
+        m[j], out[0, j], out[1, j], out[2, j], out[3, j] = next_joint(
+            m[j], x[j], y[j], z[j], verts, seg, l2)
+
+
+def next_joint(m, x, y, z, verts, seg, l2):
+    """
+    Return the first vertex at distance >= L from m on, s_next and the next joint x, y, z.
+
+    The scalar step of :func:`follow_step` (compiled loops only; the numpy path is
+    ``mpemda_ros.follow._ExtendedPath._step``): the next joint's segment is the returned
+    vertex - 1.
+    """
+    while inside_ball(verts[0, m], verts[1, m], verts[2, m], x, y, z, l2):
+        m += 1
+    k = m - 1
+    t = chord_root(seg[0, k], seg[1, k], seg[2, k], seg[3, k], seg[4, k], seg[5, k],
+                   seg[6, k], x, y, z, l2)
+    return m, seg[7, k] + t, seg[0, k] + t * seg[3, k], seg[1, k] + t * seg[4, k], \
+        seg[2, k] + t * seg[5, k]
+
+
+# ---------------------------------------------------------------------------------------
+# The chord sweep (mpemda_ros.sweep): the chords C(s) = [p(s), p(n(s))] of the extended
+# path, the deflections between consecutive chords, and the preimages of n.  The rules
+# are element functions (run as numpy by ``mpemda_ros.sweep`` on the numpy path); the
+# loops take every sample through the path point, two next joints and the rule in one call
+# (the numpy path's next joint is ``mpemda_ros.follow._ExtendedPath._step``).
+# ---------------------------------------------------------------------------------------
+
+def chord_angle(ux, uy, uz, vx, vy, vz):
+    """
+    Return the angle between u and v.
+
+    By atan2 of ``sqrt(|u|^2 |v|^2 - (u.v)^2)`` and ``u.v`` (Lagrange's identity for the
+    cross product): well conditioned at large angles, where the maximum is sought.
+    """
+    dot = (ux * vx + uy * vy) + uz * vz
+    sin2 = ((ux * ux + uy * uy) + uz * uz) * ((vx * vx + vy * vy) + vz * vz) - dot * dot
+    return np.arctan2(np.sqrt(vmax(sin2, 0.0)), dot)
+
+
+def deflection(px, py, pz, qx, qy, qz, rx, ry, rz, inside, s, first_end):
+    """
+    Return the larger deflection at a sample and whether it is h (Eq. 1, ``sweep``).
+
+    p = p(s), q = p(n(s)), r = p(n(n(s))): ``g`` is the angle of the chords C(s) = q - p
+    and C(n(s)) = r - q (the joint at q), counted where ``inside`` (s in the deflection
+    intervals); ``h`` the angle of +X and C(s) (the joint at p, the platform's axis),
+    counted for s <= ``first_end``; -inf where not counted.
+    """
+    c1x, c1y, c1z = qx - px, qy - py, qz - pz
+    g = select(inside, chord_angle(c1x, c1y, c1z, rx - qx, ry - qy, rz - qz), -np.inf)
+    # The angle of +X and C(s): u = e_x in chord_angle.
+    sin2 = ((c1x * c1x + c1y * c1y) + c1z * c1z) - c1x * c1x
+    h = select(s <= first_end, np.arctan2(np.sqrt(vmax(sin2, 0.0)), c1x), -np.inf)
+    at_h = h > g
+    return select(at_h, h, g), at_h
+
+
+def sphere_crossing(ax, ay, az, ux, uy, uz, length, start, qx, qy, qz, l2, target, sign):
+    """
+    Return the path parameter s and validity of a crossing of the L-sphere about q.
+
+    On the segment a + t u (t in [0, length], arc length ``start`` at a) the crossings of
+    ``|a + t u - q|^2 = L^2`` are ``t = -b -+ sqrt(b^2 - c)`` (``sign`` -1 or +1), b = u.w,
+    c = |w|^2 - L^2, w = a - q; valid when real, on the segment and before ``target``
+    (the parameter of q).
+    """
+    wx, wy, wz = ax - qx, ay - qy, az - qz
+    b = (wx * ux + wy * uy) + wz * uz
+    c = ((wx * wx + wy * wy) + wz * wz) - l2
+    disc = b * b - c
+    t = -b + sign * np.sqrt(vmax(disc, 0.0))
+    s = start + t
+    return s, (disc >= 0.0) & (t >= 0.0) & (t <= length) & (s < target - 1e-12)
+
+
+def path_point(s, marks, seg):
+    """
+    Return the segment of the path parameters s and the point x, y, z on it.
+
+    ``marks`` are the arc lengths of the inner vertices, ``seg`` as for :func:`follow_step`.
+    """
+    k = np.searchsorted(marks, s, side='right')
+    t = s - seg[7, k]
+    return k, seg[0, k] + t * seg[3, k], seg[1, k] + t * seg[4, k], seg[2, k] + t * seg[5, k]
+
+
+def follow_on_path(s, x, y, z, cum, skip, verts, seg, l2):
+    """Return the next joint after the joint x, y, z on the path at s: s_next, x, y, z."""
+    m = np.searchsorted(cum, s + skip, side='left')
+    _, s1, x1, y1, z1 = next_joint(m, x, y, z, verts, seg, l2)
+    return s1, x1, y1, z1
+
+
+def chord_deflections(s, inside, first_end, marks, cum, skip, verts, seg, l2, out):
+    """
+    Write the deflection of every sample s (M,) into ``out`` (9, M) (``sweep._deflections``).
+
+    Rows: the deflection, 1.0 where it is h, p(s) (3 rows), n(s) and p(n(s)) (3 rows).
+    ``marks`` are the inner vertices' arc lengths, ``cum`` the vertices' (with the
+    sentinel), ``skip`` the arc a next joint lies beyond; ``verts`` and ``seg`` as for
+    :func:`follow_step`.
+    """
+    for j in range(s.shape[0]):
+        _, px, py, pz = path_point(s[j], marks, seg)
+        s1, qx, qy, qz = follow_on_path(s[j], px, py, pz, cum, skip, verts, seg, l2)
+        _, rx, ry, rz = follow_on_path(s1, qx, qy, qz, cum, skip, verts, seg, l2)
+        key, at_h = deflection(px, py, pz, qx, qy, qz, rx, ry, rz, inside[j], s[j], first_end)
+        out[0, j], out[1, j] = key, 1.0 if at_h else 0.0
+        out[2, j], out[3, j], out[4, j] = px, py, pz
+        out[5, j], out[6, j], out[7, j], out[8, j] = s1, qx, qy, qz
+
+
+def chord_preimages(targets, nseg, marks, cum, skip, verts, seg, l2, tol, out):
+    """
+    Write every s < target with n(s) = target into ``out``; return their count.
+
+    ``sweep._Chords.preimages`` in one call, in its order (the smaller crossings of every
+    target and segment first): the crossings of the L-sphere about each target's point on
+    the ``nseg`` real segments, kept when the next joint of the crossing is the target to
+    the relative tolerance ``tol``.  ``out`` holds at least 2 T nseg values.
+    """
+    count = 0
+    for sign in (-1.0, 1.0):
+        for i in range(targets.shape[0]):
+            goal = targets[i]
+            _, qx, qy, qz = path_point(goal, marks, seg)
+            for k in range(nseg):
+                cand, ok = sphere_crossing(seg[0, k], seg[1, k], seg[2, k], seg[3, k],
+                                           seg[4, k], seg[5, k], seg[6, k], seg[7, k],
+                                           qx, qy, qz, l2, goal, sign)
+                if not ok:
+                    continue
+                _, px, py, pz = path_point(cand, marks, seg)
+                s1 = follow_on_path(cand, px, py, pz, cum, skip, verts, seg, l2)[0]
+                if abs(s1 - goal) <= tol * vmax(1.0, abs(goal)):
+                    out[count] = cand
+                    count += 1
+    return count
 
 
 # ---------------------------------------------------------------------------------------
@@ -852,10 +981,12 @@ def cap_speculated(inside, ppoints, pdirs, penergy, pd_obs, npatch, clearance, a
 #: The element functions, in dependency order, and the compiled entry points.
 _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
             'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim', 'energy',
-            'piece_bound', 'cell_bound', 'column', 'lerp')
-_ENTRY = ('homogeneous', 'chunk_distance', 'follow_step', 'cap_frames', 'energies', 'field_energy',
-          'clearance_cells', 'clearance_queries', 'clearance_children', 'cap_points',
-          'cap_grid_choice', 'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated')
+            'piece_bound', 'cell_bound', 'column', 'lerp', 'next_joint', 'chord_angle',
+            'deflection', 'sphere_crossing', 'path_point', 'follow_on_path')
+_ENTRY = ('homogeneous', 'chunk_distance', 'follow_step', 'chord_deflections',
+          'chord_preimages', 'cap_frames', 'energies', 'field_energy', 'clearance_cells',
+          'clearance_queries', 'clearance_children', 'cap_points', 'cap_grid_choice',
+          'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated')
 #: The helpers' forms on scalars and loops (compiled, and the Python run).
 _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'vfmax': _scalar_fmax,
                    'select': _scalar_select, 'row_any': _loop_row_any,
@@ -873,6 +1004,13 @@ def _warm_up(ns: Any) -> None:
     ns.homogeneous(np.zeros((2, 3)), np.empty((2, 4)))
     ns.follow_step(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros(1),
                    np.ones((3, 1)), np.ones((8, 1)), 0.5, np.empty((4, 1)))
+    one, marks, cum, verts, seg = np.zeros(1), np.zeros(0), np.array([0.0, 9.0]), \
+        np.array([[0.0, 9.0], [0.0, 0.0], [0.0, 0.0]]), np.array([[0.0], [0.0], [0.0],
+                                                                 [1.0], [0.0], [0.0],
+                                                                 [9.0], [0.0]])
+    ns.chord_deflections(one, np.ones(1, np.bool_), 1.0, marks, cum, 1.0, verts, seg, 1.0,
+                         np.empty((9, 1)))
+    ns.chord_preimages(one, 1, marks, cum, 1.0, verts, seg, 1.0, 1e-9, np.empty(2))
     ns.cap_frames(np.ones((1, 3)), np.empty((1, 3, 3)))
     for squared in (False, True):
         for continuous in (False, True):

@@ -44,6 +44,7 @@ import dataclasses
 import math
 from typing import Any, List, Optional, Tuple
 
+from mpemda_ros import kernels
 from mpemda_ros.follow import (_clearance, _ExtendedPath, _feed_end, _reach_goal,
                                _refine_peaks, ArmModel, compute_motion)
 import numpy as np
@@ -121,13 +122,8 @@ class _Chords:
 
         Components first (contiguous rows for the chain step of the extended path).
         """
-        ext = self.ext
-        k = np.searchsorted(self.marks, s, side='right')
-        t = s - ext._scum[k]
         p = np.empty((3, len(s)))
-        p[0] = ext._sx[k] + t * ext._ux[k]
-        p[1] = ext._sy[k] + t * ext._uy[k]
-        p[2] = ext._sz[k] + t * ext._uz[k]
+        k, p[0], p[1], p[2] = kernels.path_point(s, self.marks, self.ext._segs)
         return k, p
 
     def follow(self, s: np.ndarray, p: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -153,41 +149,38 @@ class _Chords:
         Return every s < target with ``n(s) = target`` (E,), for targets (T,).
 
         On each segment ``|a + t u - p(target)|^2 = L^2`` is a quadratic in t; its roots in
-        the segment are candidates, kept when the next joint of the candidate is the target
-        (the *first* meeting of the sphere).
+        the segment are candidates (:func:`mpemda_ros.kernels.sphere_crossing`), kept when
+        the next joint of the candidate is the target (the *first* meeting of the sphere).
+        The smaller roots of every target and segment come first, then the larger ones.
         """
         if targets.size == 0:
             return np.empty(0)
         ext = self.ext
         l2 = ext.arm.link_length ** 2
-        q = self.point(targets)[1].T
-        seg = ext._segdata[:self.nseg]                              # the real segments
-        w = seg[None, :, 0:3] - q[:, None, :]                       # (T, K, 3)
-        b = np.einsum('tkj,kj->tk', w, seg[:, 3:6])
-        c = np.einsum('tkj,tkj->tk', w, w) - l2
-        disc = b * b - c
-        root = np.sqrt(np.maximum(disc, 0.0))
-        t = np.stack([-b - root, -b + root])                        # (2, T, K)
-        s = seg[:, 7] + t
-        ok = (disc >= 0.0) & (t >= 0.0) & (t <= seg[:, 6]) & (s < targets[:, None] - 1e-12)
-        cand, goal = s[ok], np.broadcast_to(targets[:, None], s.shape)[ok]
+        impl = kernels.compiled()
+        if impl is not None:
+            out = np.empty(2 * targets.size * self.nseg)
+            count = impl.chord_preimages(kernels.c_array(targets), self.nseg, self.marks,
+                                         ext._cum_ext, ext._skip, ext._verts, ext._segs, l2,
+                                         _EVENT_TOL, out)
+            return out[:count]
+        q = self.point(targets)[1][:, :, None]                     # (3, T, 1)
+        a = ext._segs[:, :self.nseg]                               # the real segments
+        goal = targets[:, None]
+        found = [kernels.sphere_crossing(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7],
+                                         q[0], q[1], q[2], l2, goal, sign)
+                 for sign in (-1.0, 1.0)]
+        cand = np.concatenate([s[ok] for s, ok in found])
         if cand.size == 0:
             return cand
+        goal = np.concatenate([np.broadcast_to(goal, ok.shape)[ok] for _, ok in found])
         s1 = self.follow(cand, self.point(cand)[1])[0]
         return cand[np.abs(s1 - goal) <= _EVENT_TOL * np.maximum(1.0, np.abs(goal))]
 
 
 def _angle(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """
-    Return the angles (M,) between the columns of u and v (3, M).
-
-    By atan2 of ``sqrt(|u|^2 |v|^2 - (u.v)^2)`` and ``u.v`` (Lagrange's identity for the
-    cross product): well conditioned at large angles, where the maximum is sought.
-    """
-    dot = (u[0] * v[0] + u[1] * v[1]) + u[2] * v[2]
-    sin2 = ((u[0] * u[0] + u[1] * u[1]) + u[2] * u[2]) \
-        * ((v[0] * v[0] + v[1] * v[1]) + v[2] * v[2]) - dot * dot
-    return np.arctan2(np.sqrt(np.maximum(sin2, 0.0)), dot)
+    """Return the angles (M,) between the columns of u and v (3, M) (kernels.chord_angle)."""
+    return kernels.chord_angle(u[0], u[1], u[2], v[0], v[1], v[2])
 
 
 def _union(intervals: List[Tuple[float, float]]) -> List[Tuple[float, float]]:
@@ -220,16 +213,21 @@ def _deflections(chords: _Chords, s: np.ndarray, psi_parts: List[Tuple[float, fl
     the chord C(s) as ``p(s)`` (3, M), ``n(s)`` (M,) and ``p(n(s))`` (3, M) for the
     clearance (:meth:`_Chords.one_link`).
     """
+    inside = _inside(s, psi_parts)
+    ext = chords.ext
+    impl = kernels.compiled()
+    if impl is not None:
+        out = np.empty((9, len(s)))
+        impl.chord_deflections(kernels.c_array(s), inside, first_end, chords.marks,
+                               ext._cum_ext, ext._skip, ext._verts, ext._segs,
+                               ext.arm.link_length ** 2, out)
+        return out[0], out[1] > 0.0, out[2:5], out[5], out[6:9]
     p = chords.point(s)[1]
     s1, p1, _ = chords.follow(s, p)
     p2 = chords.follow(s1, p1)[1]
-    c1, c2 = p1 - p, p2 - p1
-    g = np.where(_inside(s, psi_parts), _angle(c1, c2), -np.inf)
-    # The angle of +X and C(s): u = e_x in _angle.
-    sin2 = ((c1[0] * c1[0] + c1[1] * c1[1]) + c1[2] * c1[2]) - c1[0] * c1[0]
-    h = np.where(s <= first_end, np.arctan2(np.sqrt(np.maximum(sin2, 0.0)), c1[0]), -np.inf)
-    at_h = h > g
-    return np.where(at_h, h, g), at_h, p, s1, p1
+    key, at_h = kernels.deflection(p[0], p[1], p[2], p1[0], p1[1], p1[2], p2[0], p2[1],
+                                   p2[2], inside, s, first_end)
+    return key, at_h, p, s1, p1
 
 
 def _goal_feed(ext: _ExtendedPath) -> float:

@@ -18,7 +18,8 @@ import os
 import subprocess
 import sys
 
-from mpemda_ros import evaluation, follow, kernels, potential, scene_families, selection
+from mpemda_ros import (evaluation, follow, kernels, potential, scene_families, selection,
+                        sweep)
 from mpemda_ros.pipeline import plan
 from mpemda_ros.planners.mpemda import field
 from mpemda_ros.problem import PlanningProblem
@@ -257,6 +258,71 @@ def test_follow_chain_and_sweep_are_bit_identical_both_ways(impl, paper_problem)
                         getattr(limits, f.name), bool) else getattr(limits, f.name)
                        for f in dataclasses.fields(limits)])
     assert runs[0] == runs[1]
+
+
+def _sweep_paths():
+    """Planned paths of the family scenes, and random polylines with hairpins and kinks."""
+    rng = np.random.default_rng(19)
+    paths = []
+    for scene in _family_scenes()[:8]:
+        result = plan(PlanningProblem.from_scene(scene, variant='ES3', time_budget=3600.0,
+                                                 fallback=False, complete_stage=False))
+        if result.path is not None:
+            paths.append(np.asarray(result.path))
+    for count in (2, 3, 6, 12):
+        steps = rng.normal([1.5, 0.0, 0.0], 1.2, (count, 3))
+        paths.append(np.vstack([[0.0, 0.0, 0.0], [7.0, 0.0, 0.0], 7.0 + np.cumsum(steps, 0)]))
+    return paths
+
+
+def test_chord_sweep_rules_are_bit_identical_three_ways(impl):
+    """The deflections and preimages of the sweep: compiled, as Python loops and numpy."""
+    py = kernels.python_functions()
+    arm = follow.ArmModel()
+    for path in _sweep_paths():
+        ext = follow._ExtendedPath(path, arm)
+        chords = sweep._Chords(ext)
+        s = np.unique(np.concatenate([np.linspace(0.0, ext.total, 301), ext.cum[1:-1]]))
+        inside = (s > 3.0) & (s < ext.total - 1.0)
+        first_end = 0.5 * ext.total
+        l2 = arm.link_length ** 2
+        args = (first_end, chords.marks, ext._cum_ext, ext._skip, ext._verts, ext._segs, l2)
+        runs = []
+        for fn in (impl.chord_deflections, py.chord_deflections):
+            out = np.empty((9, len(s)))
+            fn(s, inside, *args, out)
+            runs.append(_bits(out))
+        with kernels.numpy_path():
+            key, at_h, p, s1, p1 = sweep._deflections(chords, s, [(3.0, ext.total - 1.0)],
+                                                      first_end)
+        # (the open interval of ``inside`` and the closed one of the parts differ only at
+        # their ends, which no sample hits)
+        runs.append(_bits(np.vstack([key, at_h, p, s1, p1])))
+        assert runs[0] == runs[1] == runs[2]
+        targets = ext.cum[1:-1]
+        found = []
+        for fn in (impl.chord_preimages, py.chord_preimages):
+            out = np.empty(2 * len(targets) * chords.nseg)
+            found.append(_bits(out[:fn(targets, chords.nseg, chords.marks, ext._cum_ext,
+                                       ext._skip, ext._verts, ext._segs, l2,
+                                       sweep._EVENT_TOL, out)]))
+        with kernels.numpy_path():
+            pre = chords.preimages(targets)
+        assert found[0] == found[1] == _bits(pre)
+        # The truth of the preimages: each maps onto a target, and every crossing of a
+        # target by n(s) on a fine grid (n is increasing between jumps) has one nearby.
+        with kernels.numpy_path():
+            image = chords.follow(pre, chords.point(pre)[1])[0]
+            grid = np.linspace(0.0, ext.total, 20001)
+            n_grid = chords.follow(grid, chords.point(grid)[1])[0]
+        assert np.all(np.min(np.abs(image[:, None] - targets[None, :]), axis=1)
+                      <= 1e-9 * np.maximum(1.0, np.abs(image)))
+        for target in targets:
+            cross = np.nonzero((n_grid[:-1] < target) & (n_grid[1:] >= target)
+                               & (n_grid[1:] - n_grid[:-1] < 0.1))[0]
+            for i in cross:
+                assert np.any((pre >= grid[i] - 1e-9) & (pre <= grid[i + 1] + 1e-9)), \
+                    (target, grid[i])
 
 
 def test_clearance_levels_are_bit_identical_three_ways(impl, monkeypatch):
