@@ -554,6 +554,49 @@ def chord_preimages(targets, nseg, marks, cum, skip, verts, seg, l2, tol, out):
 
 
 # ---------------------------------------------------------------------------------------
+# The guaranteed distance of segments (mpemda_ros.scene.Scene.segment_distance): equally
+# spaced samples of each segment, and the bound between neighbours of a 1-Lipschitz d_obs.
+# ---------------------------------------------------------------------------------------
+
+def pair_bound(da, db, delta):
+    """Return the least d_obs between two samples ``delta`` apart at distances da, db."""
+    return 0.5 * ((da + db) - delta)
+
+
+def segment_points(a, b, counts, out):
+    """Write ``counts[i]`` equally spaced samples of each segment a[i] -> b[i] into ``out``."""
+    row = 0
+    for i in range(a.shape[0]):
+        gaps = vmax(counts[i] - 1, 1)
+        for j in range(counts[i]):
+            t = j / gaps
+            out[row, 0] = lerp(a[i, 0], b[i, 0], t)
+            out[row, 1] = lerp(a[i, 1], b[i, 1], t)
+            out[row, 2] = lerp(a[i, 2], b[i, 2], t)
+            row += 1
+
+
+def segment_bounds(d, counts, delta, lower, upper):
+    """
+    Write each segment's lower bound of d_obs and its least sampled distance.
+
+    ``d`` holds the distances of :func:`segment_points`' samples, ``delta`` (S,) each
+    segment's gap; the bound is the least :func:`pair_bound` of neighbours (a segment of
+    one sample: its distance), clipped at 0.
+    """
+    row = 0
+    for i in range(counts.shape[0]):
+        low = np.inf if counts[i] > 1 else d[row]
+        high = d[row]
+        for j in range(row + 1, row + counts[i]):
+            low = vmin(low, pair_bound(d[j - 1], d[j], delta[i]))
+            high = vmin(high, d[j])
+        lower[i] = vmax(low, 0.0)
+        upper[i] = high
+        row += counts[i]
+
+
+# ---------------------------------------------------------------------------------------
 # Body clearance: a level of the branch and bound over the motion (mpemda_ros.follow's
 # _clearance, whose docstring derives the bounds).  A cell is a time block [a, b] of samples
 # times a piece [l0, l1] of a link; its corner distances are d00, d10 (sample a, piece ends)
@@ -982,11 +1025,11 @@ def cap_speculated(inside, ppoints, pdirs, penergy, pd_obs, npatch, clearance, a
 _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
             'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim', 'energy',
             'piece_bound', 'cell_bound', 'column', 'lerp', 'next_joint', 'chord_angle',
-            'deflection', 'sphere_crossing', 'path_point', 'follow_on_path')
-_ENTRY = ('homogeneous', 'chunk_distance', 'follow_step', 'chord_deflections',
-          'chord_preimages', 'cap_frames', 'energies', 'field_energy', 'clearance_cells',
-          'clearance_queries', 'clearance_children', 'cap_points', 'cap_grid_choice',
-          'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated')
+            'deflection', 'sphere_crossing', 'path_point', 'follow_on_path', 'pair_bound')
+_ENTRY = ('homogeneous', 'chunk_distance', 'segment_points', 'segment_bounds', 'follow_step',
+          'chord_deflections', 'chord_preimages', 'cap_frames', 'energies', 'field_energy',
+          'clearance_cells', 'clearance_queries', 'clearance_children', 'cap_points',
+          'cap_grid_choice', 'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated')
 #: The helpers' forms on scalars and loops (compiled, and the Python run).
 _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'vfmax': _scalar_fmax,
                    'select': _scalar_select, 'row_any': _loop_row_any,
@@ -1002,6 +1045,9 @@ def _warm_up(ns: Any) -> None:
         ns.chunk_distance(np.zeros((3, 2)), np.array([[kind, 0, 1, 2]], np.int64),
                           np.ones((1, 4)), np.empty(2))
     ns.homogeneous(np.zeros((2, 3)), np.empty((2, 4)))
+    count = np.ones(1, np.int64)
+    ns.segment_points(np.zeros((1, 3)), np.ones((1, 3)), count, np.empty((1, 3)))
+    ns.segment_bounds(np.zeros(1), count, np.zeros(1), np.empty(1), np.empty(1))
     ns.follow_step(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros(1),
                    np.ones((3, 1)), np.ones((8, 1)), 0.5, np.empty((4, 1)))
     one, marks, cum, verts, seg = np.zeros(1), np.zeros(0), np.array([0.0, 9.0]), \

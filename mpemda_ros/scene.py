@@ -1497,15 +1497,24 @@ class Scene:
             return (np.zeros(0), np.zeros(0)) if with_upper else np.zeros(0)
         length = np.linalg.norm(b - a, axis=1)
         k = np.ceil(length / spacing).astype(np.int64) + 1
+        delta = length / np.maximum(k - 1, 1)
+        impl = kernels.compiled()
+        if impl is not None:
+            pts = np.empty((int(k.sum()), 3))
+            a, b = kernels.c_array(a), kernels.c_array(b)
+            impl.segment_points(a, b, k, pts)
+            d = kernels.c_array(self.distance(pts))
+            lb, ub = np.empty(s), np.empty(s)
+            impl.segment_bounds(d, k, delta, lb, ub)
+            return (lb, ub) if with_upper else lb
         offs = np.zeros(s + 1, dtype=np.int64)
         np.cumsum(k, out=offs[1:])
         seg = np.repeat(np.arange(s), k)
         idx = np.arange(offs[-1]) - offs[seg]
         t = idx / np.maximum(k - 1, 1)[seg]
-        pts = a[seg] + t[:, None] * (b - a)[seg]
+        pts = kernels.lerp(a[seg], b[seg], t[:, None])
         d = self.distance(pts)
-        delta = length / np.maximum(k - 1, 1)
-        pair = 0.5 * (d[:-1] + d[1:] - delta[seg[:-1]])
+        pair = kernels.pair_bound(d[:-1], d[1:], delta[seg[:-1]])
         pair = np.append(pair, np.inf)
         pair[offs[1:] - 1] = np.inf                 # no pair across segment ends
         single = k == 1

@@ -260,6 +260,35 @@ def test_follow_chain_and_sweep_are_bit_identical_both_ways(impl, paper_problem)
     assert runs[0] == runs[1]
 
 
+def test_segment_distance_is_bit_identical_three_ways(impl):
+    """The segments' bounds: compiled, as Python loops and numpy; below the dense minimum."""
+    py = kernels.python_functions()
+    rng = np.random.default_rng(23)
+    for scene in _family_scenes()[:6]:
+        a = _points(scene, rng, 40)
+        b = a + rng.normal(0.0, 1.5, a.shape)
+        b[::7] = a[::7]                     # zero-length segments: one sample each
+        lower, upper = scene.segment_distance(a, b, 0.05, with_upper=True)
+        with kernels.numpy_path():
+            want = scene.segment_distance(a, b, 0.05, with_upper=True)
+        assert _bits(lower) + _bits(upper) == _bits(want[0]) + _bits(want[1])
+        counts = np.ceil(np.linalg.norm(b - a, axis=1) / 0.05).astype(np.int64) + 1
+        delta = np.linalg.norm(b - a, axis=1) / np.maximum(counts - 1, 1)
+        runs = []
+        for fn in (impl, py):
+            pts = np.empty((int(counts.sum()), 3))
+            fn.segment_points(a, b, counts, pts)
+            low, high = np.empty(len(a)), np.empty(len(a))
+            fn.segment_bounds(scene.distance(pts), counts, delta, low, high)
+            runs.append(_bits(pts) + _bits(low) + _bits(high))
+        assert runs[0] == runs[1] and runs[0].endswith(_bits(lower) + _bits(upper))
+        for i in range(len(a)):             # the truth: a lower bound of the dense minimum
+            dense = scene.distance(a[i] + np.linspace(0.0, 1.0, 2001)[:, None] * (b[i] - a[i]))
+            assert lower[i] <= max(dense.min(), 0.0) + 1e-12 and upper[i] >= dense.min()
+            gap = np.linalg.norm(b[i] - a[i]) / 2000
+            assert lower[i] >= dense.min() - 0.05 / 2 - gap / 2 - 1e-9
+
+
 def _sweep_paths():
     """Planned paths of the family scenes, and random polylines with hairpins and kinks."""
     rng = np.random.default_rng(19)
