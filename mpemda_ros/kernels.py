@@ -1018,6 +1018,90 @@ def cap_speculated(inside, ppoints, pdirs, penergy, pd_obs, npatch, clearance, a
 
 
 # ---------------------------------------------------------------------------------------
+# The search of one cap of a walk run alone (mpemda_ros.planners.mpemda.search's
+# search_alone_steps): search_caps_steps's rules and its two field requests in one call.
+# The rotations and the scene's product are the same BLAS products as numpy's (numba calls
+# BLAS for ``@`` and ``np.dot``), so the choice is the same to the bit (test_cap_search).
+# ---------------------------------------------------------------------------------------
+
+def turned(local, axis):
+    """
+    Return the directions local (M, 3) about +Z turned onto axis (1, 3), and the error.
+
+    ``selection.rotate_local`` of one axis: ``local @ frame.T`` with the frame of
+    :func:`cap_frames`; the error counts an invalid axis (its directions are garbage).
+    """
+    frame = np.empty((1, 3, 3))
+    bad = cap_frames(axis, frame)
+    return local @ frame[0].T, bad
+
+
+def scene_product(points, wt):
+    """Return the scene's product (R, m) of points (m, 3): ``Scene``'s ``_product``."""
+    hp = np.empty((points.shape[0], 4))
+    homogeneous(points, hp)
+    return np.dot(wt, hp.T)
+
+
+def scene_field(points, wt, index, params, targets, squared, continuous, cap):
+    """
+    Return E and d_obs of points (M, 3): ``Scene.field`` of a plain scene in one chunk.
+
+    The scene's product (``wt`` (R, 4) times the homogeneous points) and
+    :func:`field_energy` with the scene's packed primitives (``index``, ``params``).
+    """
+    energy, d_obs = np.empty(points.shape[0]), np.empty(points.shape[0])
+    field_energy(scene_product(points, wt), index, params, points, targets, squared,
+                 continuous, cap, energy, d_obs)
+    return energy, d_obs
+
+
+def search_alone(clearance, origin, axis, length, local, patch, cos_limit, wt, index, params,
+                 targets, squared, continuous, cap):
+    """
+    Return the search of one cap without preference, its requests answered.
+
+    The steps of ``search_caps_steps`` for J = 1: the grid (its field), the grid choice,
+    the refinement patch (its field), the refined choice, and the segment checks of the
+    refined and the grid choice (their distances; the speculative search's samples give
+    the same choice). Returns the choice (point, direction, E, d_obs, free) and whether it
+    is final: not when the fallback is needed or an axis is invalid (then the caller runs
+    ``search_caps_steps``).
+    """
+    dirs, bad = turned(local[0], axis)
+    dirs = dirs.reshape(1, -1, 3)
+    points = cap_points(origin, dirs, length)
+    energy, d_obs = scene_field(points.reshape(-1, 3), wt, index, params, targets, squared,
+                                continuous, cap)
+    energy, d_obs = energy.reshape(1, -1), d_obs.reshape(1, -1)
+    any_free, _, _, grid_point, grid_dir, grid_energy, grid_d_obs, grid_free = \
+        cap_grid_choice(points, dirs, energy, d_obs, d_obs > clearance)
+    pdirs, bad_patch = turned(patch[0], grid_dir)
+    pdirs = pdirs.reshape(1, -1, 3)
+    # (Every call below takes the types of its calls from Python, so that it compiles no
+    # second signature: a run-time False, the C copies of the columns.)
+    inside, ppoints, _ = cap_patch(origin, axis, length, pdirs, cos_limit, grid_point,
+                                   bad < 0)
+    penergy, pd_obs = scene_field(ppoints.reshape(-1, 3), wt, index, params, targets,
+                                  squared, continuous, cap)
+    _, _, point, direction, chosen_energy, chosen_d_obs = cap_refine(
+        inside, ppoints, pdirs, penergy.reshape(1, -1), pd_obs.reshape(1, -1),
+        ppoints.shape[1], clearance, grid_point, grid_dir, grid_energy, grid_d_obs, grid_free)
+    clear = np.ones((1, 2), np.bool_)
+    if any_free[0]:
+        ends = np.concatenate((point.reshape(1, 1, 3), grid_point.reshape(1, 1, 3)), axis=1)
+        samples = segment_samples(origin, ends).reshape(-1, 3)
+        distance = np.empty(samples.shape[0])
+        chunk_distance(scene_product(samples, wt), index, params, distance)
+        clear = samples_clear(distance.reshape(1, -1), 0, SEGMENT_SAMPLES, clearance)
+    point, direction, chosen_energy, chosen_d_obs, free, fallback = cap_checked(
+        any_free, clear[:, 0].copy(), clear[:, 1].copy(), point, direction, chosen_energy,
+        chosen_d_obs, grid_free, grid_point, grid_dir, grid_energy, grid_d_obs)
+    return (point, direction, chosen_energy, chosen_d_obs, free,
+            bad + bad_patch == 0 and not fallback[0])
+
+
+# ---------------------------------------------------------------------------------------
 # Loading
 # ---------------------------------------------------------------------------------------
 
@@ -1025,11 +1109,13 @@ def cap_speculated(inside, ppoints, pdirs, penergy, pd_obs, npatch, clearance, a
 _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
             'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim', 'energy',
             'piece_bound', 'cell_bound', 'column', 'lerp', 'next_joint', 'chord_angle',
-            'deflection', 'sphere_crossing', 'path_point', 'follow_on_path', 'pair_bound')
+            'deflection', 'sphere_crossing', 'path_point', 'follow_on_path', 'pair_bound',
+            'turned', 'scene_product', 'scene_field')
 _ENTRY = ('homogeneous', 'chunk_distance', 'segment_points', 'segment_bounds', 'follow_step',
           'chord_deflections', 'chord_preimages', 'cap_frames', 'energies', 'field_energy',
           'clearance_cells', 'clearance_queries', 'clearance_children', 'cap_points',
-          'cap_grid_choice', 'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated')
+          'cap_grid_choice', 'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated',
+          'search_alone')
 #: The helpers' forms on scalars and loops (compiled, and the Python run).
 _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'vfmax': _scalar_fmax,
                    'select': _scalar_select, 'row_any': _loop_row_any,
@@ -1086,6 +1172,11 @@ def _warm_up(ns: Any) -> None:
     request = np.ones((1, 2 + 3 * SEGMENT_SAMPLES))
     ns.cap_speculated(mask, dirs, dirs, request, request, 2, 0.5, flag, row, row, vec, vec,
                       flag)
+    for squared in (False, True):
+        for continuous in (False, True):
+            ns.search_alone(0.5, row, row, vec, dirs, dirs, vec, np.ones((1, 4)),
+                            np.array([[0, 0, 1, 2]], np.int64), np.ones((1, 4)), row, squared,
+                            continuous, 1e3)
 
 
 def _rebound(names, helpers: Dict[str, Any], wrap) -> types.SimpleNamespace:

@@ -1202,6 +1202,12 @@ class _Evaluator:
         np.maximum(out, 0.0, out=out)
         return out
 
+    def field_tables(self) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
+        """Return (wt, index, params, chunk rows) of a one-chunk :meth:`field`, or None."""
+        if self.extras or self.wt.shape[0] == 0 or self.bounds is not None:
+            return None
+        return (self.wt,) + tuple(self.packed) + (self.chunk_rows,)
+
     def field(self, impl: Any, p: np.ndarray, targets: np.ndarray, squared: bool,
               continuous: bool, cap: float) -> Optional[Tuple[np.ndarray, np.ndarray]]:
         """
@@ -1456,6 +1462,17 @@ class Scene:
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f'points must be an (M, 3) array, got shape {p.shape}')
         return self._ev.field(impl, p, targets, squared, continuous, cap)
+
+    def field_tables(self) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
+        """
+        Return what a compiled call needs to answer :meth:`field` itself, or None.
+
+        ``(wt, index, params, chunk_rows)``: the product's rows (R, 4) and the packed
+        primitives of :func:`mpemda_ros.kernels.scene_field`, which gives the bits of
+        :meth:`field` for up to ``chunk_rows`` points. None with meshes or clouds, in the
+        broad phase (many primitives) or without obstacles and walls.
+        """
+        return self._ev.field_tables()
 
     def distances_by_obstacle(self, points: np.ndarray) -> np.ndarray:
         """Return each obstacle's and wall's distance: (M, 3) -> (M, K), obstacles then walls."""

@@ -16,7 +16,7 @@ import math
 
 from mpemda_ros import kernels, scene_families, selection
 from mpemda_ros.planners.mpemda import PotentialField
-from mpemda_ros.planners.mpemda.search import (patch_local, search_caps_steps,
+from mpemda_ros.planners.mpemda.search import (patch_local, search_alone, search_caps_steps,
                                                SEGMENT_SAMPLES, serve, surfaces)
 from mpemda_ros.scene import scene_from_dict
 import numpy as np
@@ -147,3 +147,40 @@ def test_search_caps_is_bit_identical_both_ways():
                 want = _search(scene, field, caps, speculate)
             for a, b in zip(got, want):
                 assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+
+
+def test_search_alone_is_the_search_of_one_cap_to_the_bit():
+    """The search of a walk alone in one call: search_caps_steps's choice, or None."""
+    impl = kernels.load()
+    if impl is None:
+        pytest.skip('the compiled path did not load: %s' % (kernels.status(),))
+    searched = declined = 0
+    # A thin plate across the caps' axes: the segments to the best points cross it (the
+    # fallback finds a clear one around its edge, or none).
+    plate = scene_from_dict(scene_families._constructed_scene(
+        [([10.0, 0.0, 0.0], [0.05, 1.0, 1.0])], [14.0, 0.0, 0.0]))
+    blocked = [(np.array([9.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), 2.2, half)
+               for half in (0.6, 1.2)]
+    cases = [(plate, PotentialField(plate, np.asarray(plate.goal, float)), blocked)]
+    cases += [_scene_and_caps(seed) for seed in range(12)]
+    for scene, field, caps in cases:
+        for cap in caps:
+            want = brute_search(scene, field, *cap)
+            local, patch, cos_limit = surfaces([cap[3]], COUNT)
+            requests = patch.shape[1] * (SEGMENT_SAMPLES + 1) + SEGMENT_SAMPLES
+            fused = field.compiled_tables(max(local.shape[1], requests))
+            if fused is None:       # a scene of many primitives: the broad phase
+                continue
+            got = search_alone(CLEARANCE, cap[0][None], cap[1][None], np.array([cap[2]]),
+                               local, patch, cos_limit, *fused)
+            if got is None:
+                declined += 1
+                assert want[4] in ('fallback', 'none clear')    # left to search_caps_steps
+                continue
+            searched += 1
+            for speculate in (False, True):
+                ref = _search(scene, field, [cap], speculate)
+                assert [np.asarray(a).tobytes() for a in got[:5]] == \
+                    [np.asarray(a).tobytes() for a in ref[:5]]
+            np.testing.assert_allclose(got[0][0], want[0], rtol=0, atol=1e-12)
+    assert searched > 30 and declined == 2, (searched, declined)

@@ -12,7 +12,7 @@ call per chunk (:func:`mpemda_ros.kernels.field_energy`, through
 (:func:`mpemda_ros.kernels.potential`, :func:`mpemda_ros.kernels.aim`), the same bits.
 """
 
-from typing import Tuple
+from typing import Any, Optional, Tuple
 
 from mpemda_ros import kernels
 from mpemda_ros.potential import aim_distance, distance_potential, form_flag, join_flag
@@ -37,6 +37,23 @@ class PotentialField:
         energy, d_obs = energy_at(self.scene, points.reshape(-1, 3), self.target,
                                   self.aim_form, self.join)
         return energy.reshape(points.shape[:-1]), d_obs.reshape(points.shape[:-1])
+
+    def compiled_tables(self, points: int) -> Optional[Tuple[Any, tuple]]:
+        """
+        Return (compiled functions, tables) to answer :meth:`evaluate` inside them, or None.
+
+        The tables are the arguments of :func:`mpemda_ros.kernels.scene_field` after the
+        points, for requests of up to ``points`` points (one chunk of the scene's product:
+        the bits of :meth:`evaluate`). None while the compiled path is not loaded, or when
+        the scene's field is not one chunk of its primitives and walls
+        (:meth:`mpemda_ros.scene.Scene.field_tables`).
+        """
+        impl = kernels.compiled()
+        found = None if impl is None else self.scene.field_tables()
+        if found is None or found[3] < points:
+            return None
+        return impl, found[:3] + (_targets(self.target), form_flag(self.aim_form),
+                                  join_flag(self.join), D_OBS_CAP)
 
 
 def _targets(targets: np.ndarray) -> np.ndarray:

@@ -18,7 +18,9 @@ The searches are generators (*search generators*): they yield their point reques
 are sent the answers (:func:`serve`), so that a batch can answer the requests of many
 walks with one ``scene.distance`` call. Every search works row by row over a leading
 axis of caps (one row's choice depends on its own row only), so a batch stacks the caps
-of all its walks into one search.
+of all its walks into one search. A walk run alone, whose requests its own field answers,
+takes the whole search in one compiled call instead (:func:`search_alone`), the same
+choice to the bit.
 """
 
 import functools
@@ -256,6 +258,30 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
         yield from fallback_steps(clearance, choice, np.flatnonzero(fallback), origin, points,
                                   dirs, energy, d_obs, masked, best)
     return tuple(choice) + (cap,)
+
+
+def search_alone(clearance: float, origin: np.ndarray, axis: np.ndarray, length: np.ndarray,
+                 local: np.ndarray, patch: np.ndarray, cos_limit: np.ndarray, impl, tables):
+    """
+    Return :func:`search_caps_steps` of one cap, speculative and without preference.
+
+    The same search, for a walk run alone whose field is the scene's (``tables``:
+    ``(wt, index, params, targets, squared, continuous, cap)`` of
+    :func:`mpemda_ros.kernels.scene_field`): the grid, the refinement and the segment
+    checks with their two field requests in one compiled call (``impl.search_alone``), the
+    same choice to the bit (test_cap_search). None when the choice needs the fallback
+    (rare) or an axis is invalid: the caller then runs :func:`search_caps_steps`, which
+    takes it or says what is wrong.
+    """
+    *choice, final = impl.search_alone(float(clearance), kernels.c_array(origin),
+                                       kernels.c_array(axis), length, local, patch,
+                                       cos_limit, *tables)
+    return tuple(choice) + (_ONE_CAP,) if final else None
+
+
+#: The cap of the choice of a search of one cap.
+_ONE_CAP = np.zeros(1, int)
+_ONE_CAP.setflags(write=False)
 
 
 def take(choice, rows, points, dirs, energy, d_obs, picks) -> None:

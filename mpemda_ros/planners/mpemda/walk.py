@@ -31,7 +31,8 @@ from mpemda_ros import selection
 from mpemda_ros.evaluation import junction_in_range
 from mpemda_ros.planners.mpemda.field import PotentialField
 from mpemda_ros.planners.mpemda.search import (
-    Cap, Choice, norms, search_caps_steps, serve, SPECULATE_PATCHES, surfaces)
+    Cap, Choice, norms, search_alone, search_caps_steps, SEGMENT_SAMPLES, serve,
+    SPECULATE_PATCHES, surfaces)
 from mpemda_ros.problem import CancelCallback, PlanningProblem, PlanStatus
 import numpy as np
 
@@ -298,6 +299,7 @@ class Walk:
         self.bound = None
         self.pruned = False
         self.min_d_obs = math.inf        # smallest d_obs at the chosen points
+        self.alone = False
         # A lower bound of max psi (deg) from the vertex events fixed so far (set by the
         # VS batch, see VariableStepBatch.raise_psi_low), the points it has looked at and,
         # for forward walks, the next vertex to try.
@@ -307,6 +309,7 @@ class Walk:
 
     def run(self, first_axis: Optional[np.ndarray], exact_first: bool = False) -> None:
         """Walk until the target is within one step, or fail with a status."""
+        self.alone = True       # its requests are answered by its own field (not a batch)
         serve(self.walk_steps(first_axis, exact_first),
               lambda points, rows: self.field.evaluate(points), self.scene.distance)
 
@@ -445,6 +448,11 @@ class EqualStepWalk(Walk):
                           for half in (self.first_half, self.gamma)]
         self._length = np.array([self.length])
         self.speculate = self._surfaces[0][1].shape[1] <= SPECULATE_PATCHES
+        # The largest request of a speculative search: the grid, or the patch with the
+        # segment samples to its points and to the grid choice.
+        self._request_points = max(max(local.shape[1], patch.shape[1] * (SEGMENT_SAMPLES + 1)
+                                       + SEGMENT_SAMPLES) for local, patch, _ in self._surfaces)
+        self._fused = None      # (compiled functions, tables) once loaded (search_alone)
 
     def initial_state(self, first_axis):
         """Return the state (cap axis, past the first surface) before the first point."""
@@ -481,9 +489,18 @@ class EqualStepWalk(Walk):
                 point[None], candidates, self.target[None], self._length,
                 np.array([math.cos(self.gamma)]), np.array([self.cos_junction]),
                 self.junction_axis))
-        found = yield from search_caps_steps(self.cfg.robot.clearance, point[None], axis[None],
-                                             self._length, local, patch, cos_limit, prefer,
-                                             self.speculate)
+        found = None
+        if prefer is None and self.speculate and self.alone:
+            # Its field is the scene's: the search with its requests in one compiled call.
+            if self._fused is None:
+                self._fused = self.field.compiled_tables(self._request_points)
+            if self._fused is not None:
+                found = search_alone(self.cfg.robot.clearance, point[None], axis[None],
+                                     self._length, local, patch, cos_limit, *self._fused)
+        if found is None:
+            found = yield from search_caps_steps(self.cfg.robot.clearance, point[None],
+                                                 axis[None], self._length, local, patch,
+                                                 cos_limit, prefer, self.speculate)
         self.chosen_n.append(self.n)
         choice = Choice(found[0][0], found[1][0], float(found[2][0]), float(found[3][0]),
                         None, bool(found[4][0]))
