@@ -43,7 +43,6 @@ Model (docs/interface.md, "The manipulator model"; paper Section II.A, Eq. 1)
   :func:`body_clearance`.
 """
 
-import bisect
 import dataclasses
 import math
 from typing import Any, List, Optional, Sequence, Tuple
@@ -144,7 +143,9 @@ class _ExtendedPath:
         # within the ray tolerance.
         self._cum_ext = cum                                                   # (K+1,)
         self._skip = arm.link_length * (1.0 - 1e-6)
-        # Python lists for the scalar chain of the root finder.
+        # The scalar chain of the root finder (kernels.chain_params, chain_back): arrays
+        # for the compiled run, Python lists for the Python one (faster there).
+        self._rows = (verts, dirs, lens, cum)
         self._v = verts.tolist()
         self._d = dirs.tolist()
         self._len = lens.tolist()
@@ -236,7 +237,7 @@ class _ExtendedPath:
     # -- scalar chain (fast for the root finder) ---------------------------------------
     def tip_param(self, feed: float) -> float:
         """
-        Return the tip's path parameter at one feed (pure Python, no numpy overhead).
+        Return the tip's path parameter at one feed (the scalar chain of :meth:`params_at`).
 
         Same construction as :meth:`chain`, for the root finder of ``feed_end``.
         """
@@ -244,39 +245,22 @@ class _ExtendedPath:
 
     def params_at(self, feed: float) -> List[float]:
         """
-        Return the path parameters of joints 0..N at one feed (pure Python).
+        Return the path parameters of joints 0..N at one feed (:func:`kernels.chain_params`).
 
         Same construction as :meth:`chain` (one feed, no numpy overhead).
         """
-        nl = self.arm.arm_length
-        l2 = self.arm.link_length ** 2
-        v, dirs, lens, cum, skip = self._v, self._d, self._len, self._cum, self._skip
-        x0, jy, jz = self._v[1]             # the start (Python floats: faster arithmetic)
-        jx = x0 + feed - nl
-        s = min(feed, nl + self.straight_run)
-        k = min(bisect.bisect_right(cum, s, 0, len(cum) - 2) - 1, len(cum) - 3)
-        k = max(k, 0)
-        out = [s]
-        # No arc-length skip for joint 0 once it has left the path (as in :meth:`chain`).
-        on_path = feed <= nl + self.straight_run
-        for _ in range(self.arm.num_links):
-            m = bisect.bisect_left(cum, s + skip, k + 1) if on_path else k + 1
-            on_path = True
-            while True:   # the sentinel ends the walk
-                p = v[m]
-                if (p[0] - jx) ** 2 + (p[1] - jy) ** 2 + (p[2] - jz) ** 2 >= l2:
-                    break
-                m += 1
-            k = m - 1
-            a, u = v[k], dirs[k]
-            wx, wy, wz = a[0] - jx, a[1] - jy, a[2] - jz
-            b = u[0] * wx + u[1] * wy + u[2] * wz
-            c = wx * wx + wy * wy + wz * wz - l2
-            t = min(max(math.sqrt(max(b * b - c, 0.0)) - b, 0.0), lens[k])
-            s = cum[k] + t
-            out.append(s)
-            jx, jy, jz = a[0] + t * u[0], a[1] + t * u[1], a[2] + t * u[2]
-        return out
+        arm = self.arm
+        impl = kernels.compiled()
+        if impl is not None:
+            out = np.empty(arm.num_links + 1)
+            impl.chain_params(float(feed), arm.arm_length, arm.link_length ** 2,
+                              self.straight_run, self._skip, *self._rows, out)
+            return out.tolist()
+        params = [0.0] * (arm.num_links + 1)
+        kernels.chain_params(float(feed), arm.arm_length, arm.link_length ** 2,
+                             self.straight_run, self._skip, self._v, self._d, self._len,
+                             self._cum, params)
+        return params
 
     def rail_feed_at_goal(self) -> Optional[float]:
         """
@@ -287,39 +271,23 @@ class _ExtendedPath:
         (see :mod:`mpemda_ros.sweep`). Backward from the goal, each joint's parameter is
         the last crossing of the sphere of radius L about the next joint before it: the
         first vertex behind at distance >= L, then the smaller root of the quadratic on
-        the segment from it. N such steps give the feed in closed form; it is returned
-        only when joint 0 lands on its rail and the forward chain from it (:meth:`params_at`)
-        reaches the goal to 1e-12 (a hairpin, where the crossing behind is not the joint
-        whose sphere is met first, fails that test). None otherwise: the caller then uses
-        the root finder.
+        the segment from it (:func:`kernels.chain_back`). N such steps give the feed in
+        closed form; it is returned only when joint 0 lands on its rail and the forward
+        chain from it (:meth:`params_at`) reaches the goal to 1e-12 (a hairpin, where the
+        crossing behind is not the joint whose sphere is met first, fails that test). None
+        otherwise: the caller then uses the root finder.
         """
-        l2 = self.arm.link_length ** 2
-        v, dirs, cum = self._v, self._d, self._cum
-        t = self.total
-        k = len(cum) - 3                    # the goal ends the last real segment
-        for _ in range(self.arm.num_links):
-            q = v[k + 1] if t == cum[k + 1] else [v[k][i] + (t - cum[k]) * dirs[k][i]
-                                                  for i in range(3)]
-            j = k
-            while True:
-                p = v[j]
-                if (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2 >= l2:
-                    break
-                j -= 1
-                if j < 0:
-                    return None             # the chain does not fit behind the goal
-            u = dirs[j]
-            wx, wy, wz = p[0] - q[0], p[1] - q[1], p[2] - q[2]
-            b = u[0] * wx + u[1] * wy + u[2] * wz
-            c = wx * wx + wy * wy + wz * wz - l2
-            tau = max(-b - math.sqrt(max(b * b - c, 0.0)), 0.0)
-            t, k = cum[j] + tau, j
-        feed = t
-        if not 0.0 <= feed <= self.arm.arm_length + self.straight_run:
-            return None
+        arm = self.arm
+        impl = kernels.compiled()
+        verts, dirs, _, cum = self._rows if impl is not None else (self._v, self._d, None,
+                                                                   self._cum)
+        feed = (impl or kernels).chain_back(self.total, arm.num_links, arm.link_length ** 2,
+                                            verts, dirs, cum)
+        if not 0.0 <= feed <= arm.arm_length + self.straight_run:
+            return None         # (-1: the chain does not fit behind the goal)
         if abs(self.params_at(feed)[-1] - self.total) > 1e-12 * max(1.0, self.total):
             return None
-        return feed
+        return float(feed)
 
 
 def _as_feeds(feeds: Any) -> np.ndarray:

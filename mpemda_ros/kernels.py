@@ -433,6 +433,105 @@ def next_joint(m, x, y, z, verts, seg, l2):
 
 
 # ---------------------------------------------------------------------------------------
+# The chain at one feed (mpemda_ros.follow._ExtendedPath.params_at, rail_feed_at_goal): the
+# scalar steps of the feed's root finder.  One source for two runs: compiled on arrays, or
+# as Python on the path's lists (Python floats: faster than numpy scalars there).
+# ---------------------------------------------------------------------------------------
+
+def bisect_right(a, x, lo, hi):
+    """Return the insertion point of x in the sorted a[lo:hi] after equal values (bisect)."""
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if x < a[mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+def bisect_left(a, x, lo, hi):
+    """Return the insertion point of x in the sorted a[lo:hi] before equal values (bisect)."""
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if a[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+def chain_params(feed, arm_length, l2, straight_run, skip, verts, dirs, lens, cum, out):
+    """
+    Write the path parameters of joints 0..N at one feed to ``out`` (N + 1).
+
+    The chain of ``_ExtendedPath.chain`` for one feed: joint 0 on its rail at
+    ``feed - N L`` behind the start (``verts[1]``), each next joint the first crossing of
+    the L-sphere about the last one beyond it (the vertices within ``skip`` of arc are
+    inside it), the larger root on its segment; no arc skip for joint 0 once it has left
+    the path. ``verts``, ``dirs``, ``lens`` and ``cum`` are the extended path's vertices
+    (with the sentinel), unit segment directions, lengths and vertex arc lengths.
+    """
+    x0, jy, jz = verts[1][0], verts[1][1], verts[1][2]
+    jx = x0 + feed - arm_length
+    s = min(feed, arm_length + straight_run)
+    top = len(cum)
+    k = max(min(bisect_right(cum, s, 0, top - 2) - 1, top - 3), 0)
+    out[0] = s
+    on_path = feed <= arm_length + straight_run
+    for i in range(1, len(out)):
+        m = bisect_left(cum, s + skip, k + 1, top) if on_path else k + 1
+        on_path = True
+        while True:   # the sentinel ends the walk
+            p = verts[m]
+            if (p[0] - jx) ** 2 + (p[1] - jy) ** 2 + (p[2] - jz) ** 2 >= l2:
+                break
+            m += 1
+        k = m - 1
+        a, u = verts[k], dirs[k]
+        wx, wy, wz = a[0] - jx, a[1] - jy, a[2] - jz
+        b = u[0] * wx + u[1] * wy + u[2] * wz
+        c = wx * wx + wy * wy + wz * wz - l2
+        t = min(max(math.sqrt(max(b * b - c, 0.0)) - b, 0.0), lens[k])
+        s = cum[k] + t
+        out[i] = s
+        jx, jy, jz = a[0] + t * u[0], a[1] + t * u[1], a[2] + t * u[2]
+
+
+def chain_back(total, num_links, l2, verts, dirs, cum):
+    """
+    Return joint 0's path parameter when the tip is on the goal, by the chain run backward.
+
+    Each joint's parameter is the last crossing, behind the next joint, of the L-sphere
+    about it: the first vertex behind at distance >= L, then the smaller root on the
+    segment from it. -1.0 when the chain does not fit behind the goal.
+    """
+    t = total
+    k = len(cum) - 3                    # the goal ends the last real segment
+    for _ in range(num_links):
+        if t == cum[k + 1]:
+            qx, qy, qz = verts[k + 1][0], verts[k + 1][1], verts[k + 1][2]
+        else:
+            qx = verts[k][0] + (t - cum[k]) * dirs[k][0]
+            qy = verts[k][1] + (t - cum[k]) * dirs[k][1]
+            qz = verts[k][2] + (t - cum[k]) * dirs[k][2]
+        j = k
+        while True:
+            p = verts[j]
+            if (p[0] - qx) ** 2 + (p[1] - qy) ** 2 + (p[2] - qz) ** 2 >= l2:
+                break
+            j -= 1
+            if j < 0:
+                return -1.0
+        u = dirs[j]
+        wx, wy, wz = p[0] - qx, p[1] - qy, p[2] - qz
+        b = u[0] * wx + u[1] * wy + u[2] * wz
+        c = wx * wx + wy * wy + wz * wz - l2
+        tau = max(-b - math.sqrt(max(b * b - c, 0.0)), 0.0)
+        t, k = cum[j] + tau, j
+    return t
+
+
+# ---------------------------------------------------------------------------------------
 # The chord sweep (mpemda_ros.sweep): the chords C(s) = [p(s), p(n(s))] of the extended
 # path, the deflections between consecutive chords, and the preimages of n.  The rules
 # are element functions (run as numpy by ``mpemda_ros.sweep`` on the numpy path); the
@@ -1110,12 +1209,12 @@ _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplet
             'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim', 'energy',
             'piece_bound', 'cell_bound', 'column', 'lerp', 'next_joint', 'chord_angle',
             'deflection', 'sphere_crossing', 'path_point', 'follow_on_path', 'pair_bound',
-            'turned', 'scene_product', 'scene_field')
+            'turned', 'scene_product', 'scene_field', 'bisect_right', 'bisect_left')
 _ENTRY = ('homogeneous', 'chunk_distance', 'segment_points', 'segment_bounds', 'follow_step',
-          'chord_deflections', 'chord_preimages', 'cap_frames', 'energies', 'field_energy',
-          'clearance_cells', 'clearance_queries', 'clearance_children', 'cap_points',
-          'cap_grid_choice', 'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated',
-          'search_alone')
+          'chain_params', 'chain_back', 'chord_deflections', 'chord_preimages', 'cap_frames',
+          'energies', 'field_energy', 'clearance_cells', 'clearance_queries',
+          'clearance_children', 'cap_points', 'cap_grid_choice', 'cap_patch', 'cap_refine',
+          'cap_checked', 'cap_speculated', 'search_alone')
 #: The helpers' forms on scalars and loops (compiled, and the Python run).
 _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'vfmax': _scalar_fmax,
                    'select': _scalar_select, 'row_any': _loop_row_any,
@@ -1143,6 +1242,10 @@ def _warm_up(ns: Any) -> None:
     ns.chord_deflections(one, np.ones(1, np.bool_), 1.0, marks, cum, 1.0, verts, seg, 1.0,
                          np.empty((9, 1)))
     ns.chord_preimages(one, 1, marks, cum, 1.0, verts, seg, 1.0, 1e-9, np.empty(2))
+    rows = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [9.0, 0.0, 0.0]])
+    ns.chain_params(1.0, 1.0, 1.0, 0.0, 0.5, rows, rows[1:], np.ones(2), np.arange(3.0),
+                    np.empty(2))
+    ns.chain_back(2.0, 1, 1.0, rows, rows[1:], np.arange(3.0))
     ns.cap_frames(np.ones((1, 3)), np.empty((1, 3, 3)))
     for squared in (False, True):
         for continuous in (False, True):

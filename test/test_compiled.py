@@ -328,6 +328,11 @@ def test_chord_sweep_rules_are_bit_identical_three_ways(impl):
         # their ends, which no sample hits)
         runs.append(_bits(np.vstack([key, at_h, p, s1, p1])))
         assert runs[0] == runs[1] == runs[2]
+        feeds = np.linspace(0.0, ext.total + 3.0, 41)
+        with kernels.numpy_path():
+            want = [ext.params_at(f) for f in feeds] + [ext.rail_feed_at_goal()]
+        assert [ext.params_at(f) for f in feeds] + [ext.rail_feed_at_goal()] == want
+        assert np.array_equal(np.array(want[:-1]), ext.chain(feeds)[0])  # the chain's own
         targets = ext.cum[1:-1]
         found = []
         for fn in (impl.chord_preimages, py.chord_preimages):
