@@ -190,7 +190,7 @@ class _ExtendedPath:
         For joints on the path at the parameters s: the vertices before it are inside the
         ball (chord <= arc), and it lies beyond the joint's segment.
         """
-        return self._cum_ext.searchsorted(s + self._skip, side='left')
+        return kernels.search_left(self._cum_ext, s + self._skip)
 
     def next_joint(self, s: np.ndarray, joint: np.ndarray) \
             -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -227,6 +227,11 @@ class _ExtendedPath:
         if off.any():   # joint 0 has left the path: no arc-length skip for it
             m[off] = np.searchsorted(self.cum[1:-1], s[off], side='right') + 1
         params[:, 0], joints[:, 0, 0], joints[:, 0, 1], joints[:, 0, 2] = s, x, y, z
+        impl = kernels.compiled()
+        if impl is not None:    # the same steps, every link in one call
+            impl.follow_chain(m, x, y, z, self._verts, self._segs, self._cum_ext, self._skip,
+                              self.arm.link_length ** 2, params, joints, np.empty((4, nf)))
+            return params, joints
         for i in range(1, n + 1):   # loop over the N links only
             _, s, x, y, z = self._step(m, x, y, z)
             params[:, i], joints[:, i, 0], joints[:, i, 1], joints[:, i, 2] = s, x, y, z
@@ -387,20 +392,6 @@ def joint_rotation(alpha: np.ndarray, theta: np.ndarray) -> np.ndarray:
                      np.stack([-st, z, ct], -1)], -2)
 
 
-def _hypot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """
-    Return ``hypot(a, b)`` of unit-vector components (same shape), to 1 ulp.
-
-    ``sqrt(a^2 + b^2)`` (np.hypot is several times slower); np.hypot where the squares
-    could underflow (never in practice, but alpha is taken from a / rho, b / rho).
-    """
-    out = np.sqrt(a * a + b * b)
-    tiny = np.flatnonzero(out < 1e-140)
-    if tiny.size:
-        out[tiny] = np.hypot(a[tiny], b[tiny])
-    return out
-
-
 def _frames(joints: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     Return alpha, theta, psi (F, N) by Eq. 1, carrying the frame axes as columns.
@@ -409,20 +400,38 @@ def _frames(joints: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     ``cos t = rho``, ``sin t = -u_z`` (``rho = hypot(u_x, u_y)``), and the columns of
     ``R_i = R_{i-1} Rz(a) Ry(t)`` are ``x_i = d_i``, ``y_i = -sin a x + cos a y``,
     ``z_i = sin t (cos a x + sin a y) + cos t z`` (no trigonometric calls in the loop; the
-    angles are taken from all the ``u`` at once afterwards). ``u_x = d_{i-1} . d_i`` is
-    taken for all links at once; the loop carries y and z as (3, F) arrays (components
-    first: contiguous rows, several times faster than (F, 3)).
+    angles are taken from all the ``u`` at once afterwards). The rules are
+    :func:`mpemda_ros.kernels.frame_cos_sin` and :func:`~mpemda_ros.kernels.frame_axes`:
+    compiled, :func:`~mpemda_ros.kernels.motion_frames` runs them for every sample and
+    link in one call; else here, one link at a time on all samples.
+    """
+    impl = kernels.compiled()
+    if impl is not None:
+        u = np.empty((4, joints.shape[0], joints.shape[1] - 1))     # u_x, u_y, u_z, rho
+        if not impl.motion_frames(kernels.c_array(joints), u):
+            raise ValueError('two consecutive joints coincide: link axis undefined')
+        return _angles(*u)
+    ux, uy, uz, rho = _frame_axes(joints)
+    return tuple(np.ascontiguousarray(a.T) for a in _angles(ux, uy, uz, rho))
+
+
+def _frame_axes(joints: np.ndarray) -> Tuple[np.ndarray, ...]:
+    """
+    Return u_x, u_y, u_z and rho (N, F) of joints (F, N+1, 3): the numpy run of the frames.
+
+    ``u_x = d_{i-1} . d_i`` is taken for all links at once; the loop carries y and z as
+    (3, F) arrays (components first: contiguous rows, several times faster than (F, 3)).
     """
     jt = np.ascontiguousarray(joints.transpose(2, 1, 0))          # (3, N+1, F)
     d = jt[:, 1:] - jt[:, :-1]                                    # (3, N, F)
-    norm = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])     # (N, F)
+    norm = np.sqrt(kernels.dot3(d[0], d[1], d[2], d[0], d[1], d[2]))   # (N, F)
     if np.any(norm <= 0):
         raise ValueError('two consecutive joints coincide: link axis undefined')
     d /= norm
     n, nf = norm.shape
     u = np.empty((3, n, nf))
     u[0, 0] = d[0, 0]                                             # x_0 = e_x
-    u[0, 1:] = (d[0, 1:] * d[0, :-1] + d[1, 1:] * d[1, :-1]) + d[2, 1:] * d[2, :-1]
+    u[0, 1:] = kernels.dot3(d[0, 1:], d[1, 1:], d[2, 1:], d[0, :-1], d[1, :-1], d[2, :-1])
     rho = np.empty((n, nf))
     x = np.zeros((3, nf))
     y = np.zeros((3, nf))
@@ -431,29 +440,25 @@ def _frames(joints: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     for i in range(n):   # loop over the links only
         di = d[:, i]
         ux = u[0, i]
-        uy = u[1, i] = (y[0] * di[0] + y[1] * di[1]) + y[2] * di[2]
-        uz = u[2, i] = (z[0] * di[0] + z[1] * di[1]) + z[2] * di[2]
-        r = rho[i] = _hypot(ux, uy)
-        with np.errstate(divide='ignore', invalid='ignore'):   # rho = 0: set below
-            inv = 1.0 / r
-            ca, sa = ux * inv, uy * inv
-        flat = ~(r > 1e-300)
-        if flat.any():
-            ca[flat], sa[flat] = 1.0, 0.0       # alpha = 0 at theta = +-90
-        xa = ca * x
-        xa += sa * y
-        y *= ca
-        y -= sa * x
-        z *= r
-        z -= uz * xa
+        uy = u[1, i] = kernels.dot3(y[0], y[1], y[2], di[0], di[1], di[2])
+        uz = u[2, i] = kernels.dot3(z[0], z[1], z[2], di[0], di[1], di[2])
+        r = rho[i] = kernels.unit_hypot(ux, uy)
+        with np.errstate(divide='ignore', invalid='ignore'):   # rho = 0: alpha = 0
+            ca, sa = kernels.frame_cos_sin(ux, uy, r)
+        for k in range(3):
+            y[k], z[k] = kernels.frame_axes(x[k], y[k], z[k], ca, sa, r, uz)
         x = di
-    ux, uy, uz = u
-    theta = np.arctan2(-uz, rho)                 # rho = hypot(u_x, u_y)
+    return u[0], u[1], u[2], rho
+
+
+def _angles(ux: np.ndarray, uy: np.ndarray, uz: np.ndarray, rho: np.ndarray
+            ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return alpha, theta, psi of the link axes u in their frames i-1 (rho = |u_x, u_y|)."""
+    theta = np.arctan2(-uz, rho)
     alpha = np.arctan2(uy, ux)
     # cos psi = cos a cos t = u_x; the sine without the underflow guard (error < 1e-140).
     psi = np.arctan2(np.sqrt(uy * uy + uz * uz), ux)
-    return np.ascontiguousarray(alpha.T), np.ascontiguousarray(theta.T), \
-        np.ascontiguousarray(psi.T)
+    return alpha, theta, psi
 
 
 def yaw_pitch(joints: Any) -> Tuple[np.ndarray, np.ndarray]:
@@ -720,8 +725,14 @@ def _peak_key(joints: np.ndarray) -> np.ndarray:
     """
     Return a key increasing with max_i psi_i (F,): minus the smallest cos psi_i.
 
-    Cheap stand-in for ``deflection_angles(joints).max(axis=1)`` to place the refinement.
+    Cheap stand-in for ``deflection_angles(joints).max(axis=1)`` to place the refinement
+    (compiled: :func:`mpemda_ros.kernels.peak_key`, the same sums).
     """
+    impl = kernels.compiled()
+    if impl is not None:
+        out = np.empty(len(joints))
+        impl.peak_key(kernels.c_array(joints), out)
+        return out
     d = np.diff(joints, axis=1)
     d /= np.sqrt(np.einsum('fij,fij->fi', d, d))[:, :, None]
     cos = np.empty(d.shape[:2])

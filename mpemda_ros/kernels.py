@@ -67,7 +67,9 @@ __all__ = ['MODE_ENV', 'compiled', 'load', 'mode', 'status', 'numpy_path', 'pyth
            'piece_bound', 'cell_bound', 'clearance_cells', 'clearance_queries',
            'clearance_children', 'rules', 'c_array', 'SEGMENT_SAMPLES', 'row_any', 'row_argmin',
            'row_pick', 'samples_clear', 'segment_samples', 'cap_points', 'cap_grid_choice',
-           'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated']
+           'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated', 'search_left',
+           'unit_hypot', 'dot3', 'frame_cos_sin', 'frame_axes', 'motion_frames',
+           'follow_chain', 'einsum_dot3', 'peak_key']
 
 _MODULE = sys.modules[__name__]
 
@@ -846,23 +848,179 @@ def cap_speculated(inside, ppoints, pdirs, penergy, pd_obs, npatch, clearance, a
 
 
 # ---------------------------------------------------------------------------------------
+# The follow-the-leader motion (mpemda_ros.follow): the whole chain of a feed sample and
+# the frames of Eq. 1.  The element rules below are what follow's numpy path evaluates on
+# (F,) arrays, one link at a time; the loops compile them for every sample and link in
+# one call.  The helpers search_left and unit_hypot are numpy calls there and scalar code
+# of the same semantics here.
+# ---------------------------------------------------------------------------------------
+
+def search_left(sorted_values, v):
+    """Return the first index i with sorted_values[i] >= v (NaN sorts last): searchsorted."""
+    return sorted_values.searchsorted(v, side='left')
+
+
+def unit_hypot(a, b):
+    """
+    Return ``hypot(a, b)`` of unit-vector components (same shape), to 1 ulp.
+
+    ``sqrt(a^2 + b^2)`` (np.hypot is several times slower); np.hypot where the squares
+    could underflow (never in practice, but alpha is taken from a / rho, b / rho).
+    """
+    out = np.sqrt(a * a + b * b)
+    tiny = np.flatnonzero(out < 1e-140)
+    if tiny.size:
+        out[tiny] = np.hypot(a[tiny], b[tiny])
+    return out
+
+
+def _scalar_search_left(sorted_values, v):
+    lo, hi = 0, sorted_values.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        a = sorted_values[mid]
+        if a < v or (v != v and a == a):    # numpy's order: NaN after every number
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+def _scalar_unit_hypot(a, b):
+    out = np.sqrt(a * a + b * b)
+    return math.hypot(a, b) if out < 1e-140 else out
+
+
+def dot3(a0, a1, a2, b0, b1, b2):
+    """Return the dot product ``(a0 b0 + a1 b1) + a2 b2`` (the order of every frame product)."""
+    return (a0 * b0 + a1 * b1) + a2 * b2
+
+
+def frame_cos_sin(ux, uy, rho):
+    """
+    Return cos alpha, sin alpha = u_x / rho, u_y / rho of a link axis u in frame i-1.
+
+    alpha = 0 (1, 0) where rho = hypot(u_x, u_y) vanishes (theta = +-90 deg, Eq. 1).
+    """
+    inv = 1.0 / rho
+    flat = rho > 1e-300
+    return select(flat, ux * inv, 1.0), select(flat, uy * inv, 0.0)
+
+
+def frame_axes(xk, yk, zk, ca, sa, rho, uz):
+    """
+    Return component k of the axes y_i, z_i of R_i = R_{i-1} Rz(alpha) Ry(theta) (Eq. 1).
+
+    ``y_i = -sin a x + cos a y`` and ``z_i = sin t (cos a x + sin a y) + cos t z`` with
+    cos t = rho, sin t = -u_z, from component k of the axes x, y, z of R_{i-1}.
+    """
+    xa = ca * xk + sa * yk
+    return yk * ca - sa * xk, zk * rho - uz * xa
+
+
+def einsum_dot3(a0, a1, a2, b0, b1, b2):
+    """Return the dot product as np.einsum sums 3 terms: ``(a0 b0 + a2 b2) + a1 b1``."""
+    return (a0 * b0 + a2 * b2) + a1 * b1
+
+
+def peak_key(joints, out):
+    """
+    Fill ``out`` (F,) with minus the smallest cos psi_i of every sample of joints (F, N+1, 3).
+
+    The loop form of follow's peak key: the unit link axes (norms and cosines summed as
+    np.einsum does, :func:`einsum_dot3`), link 1 against +X, each further link against the
+    one before; a NaN propagates as in np.min.
+    """
+    for f in range(joints.shape[0]):
+        p0, p1, p2, low = 0.0, 0.0, 0.0, 0.0
+        for i in range(joints.shape[1] - 1):
+            d0 = joints[f, i + 1, 0] - joints[f, i, 0]
+            d1 = joints[f, i + 1, 1] - joints[f, i, 1]
+            d2 = joints[f, i + 1, 2] - joints[f, i, 2]
+            norm = np.sqrt(einsum_dot3(d0, d1, d2, d0, d1, d2))
+            d0, d1, d2 = d0 / norm, d1 / norm, d2 / norm
+            if i == 0:
+                low = d0
+            else:
+                low = vmin(low, einsum_dot3(d0, d1, d2, p0, p1, p2))
+            p0, p1, p2 = d0, d1, d2
+        out[f] = -low
+
+
+def motion_frames(joints, out):
+    """
+    Return whether every link has a length; fill ``out`` (4, F, N) with u_x, u_y, u_z, rho.
+
+    The loop form of follow's frames: for every sample of ``joints`` (F, N+1, 3), the unit
+    axis d_i of each link in frame i-1 (``u = R_{i-1}^T d_i``, u_x of link 1 its x
+    component) and rho = hypot(u_x, u_y), the frame carried by :func:`frame_cos_sin` and
+    :func:`frame_axes`. Stops at a link of length <= 0 (False).
+    """
+    for f in range(joints.shape[0]):
+        x0, x1, x2 = 1.0, 0.0, 0.0                    # R_0 = I
+        y0, y1, y2 = 0.0, 1.0, 0.0
+        z0, z1, z2 = 0.0, 0.0, 1.0
+        for i in range(out.shape[2]):
+            d0 = joints[f, i + 1, 0] - joints[f, i, 0]
+            d1 = joints[f, i + 1, 1] - joints[f, i, 1]
+            d2 = joints[f, i + 1, 2] - joints[f, i, 2]
+            norm = np.sqrt(dot3(d0, d1, d2, d0, d1, d2))
+            if norm <= 0:
+                return False
+            d0, d1, d2 = d0 / norm, d1 / norm, d2 / norm
+            ux = d0 if i == 0 else dot3(d0, d1, d2, x0, x1, x2)
+            uy = dot3(y0, y1, y2, d0, d1, d2)
+            uz = dot3(z0, z1, z2, d0, d1, d2)
+            rho = unit_hypot(ux, uy)
+            ca, sa = frame_cos_sin(ux, uy, rho)
+            y0, z0 = frame_axes(x0, y0, z0, ca, sa, rho, uz)
+            y1, z1 = frame_axes(x1, y1, z1, ca, sa, rho, uz)
+            y2, z2 = frame_axes(x2, y2, z2, ca, sa, rho, uz)
+            x0, x1, x2 = d0, d1, d2
+            out[0, f, i], out[1, f, i], out[2, f, i], out[3, f, i] = ux, uy, uz, rho
+    return True
+
+
+def follow_chain(m, x, y, z, verts, seg, cum, skip, l2, params, joints, out):
+    """
+    Fill joints 1..N of ``params`` (F, N+1) and ``joints`` (F, N+1, 3): the path's chain.
+
+    The loop form of follow's chain beyond joint 0 (x, y, z (F,), its first vertices
+    ``m``): per link one :func:`follow_step` of every sample (``out`` (4, F) its result),
+    then the first vertex at least ``skip`` of arc length (``cum``) beyond the new joint.
+    ``m``, x, y and z are overwritten.
+    """
+    for i in range(1, params.shape[1]):
+        follow_step(m, x, y, z, verts, seg, l2, out)
+        for j in range(m.shape[0]):
+            params[j, i] = out[0, j]
+            x[j] = joints[j, i, 0] = out[1, j]
+            y[j] = joints[j, i, 1] = out[2, j]
+            z[j] = joints[j, i, 2] = out[3, j]
+            m[j] = search_left(cum, out[0, j] + skip)
+
+
+# ---------------------------------------------------------------------------------------
 # Loading
 # ---------------------------------------------------------------------------------------
 
 #: The element functions, in dependency order, and the compiled entry points.
 _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
             'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim', 'energy',
-            'piece_bound', 'cell_bound', 'column', 'lerp')
+            'piece_bound', 'cell_bound', 'column', 'lerp', 'dot3', 'frame_cos_sin',
+            'frame_axes', 'einsum_dot3')
 _ENTRY = ('homogeneous', 'chunk_distance', 'follow_step', 'cap_frames', 'energies', 'field_energy',
           'clearance_cells', 'clearance_queries', 'clearance_children', 'cap_points',
-          'cap_grid_choice', 'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated')
+          'cap_grid_choice', 'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated',
+          'motion_frames', 'follow_chain', 'peak_key')
 #: The helpers' forms on scalars and loops (compiled, and the Python run).
 _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'vfmax': _scalar_fmax,
                    'select': _scalar_select, 'row_any': _loop_row_any,
                    'row_argmin': _loop_row_argmin, 'row_pick': _loop_row_pick,
                    'rows_where': _loop_rows_where, 'where_inf': _loop_where_inf,
                    'samples_clear': _loop_samples_clear,
-                   'segment_samples': _loop_segment_samples}
+                   'segment_samples': _loop_segment_samples,
+                   'search_left': _scalar_search_left, 'unit_hypot': _scalar_unit_hypot}
 
 
 def _warm_up(ns: Any) -> None:
@@ -902,6 +1060,11 @@ def _warm_up(ns: Any) -> None:
     request = np.ones((1, 2 + 3 * SEGMENT_SAMPLES))
     ns.cap_speculated(mask, dirs, dirs, request, request, 2, 0.5, flag, row, row, vec, vec,
                       flag)
+    ns.motion_frames(np.ones((1, 2, 3)), np.empty((4, 1, 1)))
+    ns.peak_key(np.ones((1, 2, 3)), np.empty(1))
+    ns.follow_chain(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros(1),
+                    np.ones((3, 1)), np.ones((8, 1)), np.zeros(2), 0.5, 0.5, np.empty((1, 2)),
+                    np.empty((1, 2, 3)), np.empty((4, 1)))
 
 
 def _rebound(names, helpers: Dict[str, Any], wrap) -> types.SimpleNamespace:

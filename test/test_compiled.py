@@ -423,6 +423,78 @@ def test_cap_search_rules_are_bit_identical_three_ways(impl):
             assert best[r] == want
 
 
+def _motion_joints(rng, frames):
+    """Return joint sets (F, 9, 3): random arms, and arms with the singular link axes."""
+    arms = [np.cumsum(rng.normal(size=(frames, 9, 3)), axis=1)]
+    links = rng.normal(size=(frames, 8, 3))
+    links[:, 2] = [0.0, 0.0, 1.0]              # link 3 along +-Z of frame 2: rho = 0
+    links[:, 5] = [0.0, 0.0, -2.0]
+    arms.append(np.concatenate([np.zeros((frames, 1, 3)), np.cumsum(links, axis=1)], axis=1))
+    tiny = np.zeros((frames, 9, 3))
+    tiny[:, 1] = [1e-150, 2e-150, 1.0]          # rho < 1e-140: the hypot branch
+    tiny[:, 2:] = tiny[:, 1:2] + np.cumsum(rng.normal(size=(frames, 7, 3)), axis=1)
+    return arms + [tiny]
+
+
+def test_motion_rules_are_bit_identical_three_ways(impl, paper_problem):
+    """The chain, the frames of Eq. 1 and the peak key: compiled, Python loops and numpy."""
+    py = kernels.python_functions()
+    rng = np.random.default_rng(5)
+    # The helpers' scalar forms against numpy's (ties, NaN last, the underflow branch).
+    values = np.array([0.0, 1.0, 1.0, 2.5, 4.0])
+    for v in (-1.0, 0.0, 1.0, 1.5, 4.0, 9.0, math.nan):
+        assert kernels._scalar_search_left(values, v) == kernels.search_left(values, v)
+    for a, b in ((3e-150, 4e-150), (0.6, 0.8), (0.0, 0.0), (1e-160, 1.0)):
+        want = kernels.unit_hypot(np.array([a]), np.array([b]))[0]
+        assert kernels._scalar_unit_hypot(a, b).hex() == want.hex()
+    for joints in _motion_joints(rng, 40):
+        runs = []
+        for ns in (impl, py):
+            u = np.empty((4, 40, 8))
+            assert ns.motion_frames(joints, u)
+            key = np.empty(40)
+            ns.peak_key(joints, key)
+            runs.append((u.tobytes(), key.tobytes()))
+        assert runs[0] == runs[1]
+        want = follow._frame_axes(joints)
+        assert u.tobytes() == np.stack([a.T for a in want]).tobytes()
+        got = follow._frames(joints)
+        with kernels.numpy_path():
+            assert [_bits(a) for a in follow._frames(joints)] == [_bits(a) for a in got]
+            # np.einsum's sums, to the bit but for the sign of a zero (a key compares only).
+            assert np.array_equal(follow._peak_key(joints), key)
+    flat = np.zeros((1, 9, 3))
+    flat[0, :, 0] = np.arange(9.0)
+    flat[0, 4] = flat[0, 3]
+    for ns in (impl, py):
+        assert not ns.motion_frames(flat, np.empty((4, 1, 8)))
+    for numpy_path in (False, True):
+        with kernels.numpy_path() if numpy_path else contextlib.nullcontext():
+            with pytest.raises(ValueError, match='coincide'):
+                follow.yaw_pitch(flat)
+    # The chain: joint 0 on its rail and beyond the path's straight run, and past the goal.
+    ext = follow._ExtendedPath(plan(paper_problem).path, evaluation.arm_model(paper_problem))
+    feeds = np.concatenate([np.linspace(0.0, ext.total + 3.0, 300), rng.uniform(0, 30, 50)])
+    got = ext.chain(feeds)
+    with kernels.numpy_path():
+        want = ext.chain(feeds)
+    assert [_bits(a) for a in got] == [_bits(a) for a in want]
+    nl = ext.arm.arm_length
+    s = np.minimum(feeds, nl + ext.straight_run)
+    m = ext._start(s)
+    off = feeds > nl + ext.straight_run
+    m[off] = np.searchsorted(ext.cum[1:-1], s[off], side='right') + 1
+    runs = []
+    for ns in (impl, py):
+        params, joints = np.empty_like(got[0]), np.empty_like(got[1])
+        params[:, 0], joints[:, 0] = got[0][:, 0], got[1][:, 0]
+        x, y, z = (np.array(joints[:, 0, k]) for k in range(3))
+        ns.follow_chain(m.copy(), x, y, z, ext._verts, ext._segs, ext._cum_ext, ext._skip,
+                        ext.arm.link_length ** 2, params, joints, np.empty((4, len(feeds))))
+        runs.append([_bits(params), _bits(joints)])
+    assert runs[0] == runs[1] == [_bits(a) for a in want]
+
+
 def _run(code, **env):
     full = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get('PYTHONPATH', ''),
                 **env)
