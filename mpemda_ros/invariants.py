@@ -26,7 +26,7 @@ node reports it on ``/diagnostics`` (ERROR ``INVARIANT_VIOLATED``) and in its lo
 import math
 from typing import List, Optional
 
-from mpemda_ros import evaluation
+from mpemda_ros import evaluation, kernels
 import numpy as np
 
 #: Sampling spacing of the sampled clearance check (m): an independent cross-check of the
@@ -80,8 +80,14 @@ def _link_cosines(joints: np.ndarray) -> tuple:
     Return the link lengths (F, N) and cos psi_i (F, N) of joints (F, N+1, 3).
 
     Column 0 is link 1 against the platform axis +X, column i (i > 0) link i+1 against
-    link i; nan where a link has zero length.
+    link i; nan where a link has zero length. Compiled: the same sums in one call
+    (:func:`mpemda_ros.kernels.link_cosines`).
     """
+    impl = kernels.compiled()
+    if impl is not None:
+        lengths, cosines = np.empty((2, joints.shape[0], joints.shape[1] - 1))
+        impl.link_cosines(kernels.c_array(joints), lengths, cosines)
+        return lengths, cosines
     links = np.diff(joints, axis=1)
     lengths = np.sqrt(np.einsum('fnk,fnk->fn', links, links))
     safe = np.where(lengths > 0.0, lengths, np.nan)

@@ -69,7 +69,7 @@ __all__ = ['MODE_ENV', 'compiled', 'load', 'mode', 'status', 'numpy_path', 'pyth
            'row_pick', 'samples_clear', 'segment_samples', 'cap_points', 'cap_grid_choice',
            'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated', 'search_left',
            'unit_hypot', 'dot3', 'frame_cos_sin', 'frame_axes', 'motion_frames',
-           'follow_chain', 'einsum_dot3', 'peak_key']
+           'follow_chain', 'einsum_dot3', 'peak_key', 'link_cosines']
 
 _MODULE = sys.modules[__name__]
 
@@ -947,6 +947,30 @@ def peak_key(joints, out):
         out[f] = -low
 
 
+def link_cosines(joints, lengths, cosines):
+    """
+    Fill ``lengths`` and ``cosines`` (F, N) with |l_i| and cos psi_i of joints (F, N+1, 3).
+
+    The loop form of the invariant check's deflections (mpemda_ros.invariants), from the
+    link vectors l_i alone: link 1 against +X, each further link against the one before,
+    summed as np.einsum does (:func:`einsum_dot3`); NaN where a link has no length.
+    """
+    for f in range(joints.shape[0]):
+        p0, p1, p2, p_len = 0.0, 0.0, 0.0, 0.0
+        for i in range(joints.shape[1] - 1):
+            d0 = joints[f, i + 1, 0] - joints[f, i, 0]
+            d1 = joints[f, i + 1, 1] - joints[f, i, 1]
+            d2 = joints[f, i + 1, 2] - joints[f, i, 2]
+            length = np.sqrt(einsum_dot3(d0, d1, d2, d0, d1, d2))
+            lengths[f, i] = length
+            safe = select(length > 0.0, length, math.nan)
+            if i == 0:
+                cosines[f, i] = d0 / safe
+            else:
+                cosines[f, i] = einsum_dot3(d0, d1, d2, p0, p1, p2) / (safe * p_len)
+            p0, p1, p2, p_len = d0, d1, d2, safe
+
+
 def motion_frames(joints, out):
     """
     Return whether every link has a length; fill ``out`` (4, F, N) with u_x, u_y, u_z, rho.
@@ -1012,7 +1036,7 @@ _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplet
 _ENTRY = ('homogeneous', 'chunk_distance', 'follow_step', 'cap_frames', 'energies', 'field_energy',
           'clearance_cells', 'clearance_queries', 'clearance_children', 'cap_points',
           'cap_grid_choice', 'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated',
-          'motion_frames', 'follow_chain', 'peak_key')
+          'motion_frames', 'follow_chain', 'peak_key', 'link_cosines')
 #: The helpers' forms on scalars and loops (compiled, and the Python run).
 _SCALAR_HELPERS = {'vmax': _scalar_max, 'vmin': _scalar_min, 'vfmax': _scalar_fmax,
                    'select': _scalar_select, 'row_any': _loop_row_any,
@@ -1062,6 +1086,7 @@ def _warm_up(ns: Any) -> None:
                       flag)
     ns.motion_frames(np.ones((1, 2, 3)), np.empty((4, 1, 1)))
     ns.peak_key(np.ones((1, 2, 3)), np.empty(1))
+    ns.link_cosines(np.ones((1, 2, 3)), np.empty((1, 1)), np.empty((1, 1)))
     ns.follow_chain(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros(1),
                     np.ones((3, 1)), np.ones((8, 1)), np.zeros(2), 0.5, 0.5, np.empty((1, 2)),
                     np.empty((1, 2, 3)), np.empty((4, 1)))

@@ -18,7 +18,8 @@ import os
 import subprocess
 import sys
 
-from mpemda_ros import evaluation, follow, kernels, potential, scene_families, selection
+from mpemda_ros import (evaluation, follow, invariants, kernels, potential, scene_families,
+                        selection)
 from mpemda_ros.pipeline import plan
 from mpemda_ros.planners.mpemda import field
 from mpemda_ros.problem import PlanningProblem
@@ -437,7 +438,7 @@ def _motion_joints(rng, frames):
 
 
 def test_motion_rules_are_bit_identical_three_ways(impl, paper_problem):
-    """The chain, the frames of Eq. 1 and the peak key: compiled, Python loops and numpy."""
+    """The chain, the frames of Eq. 1, the peak key, the link cosines: all three ways."""
     py = kernels.python_functions()
     rng = np.random.default_rng(5)
     # The helpers' scalar forms against numpy's (ties, NaN last, the underflow branch).
@@ -452,10 +453,14 @@ def test_motion_rules_are_bit_identical_three_ways(impl, paper_problem):
         for ns in (impl, py):
             u = np.empty((4, 40, 8))
             assert ns.motion_frames(joints, u)
-            key = np.empty(40)
+            key, lengths, cosines = np.empty(40), np.empty((40, 8)), np.empty((40, 8))
             ns.peak_key(joints, key)
-            runs.append((u.tobytes(), key.tobytes()))
+            ns.link_cosines(joints, lengths, cosines)
+            runs.append((u.tobytes(), key.tobytes(), lengths.tobytes(), cosines.tobytes()))
         assert runs[0] == runs[1]
+        with kernels.numpy_path():
+            want = invariants._link_cosines(joints)
+        assert [lengths.tobytes(), cosines.tobytes()] == [a.tobytes() for a in want]
         want = follow._frame_axes(joints)
         assert u.tobytes() == np.stack([a.T for a in want]).tobytes()
         got = follow._frames(joints)
@@ -468,6 +473,12 @@ def test_motion_rules_are_bit_identical_three_ways(impl, paper_problem):
     flat[0, 4] = flat[0, 3]
     for ns in (impl, py):
         assert not ns.motion_frames(flat, np.empty((4, 1, 8)))
+        lengths, cosines = np.empty((2, 1, 8))
+        ns.link_cosines(flat, lengths, cosines)
+        with kernels.numpy_path():
+            want = invariants._link_cosines(flat)
+        assert [lengths.tobytes(), cosines.tobytes()] == [a.tobytes() for a in want]
+        assert np.isnan(cosines[0, 3:5]).all() and not np.isnan(cosines[0, :3]).any()
     for numpy_path in (False, True):
         with kernels.numpy_path() if numpy_path else contextlib.nullcontext():
             with pytest.raises(ValueError, match='coincide'):
