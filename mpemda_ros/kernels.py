@@ -888,7 +888,7 @@ def _scalar_search_left(sorted_values, v):
 
 def _scalar_unit_hypot(a, b):
     out = np.sqrt(a * a + b * b)
-    return math.hypot(a, b) if out < 1e-140 else out
+    return np.hypot(a, b) if out < 1e-140 else out
 
 
 def dot3(a0, a1, a2, b0, b1, b2):
@@ -903,8 +903,8 @@ def frame_cos_sin(ux, uy, rho):
     alpha = 0 (1, 0) where rho = hypot(u_x, u_y) vanishes (theta = +-90 deg, Eq. 1).
     """
     inv = 1.0 / rho
-    flat = rho > 1e-300
-    return select(flat, ux * inv, 1.0), select(flat, uy * inv, 0.0)
+    defined = rho > 1e-300
+    return select(defined, ux * inv, 1.0), select(defined, uy * inv, 0.0)
 
 
 def frame_axes(xk, yk, zk, ca, sa, rho, uz):

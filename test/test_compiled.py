@@ -428,8 +428,7 @@ def _motion_joints(rng, frames):
     """Return joint sets (F, 9, 3): random arms, and arms with the singular link axes."""
     arms = [np.cumsum(rng.normal(size=(frames, 9, 3)), axis=1)]
     links = rng.normal(size=(frames, 8, 3))
-    links[:, 2] = [0.0, 0.0, 1.0]              # link 3 along +-Z of frame 2: rho = 0
-    links[:, 5] = [0.0, 0.0, -2.0]
+    links[:, 0] = [0.0, 0.0, 1.0]              # link 1 along +Z (frame 0 = I): rho = 0
     arms.append(np.concatenate([np.zeros((frames, 1, 3)), np.cumsum(links, axis=1)], axis=1))
     tiny = np.zeros((frames, 9, 3))
     tiny[:, 1] = [1e-150, 2e-150, 1.0]          # rho < 1e-140: the hypot branch
@@ -448,16 +447,19 @@ def test_motion_rules_are_bit_identical_three_ways(impl, paper_problem):
     for a, b in ((3e-150, 4e-150), (0.6, 0.8), (0.0, 0.0), (1e-160, 1.0)):
         want = kernels.unit_hypot(np.array([a]), np.array([b]))[0]
         assert kernels._scalar_unit_hypot(a, b).hex() == want.hex()
-    for joints in _motion_joints(rng, 40):
+    for arm, joints in enumerate(_motion_joints(rng, 40)):
         runs = []
         for ns in (impl, py):
             u = np.empty((4, 40, 8))
-            assert ns.motion_frames(joints, u)
+            with np.errstate(divide='ignore', invalid='ignore'):   # rho = 0 (Python run)
+                assert ns.motion_frames(joints, u)
             key, lengths, cosines = np.empty(40), np.empty((40, 8)), np.empty((40, 8))
             ns.peak_key(joints, key)
             ns.link_cosines(joints, lengths, cosines)
             runs.append((u.tobytes(), key.tobytes(), lengths.tobytes(), cosines.tobytes()))
         assert runs[0] == runs[1]
+        # The singular arms take the branches they are made for: alpha = 0, np.hypot.
+        assert (u[3, :, 0] == 0.0).all() if arm == 1 else arm != 2 or (u[3, :, 0] < 1e-140).all()
         with kernels.numpy_path():
             want = invariants._link_cosines(joints)
         assert [lengths.tobytes(), cosines.tobytes()] == [a.tobytes() for a in want]
