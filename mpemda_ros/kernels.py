@@ -16,8 +16,13 @@ from arithmetic, ``np.sqrt``, ``np.abs`` and the helpers :func:`vmax`, :func:`vm
   the frames of the selection caps; :func:`field_energy`: the fused field, d_obs and E of
   Eq. 7 of a chunk of candidates in one call, and :func:`energies`: E where d_obs is
   known; :func:`clearance_cells`, :func:`clearance_queries` and
-  :func:`clearance_children`: a level of the branch and bound of the body clearance),
-  with no array temporaries and no Python in between.
+  :func:`clearance_children`: a level of the branch and bound of the body clearance;
+  :func:`segment_points` and :func:`segment_bounds`: the guaranteed distance of segments;
+  :func:`chain_params` and :func:`chain_back`: the chain at one feed;
+  :func:`chord_deflections` and :func:`chord_preimages`: the chord sweep;
+  :func:`follow_chain`, :func:`motion_frames`, :func:`peak_key` and
+  :func:`link_cosines`: the sampled motion and its invariant), with no array temporaries
+  and no Python in between.
 
 The row rules of the cap search (the grid choice, the refinement patch, the refined choice
 and the segment checks of :mod:`mpemda_ros.planners.mpemda.search`: :func:`cap_points`,
@@ -27,7 +32,9 @@ element-wise arithmetic is compiled by numba as it stands, and what goes across 
 one of the helpers :func:`row_any`, :func:`row_argmin`, :func:`row_pick`,
 :func:`rows_where`, :func:`where_inf`, :func:`samples_clear`, :func:`segment_samples`:
 numpy calls on the numpy path, loops of the same semantics once compiled.  :func:`rules`
-returns the one or the other.
+returns the one or the other.  :func:`search_alone` composes those rules, the rotations and
+the scene's field into the whole search of one cap, for a walk run alone (compiled only:
+the numpy path runs the same rules through ``search_caps_steps``).
 
 Both give the same bits: the same operations in the same order on IEEE doubles (numba is
 run without fastmath, so nothing is reassociated or contracted into fused multiply-adds).
