@@ -1172,9 +1172,9 @@ def search_alone(clearance, origin, axis, length, local, patch, cos_limit, wt, i
     The steps of ``search_caps_steps`` for J = 1: the grid (its field), the grid choice,
     the refinement patch (its field), the refined choice, and the segment checks of the
     refined and the grid choice (their distances; the speculative search's samples give
-    the same choice). Returns the choice (point, direction, E, d_obs, free) and whether it
-    is final: not when the fallback is needed or an axis is invalid (then the caller runs
-    ``search_caps_steps``).
+    the same choice). Returns the choice as one row (point, direction, E, d_obs, free as
+    1.0 or 0.0) and whether it is final: not when the fallback is needed or an axis is
+    invalid (then the caller runs ``search_caps_steps``).
     """
     dirs, bad = turned(local[0], axis)
     dirs = dirs.reshape(1, -1, 3)
@@ -1205,8 +1205,10 @@ def search_alone(clearance, origin, axis, length, local, patch, cos_limit, wt, i
     point, direction, chosen_energy, chosen_d_obs, free, fallback = cap_checked(
         any_free, clear[:, 0].copy(), clear[:, 1].copy(), point, direction, chosen_energy,
         chosen_d_obs, grid_free, grid_point, grid_dir, grid_energy, grid_d_obs)
-    return (point, direction, chosen_energy, chosen_d_obs, free,
-            bad + bad_patch == 0 and not fallback[0])
+    row = np.empty(9)
+    row[0:3], row[3:6] = point[0], direction[0]
+    row[6], row[7], row[8] = chosen_energy[0], chosen_d_obs[0], 1.0 if free[0] else 0.0
+    return row, bad + bad_patch == 0 and not fallback[0]
 
 
 # ---------------------------------------------------------------------------------------

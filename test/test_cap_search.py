@@ -178,9 +178,10 @@ def test_search_alone_is_the_search_of_one_cap_to_the_bit():
                 assert want[4] in ('fallback', 'none clear')    # left to search_caps_steps
                 continue
             searched += 1
+            chosen = [got.point, got.direction, got.energy, got.d_obs, got.free]
             for speculate in (False, True):
                 ref = _search(scene, field, [cap], speculate)
-                assert [np.asarray(a).tobytes() for a in got[:5]] == \
-                    [np.asarray(a).tobytes() for a in ref[:5]]
-            np.testing.assert_allclose(got[0][0], want[0], rtol=0, atol=1e-12)
+                assert [np.asarray(a).tobytes() for a in chosen] == \
+                    [np.asarray(a[0]).tobytes() for a in ref[:5]]
+            np.testing.assert_allclose(got.point, want[0], rtol=0, atol=1e-12)
     assert searched > 30 and declined == 2, (searched, declined)

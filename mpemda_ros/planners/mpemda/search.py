@@ -25,6 +25,7 @@ choice to the bit.
 
 import functools
 import math
+from typing import Optional
 
 from mpemda_ros import kernels, selection
 import numpy as np
@@ -261,27 +262,25 @@ def search_caps_steps(clearance: float, origin: np.ndarray, axis: np.ndarray,
 
 
 def search_alone(clearance: float, origin: np.ndarray, axis: np.ndarray, length: np.ndarray,
-                 local: np.ndarray, patch: np.ndarray, cos_limit: np.ndarray, impl, tables):
+                 local: np.ndarray, patch: np.ndarray, cos_limit: np.ndarray, impl,
+                 tables) -> Optional[Choice]:
     """
-    Return :func:`search_caps_steps` of one cap, speculative and without preference.
+    Return the choice of :func:`search_caps_steps` on one cap without preference.
 
     The same search, for a walk run alone whose field is the scene's (``tables``:
     ``(wt, index, params, targets, squared, continuous, cap)`` of
     :func:`mpemda_ros.kernels.scene_field`): the grid, the refinement and the segment
-    checks with their two field requests in one compiled call (``impl.search_alone``), the
-    same choice to the bit (test_cap_search). None when the choice needs the fallback
-    (rare) or an axis is invalid: the caller then runs :func:`search_caps_steps`, which
-    takes it or says what is wrong.
+    checks with their field and distance requests in one compiled call
+    (``impl.search_alone``), the same choice to the bit (test_cap_search). None when the
+    choice needs the fallback (rare) or an axis is invalid: the caller then runs
+    :func:`search_caps_steps`, which takes it or says what is wrong.
     """
-    *choice, final = impl.search_alone(float(clearance), kernels.c_array(origin),
-                                       kernels.c_array(axis), length, local, patch,
-                                       cos_limit, *tables)
-    return tuple(choice) + (_ONE_CAP,) if final else None
-
-
-#: The cap of the choice of a search of one cap.
-_ONE_CAP = np.zeros(1, int)
-_ONE_CAP.setflags(write=False)
+    row, final = impl.search_alone(float(clearance), kernels.c_array(origin),
+                                   kernels.c_array(axis), length, local, patch, cos_limit,
+                                   *tables)
+    if not final:
+        return None
+    return Choice(row[0:3], row[3:6], float(row[6]), float(row[7]), None, bool(row[8]))
 
 
 def take(choice, rows, points, dirs, energy, d_obs, picks) -> None:

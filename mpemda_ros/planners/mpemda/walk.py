@@ -448,10 +448,10 @@ class EqualStepWalk(Walk):
                           for half in (self.first_half, self.gamma)]
         self._length = np.array([self.length])
         self.speculate = self._surfaces[0][1].shape[1] <= SPECULATE_PATCHES
-        # The largest request of a speculative search: the grid, or the patch with the
-        # segment samples to its points and to the grid choice.
-        self._request_points = max(max(local.shape[1], patch.shape[1] * (SEGMENT_SAMPLES + 1)
-                                       + SEGMENT_SAMPLES) for local, patch, _ in self._surfaces)
+        # The largest request of search_alone: the grid, the patch, or the samples of the
+        # segments to the refined and the grid choice.
+        self._request_points = max(max(local.shape[1], patch.shape[1], 2 * SEGMENT_SAMPLES)
+                                   for local, patch, _ in self._surfaces)
         self._fused = None      # (compiled functions, tables) once loaded (search_alone)
 
     def initial_state(self, first_axis):
@@ -489,21 +489,21 @@ class EqualStepWalk(Walk):
                 point[None], candidates, self.target[None], self._length,
                 np.array([math.cos(self.gamma)]), np.array([self.cos_junction]),
                 self.junction_axis))
-        found = None
-        if prefer is None and self.speculate and self.alone:
+        choice = None
+        if prefer is None and self.alone:
             # Its field is the scene's: the search with its requests in one compiled call.
             if self._fused is None:
                 self._fused = self.field.compiled_tables(self._request_points)
             if self._fused is not None:
-                found = search_alone(self.cfg.robot.clearance, point[None], axis[None],
-                                     self._length, local, patch, cos_limit, *self._fused)
-        if found is None:
+                choice = search_alone(self.cfg.robot.clearance, point[None], axis[None],
+                                      self._length, local, patch, cos_limit, *self._fused)
+        if choice is None:
             found = yield from search_caps_steps(self.cfg.robot.clearance, point[None],
                                                  axis[None], self._length, local, patch,
                                                  cos_limit, prefer, self.speculate)
+            choice = Choice(found[0][0], found[1][0], float(found[2][0]), float(found[3][0]),
+                            None, bool(found[4][0]))
         self.chosen_n.append(self.n)
-        choice = Choice(found[0][0], found[1][0], float(found[2][0]), float(found[3][0]),
-                        None, bool(found[4][0]))
         return choice, (choice.direction, True)
 
 
