@@ -76,7 +76,11 @@ __all__ = ['MODE_ENV', 'compiled', 'load', 'mode', 'status', 'numpy_path', 'pyth
            'row_pick', 'samples_clear', 'segment_samples', 'cap_points', 'cap_grid_choice',
            'cap_patch', 'cap_refine', 'cap_checked', 'cap_speculated', 'search_left',
            'unit_hypot', 'dot3', 'frame_cos_sin', 'frame_axes', 'motion_frames',
-           'follow_chain', 'einsum_dot3', 'peak_key', 'link_cosines']
+           'follow_chain', 'einsum_dot3', 'peak_key', 'link_cosines', 'link_vector',
+           'next_joint', 'path_point', 'follow_on_path', 'chord_angle', 'deflection',
+           'sphere_crossing', 'chord_deflections', 'chord_preimages', 'pair_bound',
+           'segment_points', 'segment_bounds', 'bisect_left', 'bisect_right', 'chain_params',
+           'chain_back', 'turned', 'scene_product', 'scene_field', 'search_alone']
 
 _MODULE = sys.modules[__name__]
 
@@ -1287,6 +1291,14 @@ def einsum_dot3(a0, a1, a2, b0, b1, b2):
     return (a0 * b0 + a2 * b2) + a1 * b1
 
 
+def link_vector(joints, f, i):
+    """Return link i + 1's vector of sample f of joints (F, N+1, 3) and its length."""
+    d0 = joints[f, i + 1, 0] - joints[f, i, 0]
+    d1 = joints[f, i + 1, 1] - joints[f, i, 1]
+    d2 = joints[f, i + 1, 2] - joints[f, i, 2]
+    return d0, d1, d2, np.sqrt(einsum_dot3(d0, d1, d2, d0, d1, d2))
+
+
 def peak_key(joints, out):
     """
     Fill ``out`` (F,) with minus the smallest cos psi_i of every sample of joints (F, N+1, 3).
@@ -1298,10 +1310,7 @@ def peak_key(joints, out):
     for f in range(joints.shape[0]):
         p0, p1, p2, low = 0.0, 0.0, 0.0, 0.0
         for i in range(joints.shape[1] - 1):
-            d0 = joints[f, i + 1, 0] - joints[f, i, 0]
-            d1 = joints[f, i + 1, 1] - joints[f, i, 1]
-            d2 = joints[f, i + 1, 2] - joints[f, i, 2]
-            norm = np.sqrt(einsum_dot3(d0, d1, d2, d0, d1, d2))
+            d0, d1, d2, norm = link_vector(joints, f, i)
             d0, d1, d2 = d0 / norm, d1 / norm, d2 / norm
             if i == 0:
                 low = d0
@@ -1322,10 +1331,7 @@ def link_cosines(joints, lengths, cosines):
     for f in range(joints.shape[0]):
         p0, p1, p2, p_len = 0.0, 0.0, 0.0, 0.0
         for i in range(joints.shape[1] - 1):
-            d0 = joints[f, i + 1, 0] - joints[f, i, 0]
-            d1 = joints[f, i + 1, 1] - joints[f, i, 1]
-            d2 = joints[f, i + 1, 2] - joints[f, i, 2]
-            length = np.sqrt(einsum_dot3(d0, d1, d2, d0, d1, d2))
+            d0, d1, d2, length = link_vector(joints, f, i)
             lengths[f, i] = length
             safe = select(length > 0.0, length, math.nan)
             if i == 0:
@@ -1398,7 +1404,7 @@ _ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplet
             'piece_bound', 'cell_bound', 'column', 'lerp', 'next_joint', 'chord_angle',
             'deflection', 'sphere_crossing', 'path_point', 'follow_on_path', 'pair_bound',
             'turned', 'scene_product', 'scene_field', 'bisect_right', 'bisect_left', 'dot3',
-            'frame_cos_sin', 'frame_axes', 'einsum_dot3')
+            'frame_cos_sin', 'frame_axes', 'einsum_dot3', 'link_vector')
 _ENTRY = ('homogeneous', 'chunk_distance', 'segment_points', 'segment_bounds', 'follow_step',
           'chain_params', 'chain_back', 'chord_deflections', 'chord_preimages', 'cap_frames',
           'energies', 'field_energy', 'clearance_cells', 'clearance_queries',
