@@ -43,8 +43,9 @@ Python run (:func:`python_functions`).
 
 Loading.  numba costs about 0.4 s to import and, on a cold cache, seconds to compile, so by
 default (:data:`MODE_ENV` unset or ``auto``) the first call of :func:`compiled` starts a
-background thread that, :data:`LOAD_DELAY_S` later, imports numba and compiles (or loads
-from the cache) every compiled function; the numpy path serves until it is ready.  So the
+background thread that, :data:`LOAD_DELAY_S` later, has a child process compile every
+compiled function into the cache (its own GIL: compiling is tens of seconds of Python) and
+then loads them from it; the numpy path serves until they are ready.  So the
 first plans of a process do not share the interpreter with the import (start-up to the
 first path is not slower than without numba), a single CLI plan never imports numba, and
 results do not change when the switch happens.  ``wait`` loads at the first call and
@@ -1623,8 +1624,37 @@ def compiled() -> Optional[types.SimpleNamespace]:
 def _load_later() -> None:
     # Sleeping holds no GIL: the first plans run undisturbed, and a process that ends
     # within the delay (one CLI plan) never imports numba.
-    _wake.wait(LOAD_DELAY_S)
+    if not _wake.wait(LOAD_DELAY_S):
+        _fill_cache_in_child()
     _load_now()
+
+
+def _fill_cache_in_child() -> None:
+    """
+    Compile into numba's cache in a child process, so that this one only loads it.
+
+    Compiling takes tens of seconds of Python on a cold cache, and it holds the GIL:
+    beside it a node's worker and stream guard would run at a fraction of their speed. A
+    child has its own interpreter; waiting for it holds no GIL, and loading a warm cache
+    here takes under a second. Without a cache folder the child's work is lost and this
+    process compiles as before; any failure of the child leaves the loading here to say
+    what is wrong.
+    """
+    # Imported here: start-up time (the module is imported by every plan).
+    import subprocess
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    paths = [root] + [p for p in os.environ.get('PYTHONPATH', '').split(os.pathsep) if p]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(paths), **{MODE_ENV: 'wait'})
+    try:
+        subprocess.run([sys.executable, '-c', 'from mpemda_ros import kernels; kernels.load()'],
+                       env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                       stderr=subprocess.DEVNULL, timeout=CHILD_TIMEOUT_S, check=False)
+    except (OSError, subprocess.SubprocessError):
+        pass
+
+
+#: How long the background loading waits for the child that fills the cache.
+CHILD_TIMEOUT_S = 600.0
 
 
 def load() -> Optional[types.SimpleNamespace]:

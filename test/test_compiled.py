@@ -711,6 +711,29 @@ def test_background_loading_switches_without_changing_results(paper_scene):
     assert out['path'] == path.tobytes().hex()
 
 
+def test_background_loading_compiles_in_a_child_and_loads_the_cache():
+    """Left alone, the background loading fills the cache in a child, then loads it here."""
+    code = """
+import json, os, subprocess
+from mpemda_ros import kernels
+calls, real = [], subprocess.run
+def spy(args, **kw):
+    calls.append([args[0], kw['env'].get('MPEMDA_COMPILED'),
+                  kw['env']['PYTHONPATH'].split(os.pathsep)[0]])
+    done = real(args, **kw)
+    calls[-1].append(done.returncode)
+    return done
+subprocess.run = spy
+kernels.compiled()                  # starts the background loading
+kernels._state['thread'].join(600)  # no load(): the delay runs out
+print(json.dumps({'status': kernels.status(), 'calls': calls}))
+"""
+    done = _run(code, MPEMDA_COMPILED='auto')
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out['status'][0] == 'compiled', out
+    assert out['calls'] == [[sys.executable, 'wait', ROOT, 0]]
+
+
 def test_mode_off_never_loads(paper_scene):
     """MPEMDA_COMPILED=off: numba is not imported, the numpy path serves."""
     code = _PLAN_CODE % '' + "\nassert 'numba' not in sys.modules\n"
