@@ -45,6 +45,7 @@ FUNCTION_LEVEL_IMPORTS = {
     ('resources', 'ament_index_python.packages'),
     ('cables', 'scipy.optimize'), ('refine', 'scipy.optimize'), ('scene', 'scipy.spatial'),
     ('kernels', 'numba'), ('kernels', 'logging'), ('kernels', 'tempfile'),
+    ('kernels', 'subprocess'),
 }
 
 PACKAGE_NAME = 'mpemda_ros'
