@@ -134,6 +134,16 @@ def _scalar_select(condition, a, b):
     return a if condition else b
 
 
+def dot3(a0, a1, a2, b0, b1, b2):
+    """Return the dot product ``(a0 b0 + a1 b1) + a2 b2``, summed in the order written."""
+    return (a0 * b0 + a1 * b1) + a2 * b2
+
+
+def einsum_dot3(a0, a1, a2, b0, b1, b2):
+    """Return the dot product as np.einsum sums 3 terms: ``(a0 b0 + a2 b2) + a1 b1``."""
+    return (a0 * b0 + a2 * b2) + a1 * b1
+
+
 # ---------------------------------------------------------------------------------------
 # Distance kernels of the primitives in their body frames (Eq. 3-6).  Each takes body
 # coordinates x, y, z (scalars, or (n, m) arrays with parameters of shape (n, 1)) and the
@@ -311,7 +321,7 @@ def aim(px, py, pz, tx, ty, tz, squared):
     three coordinates, kept so that E keeps its bits.
     """
     dx, dy, dz = px - tx, py - ty, pz - tz
-    s = (dx * dx + dz * dz) + dy * dy
+    s = einsum_dot3(dx, dy, dz, dx, dy, dz)
     if squared:
         return s
     return np.sqrt(s)
@@ -360,13 +370,13 @@ def cap_frame(ax, ay, az):
     x = unit(helper x z) with the helper e_x (e_y when z is close to e_x), y = z x x: the
     columns (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) of the frame of a non-zero axis.
     """
-    norm = np.sqrt(ax * ax + ay * ay + az * az)
+    norm = np.sqrt(dot3(ax, ay, az, ax, ay, az))
     ax, ay, az = ax / norm, ay / norm, az / norm
     helper_x = np.abs(ax) < 0.9
     xx = select(helper_x, 0.0, az)
     xy = select(helper_x, -az, 0.0)
     xz = select(helper_x, ay, -ax)
-    xn = np.sqrt(xx * xx + xy * xy + xz * xz)
+    xn = np.sqrt(dot3(xx, xy, xz, xx, xy, xz))
     xx, xy, xz = xx / xn, xy / xn, xz / xn
     return xx, xy, xz, ay * xz - az * xy, az * xx - ax * xz, ax * xy - ay * xx, ax, ay, az
 
@@ -380,7 +390,7 @@ def cap_frames(axes, out):
     bad = 0
     for k in range(axes.shape[0]):
         ax, ay, az = axes[k, 0], axes[k, 1], axes[k, 2]
-        norm = np.sqrt(ax * ax + ay * ay + az * az)
+        norm = np.sqrt(dot3(ax, ay, az, ax, ay, az))
         if not (norm >= 1e-12 and norm < math.inf):
             bad += 1
         f = cap_frame(ax, ay, az)
@@ -397,7 +407,7 @@ def cap_frames(axes, out):
 def inside_ball(vx, vy, vz, x, y, z, l2):
     """Return whether the vertex v lies closer than L to the joint (x, y, z)."""
     dx, dy, dz = vx - x, vy - y, vz - z
-    return dx * dx + dy * dy + dz * dz < l2
+    return dot3(dx, dy, dz, dx, dy, dz) < l2
 
 
 def chord_root(ax, ay, az, ux, uy, uz, length, x, y, z, l2):
@@ -409,8 +419,8 @@ def chord_root(ax, ay, az, ux, uy, uz, length, x, y, z, l2):
     [0, length] (and the discriminant at 0 against rounding).
     """
     wx, wy, wz = ax - x, ay - y, az - z
-    b = ux * wx + uy * wy + uz * wz
-    c = (wx * wx + wy * wy + wz * wz) - l2
+    b = dot3(ux, uy, uz, wx, wy, wz)
+    c = dot3(wx, wy, wz, wx, wy, wz) - l2
     return vmin(vmax(np.sqrt(vmax(b * b - c, 0.0)) - b, 0.0), length)
 
 
@@ -503,8 +513,8 @@ def chain_params(feed, arm_length, l2, straight_run, skip, verts, dirs, lens, cu
         k = m - 1
         a, u = verts[k], dirs[k]
         wx, wy, wz = a[0] - jx, a[1] - jy, a[2] - jz
-        b = u[0] * wx + u[1] * wy + u[2] * wz
-        c = wx * wx + wy * wy + wz * wz - l2
+        b = dot3(u[0], u[1], u[2], wx, wy, wz)
+        c = dot3(wx, wy, wz, wx, wy, wz) - l2
         t = min(max(math.sqrt(max(b * b - c, 0.0)) - b, 0.0), lens[k])
         s = cum[k] + t
         out[i] = s
@@ -538,8 +548,8 @@ def chain_back(total, num_links, l2, verts, dirs, cum):
                 return -1.0
         u = dirs[j]
         wx, wy, wz = p[0] - qx, p[1] - qy, p[2] - qz
-        b = u[0] * wx + u[1] * wy + u[2] * wz
-        c = wx * wx + wy * wy + wz * wz - l2
+        b = dot3(u[0], u[1], u[2], wx, wy, wz)
+        c = dot3(wx, wy, wz, wx, wy, wz) - l2
         tau = max(-b - math.sqrt(max(b * b - c, 0.0)), 0.0)
         t, k = cum[j] + tau, j
     return t
@@ -560,8 +570,8 @@ def chord_angle(ux, uy, uz, vx, vy, vz):
     By atan2 of ``sqrt(|u|^2 |v|^2 - (u.v)^2)`` and ``u.v`` (Lagrange's identity for the
     cross product): well conditioned at large angles, where the maximum is sought.
     """
-    dot = (ux * vx + uy * vy) + uz * vz
-    sin2 = ((ux * ux + uy * uy) + uz * uz) * ((vx * vx + vy * vy) + vz * vz) - dot * dot
+    dot = dot3(ux, uy, uz, vx, vy, vz)
+    sin2 = dot3(ux, uy, uz, ux, uy, uz) * dot3(vx, vy, vz, vx, vy, vz) - dot * dot
     return np.arctan2(np.sqrt(vmax(sin2, 0.0)), dot)
 
 
@@ -577,7 +587,7 @@ def deflection(px, py, pz, qx, qy, qz, rx, ry, rz, inside, s, first_end):
     c1x, c1y, c1z = qx - px, qy - py, qz - pz
     g = select(inside, chord_angle(c1x, c1y, c1z, rx - qx, ry - qy, rz - qz), -np.inf)
     # The angle of +X and C(s): u = e_x in chord_angle.
-    sin2 = ((c1x * c1x + c1y * c1y) + c1z * c1z) - c1x * c1x
+    sin2 = dot3(c1x, c1y, c1z, c1x, c1y, c1z) - c1x * c1x
     h = select(s <= first_end, np.arctan2(np.sqrt(vmax(sin2, 0.0)), c1x), -np.inf)
     at_h = h > g
     return select(at_h, h, g), at_h
@@ -593,8 +603,8 @@ def sphere_crossing(ax, ay, az, ux, uy, uz, length, start, qx, qy, qz, l2, targe
     (the parameter of q).
     """
     wx, wy, wz = ax - qx, ay - qy, az - qz
-    b = (wx * ux + wy * uy) + wz * uz
-    c = ((wx * wx + wy * wy) + wz * wz) - l2
+    b = dot3(wx, wy, wz, ux, uy, uz)
+    c = dot3(wx, wy, wz, wx, wy, wz) - l2
     disc = b * b - c
     t = -b + sign * np.sqrt(vmax(disc, 0.0))
     s = start + t
@@ -614,7 +624,7 @@ def path_point(s, marks, seg):
 
 def follow_on_path(s, x, y, z, cum, skip, verts, seg, l2):
     """Return the next joint after the joint x, y, z on the path at s: s_next, x, y, z."""
-    m = np.searchsorted(cum, s + skip, side='left')
+    m = search_left(cum, s + skip)      # _ExtendedPath._start
     _, s1, x1, y1, z1 = next_joint(m, x, y, z, verts, seg, l2)
     return s1, x1, y1, z1
 
@@ -1059,10 +1069,10 @@ def cap_patch(origin, axis, length, pdirs, cos_limit, grid_point, speculate):
     the origin to every patch point and to the grid choice, segment by segment.
     """
     ax, ay, az = axis[:, 0], axis[:, 1], axis[:, 2]
-    norm = np.sqrt((ax * ax + ay * ay) + az * az)
+    norm = np.sqrt(dot3(ax, ay, az, ax, ay, az))
     ux, uy, uz = column(ax / norm), column(ay / norm), column(az / norm)
-    # (x + z) + y: the order of np.einsum('jmk,jk->jm'), the reference's, to the bit.
-    cosine = (pdirs[:, :, 0] * ux + pdirs[:, :, 2] * uz) + pdirs[:, :, 1] * uy
+    # The order of np.einsum('jmk,jk->jm'), the reference's, to the bit.
+    cosine = einsum_dot3(pdirs[:, :, 0], pdirs[:, :, 1], pdirs[:, :, 2], ux, uy, uz)
     inside = cosine >= column(cos_limit) - 1e-12
     ppoints = cap_points(origin, pdirs, length)
     if not speculate:
@@ -1260,11 +1270,6 @@ def _scalar_unit_hypot(a, b):
     return np.hypot(a, b) if out < 1e-140 else out
 
 
-def dot3(a0, a1, a2, b0, b1, b2):
-    """Return the dot product ``(a0 b0 + a1 b1) + a2 b2`` (the order of every frame product)."""
-    return (a0 * b0 + a1 * b1) + a2 * b2
-
-
 def frame_cos_sin(ux, uy, rho):
     """
     Return cos alpha, sin alpha = u_x / rho, u_y / rho of a link axis u in frame i-1.
@@ -1285,11 +1290,6 @@ def frame_axes(xk, yk, zk, ca, sa, rho, uz):
     """
     xa = ca * xk + sa * yk
     return yk * ca - sa * xk, zk * rho - uz * xa
-
-
-def einsum_dot3(a0, a1, a2, b0, b1, b2):
-    """Return the dot product as np.einsum sums 3 terms: ``(a0 b0 + a2 b2) + a1 b1``."""
-    return (a0 * b0 + a2 * b2) + a1 * b1
 
 
 def link_vector(joints, f, i):
@@ -1400,12 +1400,12 @@ def follow_chain(m, x, y, z, verts, seg, cum, skip, l2, params, joints, out):
 # ---------------------------------------------------------------------------------------
 
 #: The element functions, in dependency order, and the compiled entry points.
-_ELEMENT = ('radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone', 'incomplete_cylinder',
-            'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim', 'energy',
-            'piece_bound', 'cell_bound', 'column', 'lerp', 'next_joint', 'chord_angle',
+_ELEMENT = ('dot3', 'einsum_dot3', 'radius', 'slab', 'sphere', 'cuboid', 'cylinder', 'cone',
+            'incomplete_cylinder', 'inside_ball', 'chord_root', 'cap_frame', 'potential', 'aim',
+            'energy', 'piece_bound', 'cell_bound', 'column', 'lerp', 'next_joint', 'chord_angle',
             'deflection', 'sphere_crossing', 'path_point', 'follow_on_path', 'pair_bound',
-            'turned', 'scene_product', 'scene_field', 'bisect_right', 'bisect_left', 'dot3',
-            'frame_cos_sin', 'frame_axes', 'einsum_dot3', 'link_vector')
+            'turned', 'scene_product', 'scene_field', 'bisect_right', 'bisect_left',
+            'frame_cos_sin', 'frame_axes', 'link_vector')
 _ENTRY = ('homogeneous', 'chunk_distance', 'segment_points', 'segment_bounds', 'follow_step',
           'chain_params', 'chain_back', 'chord_deflections', 'chord_preimages', 'cap_frames',
           'energies', 'field_energy', 'clearance_cells', 'clearance_queries',
